@@ -1,10 +1,12 @@
-"""The one error type of the controller package."""
+"""The one error type of the controller package (a :class:`ddmr_errors.UserError`)."""
 from __future__ import annotations
 
 from typing import Any
 
+from ddmr_errors import UserError
 
-class SettingsError(ValueError):
+
+class SettingsError(UserError, ValueError):
     """A setting (or parameter) has a bad name or value.
 
     ``key`` is the setting's name as the user wrote it, ``value`` the offending
@@ -15,4 +17,4 @@ class SettingsError(ValueError):
         self.key = key
         self.value = value
         self.reason = reason
-        super().__init__(f"setting {key!r} = {value!r}: {reason}")
+        super().__init__(f"setting {key!r} = {value!r}: {reason}", key=key, value=value)

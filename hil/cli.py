@@ -1,9 +1,11 @@
 """``ddmr-hil``: the command line of the co-simulation stack.
 
 Errors a user can act on (a bad scenario, an unknown controller or bus, a
-broken log) are printed as one line naming the file, key and value, with exit
-status 2; a run that fails (controller died or hung) exits with status 1
-after closing its log.
+broken log) are ``ddmr_errors.UserError``: printed as one line naming the
+file, key and value, with the error's exit status (2 for bad input); a run
+that fails (controller died or hung, bus lost) exits with status 1 after
+closing its log and writing its report. Anything else is a bug and keeps its
+traceback.
 """
 from __future__ import annotations
 
@@ -13,7 +15,8 @@ import importlib.util
 import sys
 from pathlib import Path
 
-EXIT_RUN_FAILED, EXIT_BAD_INPUT = 1, 2
+from ddmr_errors import EXIT_RUN_FAILED, UserError
+
 COMMAND_MODULES = ("hil.replay", "hil.paper", "hil.sweep")
 GCS_DEFAULT = "udpout:127.0.0.1:14550"
 HERE = Path(__file__).resolve().parent
@@ -106,19 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("ddmr-hil: interrupted", file=sys.stderr)
         return 130
-    except Exception as e:  # user-facing errors are typed; anything else is a bug and keeps its traceback
-        if _is_user_error(e):
-            print(f"ddmr-hil: error: {e}", file=sys.stderr)
-            return EXIT_BAD_INPUT
-        raise
-
-
-def _is_user_error(e: Exception) -> bool:
-    from hil.scenario import ScenarioError
-
-    names = {"SettingsError", "PlantParameterError", "BusSpecError", "LogError", "ScenarioError", "MavlinkOptionError",
-             "ChannelPathError"}
-    return isinstance(e, ScenarioError) or type(e).__name__ in names or any(c.__name__ in names for c in type(e).__mro__)
+    except UserError as e:  # the one marker of an error the user can act on; anything else is a bug
+        print(f"ddmr-hil: error: {e}", file=sys.stderr)
+        return e.exit_status
 
 
 def _dispatch(args) -> int:
@@ -158,7 +151,7 @@ def _dispatch(args) -> int:
     raise AssertionError(args.command)
 
 
-class MavlinkOptionError(ValueError):
+class MavlinkOptionError(UserError, ValueError):
     """A MAVLink option a user can fix: a link address or a signing key."""
 
 
@@ -188,11 +181,12 @@ def _signing_key(spec: str | None) -> bytes | None:
 
 def _plant(args) -> int:
     from hil.runner import START_TIMEOUT_S, run_scenario
-    from hil.scenario import load_scenario
+    from hil.scenario import ScenarioError, load_scenario
 
     sc = load_scenario(args.scenario).with_overrides(bus=args.bus, mode=args.mode)
     if sc.bus == "socket:":
-        raise SystemExit("ddmr-hil plant: give --bus: the controller must be told the same bus")
+        raise ScenarioError(sc.path, "run.bus", sc.bus, "ddmr-hil plant needs a named bus (give --bus, e.g. "
+                            "socket:robot0): the controller must be told the same bus")
     out = Path(args.out) if args.out else Path("out") / f"{sc.name}-plant"
     print(f"plant on {sc.bus}, pose to {args.pose}: waiting up to {START_TIMEOUT_S:g} s for a controller's first "
           f"TorqueCommand (step 0 is sent again until one answers), then up to {sc.answer_timeout:g} s per step",

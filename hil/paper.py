@@ -35,12 +35,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import ddmr_errors as _errors
 from hil.scenario import Scenario, ScenarioError, parse_scenario
 
 HERE = Path(__file__).resolve().parent
 STUDIES_DIR = HERE.parent / "scenarios" / "paper"
 QUICK_DURATION = 30.0
-EXIT_RUN_FAILED = 1
+EXIT_RUN_FAILED = _errors.EXIT_RUN_FAILED
 
 __all__ = ["Study", "add_parser", "controller_variant", "load_studies", "run", "run_studies", "shorten", "with_value"]
 

@@ -73,6 +73,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Sequence
 
+from ddmr_errors import UserError
 from hil.scenario import ScenarioError, read_toml
 from logs.metrics import metric_value
 
@@ -99,8 +100,13 @@ __all__ = ["FORMAT", "METRIC_COLUMNS", "Quantity", "Sample", "SweepError", "Swee
            "add_parser", "load_sweep", "make_samples", "parse_sweep", "run", "run_sample", "run_sweep"]
 
 
-class SweepError(ScenarioError):
+class SweepError(UserError, ValueError):
     """A sweep file (or output folder) that cannot run: names the file, the key and the value."""
+
+    def __init__(self, file: str | Path | None, key: str, value: Any, reason: str):
+        file = str(file) if file else "<sweep>"
+        self.reason = reason
+        super().__init__(f"{file}: {key} = {value!r}: {reason}", file=file, key=key, value=value)
 
 
 @dataclass(frozen=True)
@@ -522,7 +528,7 @@ class _LocalWorkers:
             self.pool.shutdown(wait=True, cancel_futures=True)
 
 
-class DaskConnectError(ValueError):
+class DaskConnectError(UserError, ValueError):
     """The Dask scheduler given with --dask cannot be reached."""
 
 

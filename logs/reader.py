@@ -29,6 +29,8 @@ from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 
+from ddmr_errors import UserError
+
 from .topics import LOG_TIME_COLUMN, META_RUN, SCHEMA_VERSION
 
 __all__ = ["LogError", "Run", "load_run"]
@@ -37,7 +39,7 @@ _MAGIC = b"\x89MCAP0\r\n"
 _RECORD_PREFIX = 9  # opcode (1) + length (8)
 
 
-class LogError(ValueError):
+class LogError(UserError, ValueError):
     """A recording that cannot be read as asked; the message names the file."""
 
 

@@ -35,6 +35,8 @@ import xml.etree.ElementTree as ET
 import zipfile
 from pathlib import Path
 
+from ddmr_errors import UserError
+
 from . import variables as _variables
 from .variables import UNITS, VARIABLES, Variable
 
@@ -48,7 +50,11 @@ _ZIP_DATE = (2024, 1, 1, 0, 0, 0)  # fixed, so the same sources give the same FM
 
 
 class FMUBuildError(RuntimeError):
-    """The C sources could not be turned into an FMU (compiler error, bad config.h)."""
+    """The C sources could not be turned into an FMU (compiler error, bad config.h): a bug, with its traceback."""
+
+
+class CompilerNotFoundError(UserError, FMUBuildError):
+    """There is no C compiler to build the FMU with (``cc``, or $CC): the user's machine to fix, exit 2."""
 
 
 # --------------------------------------------------------------------------
@@ -341,7 +347,8 @@ def _compile(tree: Path, fmi_version: int, model_identifier: str) -> Path:
     try:
         result = subprocess.run(command, capture_output=True, text=True)
     except FileNotFoundError as e:
-        raise FMUBuildError(f"C compiler {cc!r} not found (set $CC): {e}") from None
+        raise CompilerNotFoundError(f"C compiler {cc!r} not found (install gcc, or set $CC to one): {e}",
+                                    key="$CC", value=cc) from None
     if result.returncode != 0:
         raise FMUBuildError(f"compiling the FMI {fmi_version} binary failed:\n"
                             f"{' '.join(command)}\n{result.stderr}")

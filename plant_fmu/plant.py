@@ -22,6 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
 
+from ddmr_errors import UserError
+
 from . import build
 from .variables import BY_NAME, INPUTS, OUTPUTS, VARIABLES
 
@@ -44,7 +46,7 @@ PARAMETERS: dict[str, ParameterInfo] = {
 TUNABLE = tuple(name for name, p in PARAMETERS.items() if p.tunable)
 
 
-class PlantParameterError(ValueError):
+class PlantParameterError(UserError, ValueError):
     """A parameter (or input) value the plant refuses; the message names it and its value.
 
     ``name`` and ``value`` carry the same two things for callers that report them
@@ -52,9 +54,8 @@ class PlantParameterError(ValueError):
     """
 
     def __init__(self, message: str, name: str | None = None, value=None):
-        super().__init__(message)
+        super().__init__(message, key=name, value=value)
         self.name = name
-        self.value = value
 
 
 @dataclass(frozen=True, slots=True)

@@ -35,6 +35,8 @@ from typing import Any
 
 import can
 
+from ddmr_errors import UserError
+
 __all__ = ["BusSpec", "BusSpecError", "DEFAULT_BUS", "SCHEMES", "parse_bus_spec", "open_bus"]
 
 DEFAULT_BUS = "socket:ddmr0"
@@ -52,7 +54,7 @@ _UDP_MULTICAST_DEFAULT_PORT = 43113  # python-can's default
 _IFNAME = re.compile(r"^[A-Za-z0-9_.\-]{1,15}$")  # Linux IFNAMSIZ is 16 with the NUL
 
 
-class BusSpecError(ValueError):
+class BusSpecError(UserError, ValueError):
     """A bus spec that cannot be parsed; the message names the spec and what is wrong."""
 
 

@@ -68,6 +68,8 @@ from typing import Any, Optional
 import can
 from can import CanProtocol, Message
 
+from ddmr_errors import RunFailedError, UserError
+
 from hil.canbus import broker as _wire  # constants only: the broker runs as its own process
 
 __all__ = [
@@ -110,11 +112,11 @@ _FAST_MESSAGE = set(getattr(Message, "__slots__", ())) - {"__weakref__"} == {
 }
 
 
-class ChannelPathError(can.CanInitializationError):
+class ChannelPathError(UserError, can.CanInitializationError):
     """The channel path or its directory cannot be used (missing, unsafe, too long, not a socket)."""
 
 
-class BrokerLostError(can.CanOperationError):
+class BrokerLostError(RunFailedError, can.CanOperationError):
     """The broker of the channel vanished: frames in flight may be lost; open the channel again."""
 
 
@@ -187,7 +189,7 @@ class _DirLock:
         os.close(self.fd)
 
 
-class BrokerChoiceError(ChannelPathError, ValueError):
+class BrokerChoiceError(UserError, can.CanInitializationError, ValueError):
     """$DDMR_CANBUS_BROKER asks for a broker that cannot be started (bad value, or ``c`` without a C compiler)."""
 
 
