@@ -136,9 +136,10 @@ def _dispatch(args) -> int:
                               armed=args.arm, telemetry_fd=args.telemetry_fd, sysid=args.sysid,
                               gcs_allow_remote=args.gcs_allow_remote, signing_key=_signing_key(args.mavlink_key))
     if args.command == "report":
+        from hil.outdir import make_out_dir
         from logs.report import write_report
 
-        path = write_report([Path(r) for r in args.runs], Path(args.out), transient_s=args.transient)
+        path = write_report([Path(r) for r in args.runs], make_out_dir(args.out, "-o"), transient_s=args.transient)
         print(f"report: {path}")
         return 0
     if args.command in ("run", "demo"):

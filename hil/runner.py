@@ -37,10 +37,13 @@ from typing import Any, Callable
 import can
 import orjson
 
+from ddmr_errors import RunFailedError
 from hil import package_version
+from hil.canbus.unix_socket import BrokerLostError
 from hil.faults import FrameInjector, process_actions
 from hil.frames import COUNTER_MODULO, SYNC_ID, TORQUE_ID, FrameCodec, dbc_sha256
 from hil.node import ControllerNode, Pose, build_controller
+from hil.outdir import lock_out_dir
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import SimSide, StepOut
 
@@ -414,15 +417,26 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
 
     external_pose_url: drive a controller started elsewhere (``ddmr-hil plant``) on the
     scenario's bus instead of spawning one; the pose is sent to that MAVLink URL.
+    out_dir is made, and locked while the run writes it: a second run given the same
+    folder meanwhile is refused (OutDirError, exit 2) instead of writing over the first.
     """
+    lock = lock_out_dir(out_dir) if out_dir is not None else None
+    try:
+        return _run_scenario(scenario, out_dir=out_dir, in_process=in_process, gcs=gcs, record=record,
+                             progress=progress, report=report, mode=mode, external_pose_url=external_pose_url)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process: bool, gcs: str | None, record: bool,
+                  progress: bool, report: bool, mode: str | None, external_pose_url: str | None) -> RunResult:
     from logs.recorder import Recorder
 
     mode = mode or scenario.mode
     out = Path(out_dir) if out_dir is not None else None
     recorder = None
     mcap_path = None
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
     bus = resolve_bus(scenario.bus) if external_pose_url is None else scenario.bus
     transport_name = ("in-process" if in_process else f"external controller on {bus}" if external_pose_url
                       else f"process on {bus}")
@@ -504,6 +518,9 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
                 bar(k, done=True)
     except KeyboardInterrupt:
         exit_reason, error = "interrupted", f"interrupted by the user at sim time {k * scenario.control_period:.3f} s"
+    except RunFailedError as e:  # e.g. the bus's broker vanished: a failed run, with its log and its report
+        exit_reason = "bus_lost" if isinstance(e, BrokerLostError) else "failed"
+        error = f"{e} (at sim time {k * scenario.control_period:.3f} s)"
     except RunError as e:
         exit_reason, error = e.reason, str(e)
         if sim is not None and e.reason in ("controller_died", "controller_hung"):

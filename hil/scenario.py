@@ -148,6 +148,9 @@ def read_toml(p: Path, error: type[ScenarioError] = ScenarioError) -> tuple[str,
         raise error(p, "<file>", str(p), "no such file") from None
     except OSError as e:
         raise error(p, "<file>", str(p), f"cannot read: {e.strerror}") from None
+    except UnicodeDecodeError as e:  # a binary file, or text in another encoding: TOML is UTF-8
+        raise error(p, "<file>", str(p), f"not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset {e.start}); "
+                    "TOML files are UTF-8") from None
     try:
         return text, tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:

@@ -74,6 +74,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 from ddmr_errors import UserError
+from hil.outdir import make_out_dir
 from hil.scenario import ScenarioError, read_toml
 from logs.metrics import metric_value
 
@@ -946,7 +947,7 @@ def run(args) -> int:
         raise SweepError(args.sweep, "--workers", args.workers, "give --workers or --dask, not both")
     if args.limit is not None and args.limit < 0:
         raise SweepError(args.sweep, "--limit", args.limit, "must be >= 0")
-    out = Path(args.out) if args.out else Path("out") / f"sweep-{spec.name}"
+    out = make_out_dir(Path(args.out) if args.out else Path("out") / f"sweep-{spec.name}", "-o")
     if any(q.key.startswith("controller.") for q in spec.quantities) and set(spec.controllers) - {spec.base_controller}:
         print(f"note: controller.* quantities set {spec.base_controller}'s settings; "
               f"{', '.join(sorted(set(spec.controllers) - {spec.base_controller}))} take only those they share",

@@ -257,6 +257,23 @@ def _remove_stale_socket(path: Path) -> None:
     os.unlink(path)
 
 
+def _remove_if_stale(path: Path) -> None:
+    """Remove the channel's socket file if no broker listens on it any more (another node may have started one)."""
+    try:
+        with _DirLock(path.parent):
+            probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            try:
+                probe.connect(str(path))
+            except ConnectionRefusedError:
+                _remove_stale_socket(path)
+            except OSError:
+                pass
+            finally:
+                probe.close()
+    except (OSError, ChannelPathError):
+        pass
+
+
 class UnixSocketBus(can.BusABC):
     """One node on a ddmr_socket CAN channel (classic CAN and CAN FD).
 
@@ -566,6 +583,8 @@ class UnixSocketBus(can.BusABC):
             self._sock.close()
         except OSError:
             pass
+        if self._lost:  # its broker was killed: leave no stale socket file behind
+            _remove_if_stale(self.path)
 
     @staticmethod
     def _detect_available_configs() -> list[dict[str, Any]]:
