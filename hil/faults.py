@@ -249,3 +249,16 @@ class FrameInjector:
 def process_actions(faults: Faults, t_prev: float, t: float) -> list[str]:
     """Process faults whose time falls in (t_prev, t], or at t == 0 for the first step."""
     return [p.action for p in faults.process if t_prev < p.t <= t or (p.t == 0.0 and t == 0.0 and t_prev < 0)]
+
+
+def link_changes(faults: Faults, t_prev: float, t: float) -> list[str]:
+    """Link faults that begin or end in (t_prev, t] (a start at 0 on the first step): "pose down", "gcs up", ..."""
+    first = t_prev < 0
+    out = []
+    for f in faults.links:
+        if t_prev < f.start <= t or (first and f.start <= t < f.stop):
+            out.append(f"{f.link} down")
+        if t_prev < f.stop <= t and not (first and f.stop <= 0):
+            out.append(f"{f.link} up")
+    return out
+

@@ -6,7 +6,10 @@
              and arm/disarm applied at their steps, and compares its
              TorqueCommand bytes and torques with the recorded ones bit for
              bit. Exit 0 when all equal, else 1 naming the first step and the
-             values that differ. This is the determinism proof of a run.
+             values that differ. This is the determinism proof of a run. A
+             partial log (its writer killed: no footer) is checked as far as
+             it goes but exits 1, saying so: what is not in the log is not
+             proven.
 ``--bus URL`` puts the recorded CAN frames back on a bus, in order, paced to
              the recorded sim time (``--pace realtime``) or as fast as the bus
              takes them (``--pace fast``), as python-can's player does.
@@ -152,6 +155,10 @@ def check(path: str | Path) -> CheckResult:
         step_i += 1
     if step_i == 0:
         return CheckResult(False, 0, f"{path}: no step to replay (no Sync frames sent by the sim side)")
+    if run.partial:  # what is there is checked, but it is not the whole run: not a proof of it
+        return CheckResult(False, step_i, f"{path}: partial log (cut short: no footer, no run summary): only the "
+                           f"first {step_i} of the scenario's {sc.steps} steps are in it; those {step_i} replayed "
+                           "with every torque equal bit for bit, the rest of the run cannot be checked")
     return CheckResult(True, step_i, f"{path}: {step_i} steps replayed, every torque equal bit for bit"
                        + (f" ({mode})" if mode else ""))
 

@@ -40,7 +40,7 @@ import orjson
 from ddmr_errors import RunFailedError
 from hil import package_version
 from hil.canbus.unix_socket import BrokerLostError
-from hil.faults import FrameInjector, process_actions
+from hil.faults import FrameInjector, link_changes, process_actions
 from hil.frames import COUNTER_MODULO, SYNC_ID, TORQUE_ID, FrameCodec, dbc_sha256
 from hil.node import ControllerNode, Pose, build_controller
 from hil.outdir import lock_out_dir
@@ -493,6 +493,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                     if action == "restart":
                         rec("/events", so.t, {"t": so.t, "kind": "controller_restart", "detail": "by fault injection"})
                     transport.fault(action, so.t)
+                for change in link_changes(faults, t_prev, so.t):  # the gcs link is cut in the controller process
+                    rec("/events", so.t, {"t": so.t, "kind": "injected", "detail": f"link {change}"})
                 t_prev = so.t
                 out_frames = to_controller(k, so.t, [so.feedback, so.sync])
 

@@ -161,6 +161,9 @@ def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file; ScenarioError names what is wrong."""
     p = Path(path)
     text, data = read_toml(p)
+    if not data:  # not "all defaults": an empty (or truncated, or wrong) file is a mistake, not a 120 s circle
+        raise ScenarioError(p, "run.duration", None, "missing: the file is empty (no table, no key); give at least "
+                            "[run] duration = <s> (see scenarios/circle.toml)")
     return parse_scenario(data, path=str(p), text=text)
 
 

@@ -157,3 +157,28 @@ def test_a_second_run_into_the_same_out_is_refused_while_the_first_writes(tmp_pa
     assert not (out / ".lock").exists()
     r = cli("run", "scenarios/circle.toml", "--in-process", "--duration", "0.2", "--out", out)  # free again
     assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.parametrize("text", ["", "\n# only a comment\n\n"])
+def test_an_empty_scenario_file_says_what_is_missing(text, tmp_path):
+    p = tmp_path / "empty.toml"
+    p.write_text(text)
+    r = cli("run", p, "--in-process", "--out", tmp_path / "o")
+    line = error_line(r.stderr)
+    assert r.returncode == 2, r.stderr
+    assert f"{p}: run.duration = None: missing" in line and "empty" in line, line
+    assert not (tmp_path / "o" / "run.mcap").exists()
+
+
+def test_replay_check_of_a_truncated_log_says_it_is_partial_and_exits_1(tmp_path):
+    r = cli("run", "scenarios/circle.toml", "--in-process", "--duration", "3", "--no-report", "--out", tmp_path / "o")
+    assert r.returncode == 0, r.stderr
+    whole = (tmp_path / "o" / "run.mcap").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(whole[: len(whole) * 2 // 3])
+    r = cli("replay", cut, "--check")
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "Traceback" not in r.stderr
+    assert "partial log" in r.stdout and "of the scenario's 300 steps" in r.stdout, r.stdout
+    assert "every torque equal" in r.stdout  # what is there is still checked
+    assert cli("replay", tmp_path / "o" / "run.mcap", "--check").returncode == 0

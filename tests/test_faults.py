@@ -241,3 +241,14 @@ def test_ground_station_link_loss_silences_it_for_the_interval(tmp_path):
         assert ((t < 1.0) | (t >= 2.0)).all(), kind
         assert (t >= 2.0).any() and (t < 1.0).any(), kind
     assert rx_commands(log)["enable"].all()  # the control loop itself is unaffected
+
+
+def test_link_loss_on_pose_and_gcs_is_logged_as_injected_where_it_begins_and_ends(tmp_path):
+    sc = scenario(1.0, {"link": [{"link": "pose", "start": 0.5, "stop": 0.7}, {"link": "gcs", "start": 0.0, "stop": 0.2},
+                                 {"link": "gcs", "start": 0.9}]})
+    r, log = run(tmp_path, sc, gcs=f"udpout:127.0.0.1:{free_port()}")
+    assert r.ok, r.error
+    ev = log.table("/events")
+    got = [(round(float(t), 3), d) for t, k, d in zip(ev["t"], ev["kind"], ev["detail"]) if k == "injected"]
+    assert got == [(0.0, "link gcs down"), (0.2, "link gcs up"), (0.5, "link pose down"), (0.7, "link pose up"),
+                   (0.9, "link gcs down")]
