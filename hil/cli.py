@@ -90,14 +90,34 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
+_SIGNAL_SEEN: list[int] = []  # the signal that interrupted this process's run, for its exit status
+
+
 def _sigterm_as_interrupt() -> None:
-    """SIGTERM ends a run as Ctrl-C does: the log is closed, not cut."""
+    """SIGTERM ends a run as Ctrl-C does: the log is closed, not cut.
+
+    The handler runs between Python bytecodes, so also right after a call into
+    the FMU returns: each doStep's cost is bounded (plant.h_max, the FMU's
+    MAX_SUB_STEPS), so a signal ends a run within a step, not after minutes.
+    """
     import signal
 
     def handler(signum, frame):
+        _SIGNAL_SEEN.append(signum)
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def _interrupted(res) -> int:
+    """One line for a run ended by a signal (its log closed), and 128 + the signal as exit status."""
+    import signal
+
+    signum = res.signum or (_SIGNAL_SEEN[0] if _SIGNAL_SEEN else signal.SIGINT)
+    print(f"ddmr-hil: interrupted by {signal.Signals(signum).name} at sim time {res.sim_time:.3f} s; "
+          f"the log is closed: {res.mcap_path}", file=sys.stderr)
+    return 128 + signum
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -108,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         return _dispatch(args)
     except KeyboardInterrupt:
         print("ddmr-hil: interrupted", file=sys.stderr)
-        return 130
+        return 128 + (_SIGNAL_SEEN[0] if _SIGNAL_SEEN else 2)
     except UserError as e:  # the one marker of an error the user can act on; anything else is a bug
         print(f"ddmr-hil: error: {e}", file=sys.stderr)
         return e.exit_status
@@ -195,6 +215,8 @@ def _plant(args) -> int:
     res = run_scenario(sc, out_dir=out, external_pose_url=args.pose, progress=True)
     print(f"{res.steps} steps, {res.sim_time:.2f} s of sim time in {res.wall_time:.2f} s")
     print(f"log: {res.mcap_path}")
+    if res.exit_reason == "interrupted":
+        return _interrupted(res)
     if not res.ok:
         print(f"ddmr-hil: run failed: {res.error}", file=sys.stderr)
         return EXIT_RUN_FAILED
@@ -223,6 +245,8 @@ def _run(args) -> int:
     print(f"log: {res.mcap_path}")
     if report:
         print(f"report: {out / 'report.html'}")
+    if res.exit_reason == "interrupted":
+        return _interrupted(res)
     if not res.ok:
         print(f"ddmr-hil: run failed: {res.error}", file=sys.stderr)
         return EXIT_RUN_FAILED

@@ -20,6 +20,7 @@ zero the torque), records it, closes the log and reports the cause.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -74,6 +75,7 @@ class RunResult:
     exit_reason: str
     error: str | None = None
     counts: dict[str, int] = field(default_factory=dict)
+    signum: int | None = None  # the signal (SIGINT, SIGTERM) that ended the run, if one did
 
     @property
     def ok(self) -> bool:
@@ -452,6 +454,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
 
     sim = None
     transport = None
+    stop = _Stop().install()
     k = 0
     t0 = time.perf_counter()
     exit_reason = "completed"
@@ -480,13 +483,15 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
             spath.write_text(scenario.text)
             transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath)
         realtime = mode == "realtime" and transport.exchange_realtime is not None
-        transport.start()
+        with stop.interruptible():  # waiting for the controller to start: a signal ends it at once
+            transport.start()
         steps = scenario.steps
         bar = _progress(progress, steps, scenario.name)
         wall0 = time.monotonic()
         t_prev = -1.0
         try:
             for k in range(steps):
+                stop.check()  # a signal during the last step ends the run here, between steps
                 so = sim.outgoing(k)
                 for action in process_actions(faults, t_prev, so.t):
                     rec("/events", so.t, {"t": so.t, "kind": "injected", "detail": f"controller {action}"})
@@ -499,15 +504,17 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                 out_frames = to_controller(k, so.t, [so.feedback, so.sync])
 
                 def while_waiting(frames=out_frames, t=so.t) -> None:
-                    frame_log(frames, t, "sim", "tx")
-                    deferred.flush()
+                    with stop.deferred():  # the log is written whole: a signal waits for it
+                        frame_log(frames, t, "sim", "tx")
+                        deferred.flush()
 
                 send_pose = not faults.link_down("pose", so.t)
-                if realtime:
-                    until = wall0 + (k + 1) * scenario.control_period / scenario.speed
-                    got = transport.exchange_realtime(so, out_frames, send_pose, until, while_waiting)
-                else:
-                    got = transport.exchange(so, out_frames, send_pose, while_waiting)
+                with stop.interruptible():  # only the wait for the answer: a signal ends it at once
+                    if realtime:
+                        until = wall0 + (k + 1) * scenario.control_period / scenario.speed
+                        got = transport.exchange_realtime(so, out_frames, send_pose, until, while_waiting)
+                    else:
+                        got = transport.exchange(so, out_frames, send_pose, while_waiting)
                 got = to_drives(k, so.t, got)
                 frame_log(got, so.t, "controller", "rx")
                 sim.incoming(k, got)
@@ -519,7 +526,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
             if bar is not None:
                 bar(k, done=True)
     except KeyboardInterrupt:
-        exit_reason, error = "interrupted", f"interrupted by the user at sim time {k * scenario.control_period:.3f} s"
+        by = signal.Signals(stop.signum).name if stop.signum else "the user"
+        exit_reason, error = "interrupted", f"interrupted by {by} at sim time {k * scenario.control_period:.3f} s"
     except RunFailedError as e:  # e.g. the bus's broker vanished: a failed run, with its log and its report
         exit_reason = "bus_lost" if isinstance(e, BrokerLostError) else "failed"
         error = f"{e} (at sim time {k * scenario.control_period:.3f} s)"
@@ -548,12 +556,72 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                                            "frames_sent": frame_log.sent, "frames_received": frame_log.received})
             counts = recorder.counts()
             recorder.close()
-    result = RunResult(out, mcap_path, k, sim_time, wall, exit_reason, error, counts)
+        stop.restore()
+    result = RunResult(out, mcap_path, k, sim_time, wall, exit_reason, error, counts, signum=stop.signum)
     if report and mcap_path is not None:
         from logs.report import write_report
 
         write_report([mcap_path], out)
     return result
+
+
+class _Stop:
+    """SIGINT and SIGTERM during a run: noted, and acted on between steps.
+
+    The plant's step and the log's writes are never cut in the middle: the
+    run ends at the next step boundary (each step's cost is bounded: see
+    plant.h_max), with the log closed holding every step taken. Only where the
+    runner waits (the controller's start, its answer) does a signal end the
+    wait at once. A second signal ends the run wherever it is. Installed only
+    in the main thread (where Python runs signal handlers).
+    """
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._interruptible = False
+        self._old: dict[int, Any] = {}
+
+    def install(self) -> "_Stop":
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._old[s] = signal.signal(s, self._handler)
+        return self
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old.clear()
+
+    def _handler(self, signum, frame) -> None:
+        again = self.signum is not None
+        self.signum = self.signum or signum
+        if self._interruptible or again:
+            raise KeyboardInterrupt
+
+    def check(self) -> None:
+        if self.signum is not None:
+            raise KeyboardInterrupt
+
+    @contextlib.contextmanager
+    def interruptible(self):
+        self.check()
+        self._interruptible = True
+        try:
+            yield
+        finally:
+            self._interruptible = False
+
+    @contextlib.contextmanager
+    def deferred(self):
+        was, self._interruptible = self._interruptible, False
+        try:
+            yield
+        finally:
+            self._interruptible = was
+        if was:
+            self.check()
 
 
 class _Deferred:

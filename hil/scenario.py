@@ -270,6 +270,20 @@ def _positive(key: str, value: float, err) -> None:
         raise err(key, value, "must be > 0")
 
 
+def _check_h_max(sc: Scenario, err) -> None:
+    """Bound the FMU's internal steps per control period: a tiny h_max would hold the run in one doStep."""
+    from plant_fmu.plant import MAX_INTERNAL_STEPS
+
+    h_max = sc.plant.get("h_max")
+    if h_max is None or not h_max > 0:
+        return  # the FMU names a non-positive h_max itself
+    n = sc.control_period / h_max  # may be inf for a subnormal h_max
+    if not math.ceil(min(n, 1e300) - 1e-9) <= MAX_INTERNAL_STEPS:
+        raise err("plant.h_max", h_max, f"needs {n:.3g} internal RK4 steps per control period of "
+                  f"{sc.control_period:g} s; at most {MAX_INTERNAL_STEPS}: h_max >= "
+                  f"{sc.control_period / MAX_INTERNAL_STEPS:g} s")
+
+
 def _check_bus(key: str, spec: str, err) -> None:
     if spec == DEFAULT_BUS:
         return
@@ -332,6 +346,7 @@ def _check_with_libraries(sc: Scenario, err) -> None:
         if k not in PARAMETERS or k in ("x0", "y0", "psi0", "v0", "w0"):
             raise err(f"plant.{k}", v, "unknown plant parameter; known: "
                       + ", ".join(n for n in PARAMETERS if n not in ("x0", "y0", "psi0", "v0", "w0")))
+    _check_h_max(sc, err)
     for i, ev in enumerate(sc.events):
         for k, v in ev.set.items():
             if k not in tunable:

@@ -45,6 +45,11 @@ PARAMETERS: dict[str, ParameterInfo] = {
 }
 TUNABLE = tuple(name for name, p in PARAMETERS.items() if p.tunable)
 
+# The most internal RK4 steps (h / h_max, rounded up) a caller should ask of one doStep: a
+# control period at 10 kHz-like h_max. The FMU itself refuses more than 100x this (cosimulation.h's
+# MAX_SUB_STEPS), so one doStep never computes for minutes, deaf to signals.
+MAX_INTERNAL_STEPS = 10_000
+
 
 class PlantParameterError(UserError, ValueError):
     """A parameter (or input) value the plant refuses; the message names it and its value.

@@ -182,3 +182,84 @@ def test_replay_check_of_a_truncated_log_says_it_is_partial_and_exits_1(tmp_path
     assert "partial log" in r.stdout and "of the scenario's 300 steps" in r.stdout, r.stdout
     assert "every torque equal" in r.stdout  # what is there is still checked
     assert cli("replay", tmp_path / "o" / "run.mcap", "--check").returncode == 0
+
+
+# -- item 7: a tiny h_max, and signals while the FMU computes -----------------------------------------------
+
+
+@pytest.mark.parametrize("h_max", [1e-12, 5e-324, 9.9e-7])
+def test_an_h_max_that_would_hold_the_run_in_the_fmu_is_named(h_max):
+    from hil.scenario import ScenarioError, parse_scenario
+
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario({"run": {"duration": 1.0}, "plant": {"h_max": h_max}}, path="h.toml")
+    assert exc.value.key == "plant.h_max" and exc.value.value == h_max
+    assert "internal RK4 steps per control period of 0.01 s; at most 10000: h_max >= 1e-06 s" in str(exc.value)
+    parse_scenario({"run": {"duration": 1.0}, "plant": {"h_max": 1e-6}}, path="h.toml")  # the bound itself runs
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("fmi_version", [2, 3])
+def test_the_fmu_refuses_an_absurd_number_of_internal_steps_at_once(fmi_version):
+    from plant_fmu.plant import Plant, PlantParameterError
+
+    plant = Plant({"h_max": 1e-12}, fmi_version=fmi_version)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(PlantParameterError, match=r"needs more than 1000000 internal steps; raise h_max"):
+            plant.step(0.01, 0.0, 0.0)
+        assert time.monotonic() - t0 < 5.0
+    finally:
+        plant.close()
+    plant = Plant({"h_max": 1e-8}, fmi_version=fmi_version)  # 1e6 sub-steps: the most it takes, in well under 1 s
+    try:
+        t0 = time.monotonic()
+        plant.step(0.01, 0.1, 0.1)
+        assert time.monotonic() - t0 < 5.0
+    finally:
+        plant.close()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_signal_ends_a_run_promptly_while_the_fmu_computes_and_the_log_is_closed(sig, tmp_path):
+    # h_max at the bound: each step is 10000 RK4 sub-steps, so most of the time is spent inside the FMU
+    sc = tmp_path / "slow.toml"
+    import tomli_w
+
+    data = tomllib.loads((REPO / "scenarios" / "circle.toml").read_text())
+    data.setdefault("plant", {})["h_max"] = 1e-6
+    sc.write_text(tomli_w.dumps(data))
+    assert tomllib.loads(sc.read_text())["plant"]["h_max"] == 1e-6
+    out = tmp_path / "o"
+    p = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", str(sc), "--duration", "600", "--gcs", "none",
+                          "--out", str(out)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and (not (out / "run.mcap").exists()
+                                               or (out / "run.mcap").stat().st_size < 200_000):
+            time.sleep(0.1)
+        assert p.poll() is None, p.communicate()
+        t_sig = time.monotonic()
+        p.send_signal(sig)
+        _, err = p.communicate(timeout=60)
+        took = time.monotonic() - t_sig
+    finally:
+        if p.poll() is None:
+            p.kill()
+    line = error_line(err)
+    assert p.returncode == 128 + sig, err
+    assert line.startswith(f"ddmr-hil: interrupted by {signal.Signals(sig).name} at sim time "), line
+    assert took < 30.0, took  # the log closed and the report written, not 12 minutes in one doStep
+    from mcap.reader import make_reader
+
+    with open(out / "run.mcap", "rb") as f:  # the mcap library's own reader reads it back: summary and all
+        reader = make_reader(f)
+        assert reader.get_summary() is not None
+        topics = {c.topic for c in reader.get_summary().channels.values()}
+    run = load_run(out / "run.mcap")
+    assert not run.partial and "/plant/state" in topics
+    summary = run.table("/run/summary")
+    assert summary["exit_reason"][-1] == "interrupted" and summary["steps"][-1] > 10
+    last_t = float(run.table("/plant/state")["t"][-1])
+    assert abs(last_t - float(summary["sim_time_s"][-1])) <= 0.011  # its last steps are in it
+    assert (out / "report.html").is_file()

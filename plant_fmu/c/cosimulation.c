@@ -86,12 +86,19 @@ Status restoreSnapshot(ModelInstance *comp, const ModelSnapshot *snapshot) {
 size_t numberOfSubSteps(double h, double hMax) {
     /* the tolerance keeps h = 10 * hMax (in floating point) at 10 sub-steps */
     double n = ceil(h / hMax - 1e-9);
+    if (!(n <= (double)MAX_SUB_STEPS)) return MAX_SUB_STEPS + 1; /* also inf and NaN: no cast out of range */
     return n < 1 ? 1 : (size_t)n;
 }
 
 Status doFixedStep(ModelInstance *comp, double currentTime, double h) {
     double x[NX], x0[NX], k1[NX], k2[NX], k3[NX], k4[NX];
     const size_t n = numberOfSubSteps(h, maxStepSize(comp));
+    if (n > MAX_SUB_STEPS) {
+        /* refused rather than computed for minutes in one call, deaf to the caller's signals */
+        logError(comp, "doStep: h = %g s with h_max = %g s needs more than %d internal steps; raise h_max "
+                 "(at least %g s)", h, maxStepSize(comp), MAX_SUB_STEPS, h / MAX_SUB_STEPS);
+        return Error;
+    }
     const double hs = h / (double)n;
 
     getContinuousStates(comp, x0, NX);

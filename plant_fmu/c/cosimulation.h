@@ -21,7 +21,11 @@ void freeModelInstance(ModelInstance *comp);
 void saveSnapshot(const ModelInstance *comp, ModelSnapshot *snapshot);
 Status restoreSnapshot(ModelInstance *comp, const ModelSnapshot *snapshot);
 
-/* Number of equal sub-steps, each no larger than hMax, that make up h. */
+/* The most internal RK4 steps one doStep takes (about 0.1 s of CPU); more is refused. */
+#define MAX_SUB_STEPS 1000000
+
+/* Number of equal sub-steps, each no larger than hMax, that make up h
+ * (MAX_SUB_STEPS + 1 when more would be needed). */
 size_t numberOfSubSteps(double h, double hMax);
 
 /* Advances the instance from currentTime by h with classic RK4 in equal
