@@ -26,6 +26,9 @@ class Variable:
     initial: str | None = None  # exact, calculated, or None for the FMI default
     type: str = "Float64"  # Float64 or Boolean
     derivative_of: str | None = None  # name of the state this is the derivative of
+    # outputs only: the knowns (inputs, states) the value depends on directly,
+    # declared as ModelStructure dependencies; None for the FMI default ("all")
+    depends_on: tuple[str, ...] | None = None
 
     @property
     def is_parameter(self) -> bool:
@@ -37,7 +40,8 @@ class Variable:
 
 
 def _state(name, vr, unit, description):
-    return Variable(name, vr, "output", "continuous", description, unit, initial="calculated")
+    return Variable(name, vr, "output", "continuous", description, unit, initial="calculated",
+                    depends_on=(name,))
 
 
 def _der(state, vr, unit):
@@ -61,12 +65,14 @@ VARIABLES: tuple[Variable, ...] = (
     _state("psi", 3, "rad", "heading, counter-clockwise from the x axis"),
     _state("v", 4, "m/s", "linear velocity of the axle midpoint"),
     _state("w", 5, "rad/s", "angular velocity"),
+    # the lag states start at 0 (no start parameter): calculated, so an importer
+    # that sets every declared start value has none to set here
     Variable("tau_L_lag", 6, "local", "continuous",
-             "left wheel torque of the motor lag (state; used when motor_lag)", "N.m",
-             start=0.0, initial="exact"),
+             "left wheel torque of the motor lag (state; used when motor_lag; starts at 0)",
+             "N.m", initial="calculated"),
     Variable("tau_R_lag", 7, "local", "continuous",
-             "right wheel torque of the motor lag (state; used when motor_lag)", "N.m",
-             start=0.0, initial="exact"),
+             "right wheel torque of the motor lag (state; used when motor_lag; starts at 0)",
+             "N.m", initial="calculated"),
     _der("x", 8, "m/s"),
     _der("y", 9, "m/s"),
     _der("psi", 10, "rad/s"),
@@ -76,15 +82,15 @@ VARIABLES: tuple[Variable, ...] = (
     _der("tau_R_lag", 14, "N.m/s"),
     # outputs
     Variable("omega_L", 15, "output", "continuous", "left wheel speed (v - d w) / r",
-             "rad/s", initial="calculated"),
+             "rad/s", initial="calculated", depends_on=("v", "w")),
     Variable("omega_R", 16, "output", "continuous", "right wheel speed (v + d w) / r",
-             "rad/s", initial="calculated"),
+             "rad/s", initial="calculated", depends_on=("v", "w")),
     Variable("tau_L_applied", 17, "output", "continuous",
              "left torque the actuator applies (after saturation and lag, without xi_L)",
-             "N.m", initial="calculated"),
+             "N.m", initial="calculated", depends_on=("tau_L_lag", "tau_L")),
     Variable("tau_R_applied", 18, "output", "continuous",
              "right torque the actuator applies (after saturation and lag, without xi_R)",
-             "N.m", initial="calculated"),
+             "N.m", initial="calculated", depends_on=("tau_R_lag", "tau_R")),
     # inputs
     _input("tau_L", 19, "N.m", "commanded left wheel torque"),
     _input("tau_R", 20, "N.m", "commanded right wheel torque"),

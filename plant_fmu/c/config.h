@@ -12,9 +12,10 @@
 
 #define MODEL_IDENTIFIER ddmr_plant
 #define MODEL_IDENTIFIER_STRING "ddmr_plant"
-/* FMI 2 guid and FMI 3 instantiationToken. Change it when the interface
- * (variables, value references, their meaning) changes. */
-#define INSTANTIATION_TOKEN "{8c4e2a1f-6b3d-4f5e-9a7c-0d1b2e3f4a5b}"
+/* FMI 2 guid and FMI 3 instantiationToken: plant_fmu/build.py derives it from
+ * the model description it writes (a SHA-256 of the XML) and generates this
+ * header next to the sources of each FMU. */
+#include "instantiationToken.h"
 
 /* continuous states: x, y, psi, v, w and the two lagged wheel torques (always
  * present so that the number of states does not depend on a parameter; their

@@ -151,6 +151,10 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
     if (nvr > 0) { ASSERT_NOT_NULL(vr) ASSERT_NOT_NULL(value) }
     if (COMP->isDirtyValues) calculateValues(COMP);
     for (size_t i = 0; i < nvr; i++) {
+        if (vr[i] == vr_time) { /* FMI 2 declares no time variable: not a Real of this model */
+            logError(COMP, "fmi2GetReal: unknown value reference %u", (unsigned)vr[i]);
+            return fmi2Error;
+        }
         Status status = getFloat64(COMP, (ValueReference)vr[i], &value[i]);
         if (status > Warning) return (fmi2Status)status;
     }

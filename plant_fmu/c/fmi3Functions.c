@@ -99,9 +99,18 @@ fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName, fmi3String ins
                                          fmi3InstanceEnvironment instanceEnvironment,
                                          fmi3LogMessageCallback logMessage,
                                          fmi3IntermediateUpdateCallback intermediateUpdate) {
-    (void)resourcePath; (void)visible; (void)eventModeUsed; (void)earlyReturnAllowed;
+    (void)resourcePath; (void)visible; (void)earlyReturnAllowed;
     (void)requiredIntermediateVariables; (void)nRequiredIntermediateVariables;
     (void)intermediateUpdate;
+    if (eventModeUsed) {
+        /* the model description declares no hasEventMode: the standard says refuse */
+        if (logMessage) {
+            logMessage(instanceEnvironment, fmi3Error, "logStatusError",
+                       "eventModeUsed = true refused: this FMU has no event mode "
+                       "(Co-Simulation hasEventMode is false)");
+        }
+        return NULL;
+    }
     return instantiate(instanceName, CoSimulation, instantiationToken, loggingOn,
                        instanceEnvironment, logMessage);
 }

@@ -240,27 +240,23 @@ static void formatValue(char *buffer, size_t size, double value) {
     }
 }
 
-/* Refuses NaN/inf anywhere and out-of-range parameters, naming the variable. */
-static Status checkValue(ModelInstance *comp, ValueReference vr, double value) {
-    const char *name = variableName(vr);
+/* Refuses NaN/inf anywhere and out-of-range parameters, naming the variable.
+ * The valid path only compares; the value is formatted only for the message. */
+static Status refuse(ModelInstance *comp, ValueReference vr, double value, const char *rule) {
     char text[32];
     formatValue(text, sizeof(text), value);
-    if (!isfinite(value)) {
-        logError(comp, "%s = %s refused: must be finite", name, text);
-        return Error;
-    }
+    logError(comp, "%s = %s refused: must be %s", variableName(vr), text, rule);
+    return Error;
+}
+
+static Status checkValue(ModelInstance *comp, ValueReference vr, double value) {
+    if (!isfinite(value)) return refuse(comp, vr, value, "finite");
     switch (rangeOf(vr)) {
         case MustBePositive:
-            if (!(value > 0)) {
-                logError(comp, "%s = %s refused: must be > 0", name, text);
-                return Error;
-            }
+            if (!(value > 0)) return refuse(comp, vr, value, "> 0");
             break;
         case MustBeNonNegative:
-            if (!(value >= 0)) {
-                logError(comp, "%s = %s refused: must be >= 0", name, text);
-                return Error;
-            }
+            if (!(value >= 0)) return refuse(comp, vr, value, ">= 0");
             break;
         default:
             break;
