@@ -135,3 +135,57 @@ def test_can_viewer_shows_frames_of_the_bus(chan_dir):
             _, status = os.waitpid(pid, 0)
             os.close(fd)
     assert b"5A5" in screen and b"DE AD BE EF" in screen
+
+
+def test_can_logger_opens_a_digit_only_channel(chan_dir, monkeypatch):
+    """python-can turns ``-c 7`` into the int 7: ddmr_socket takes it as the channel named "7"."""
+    monkeypatch.setenv("DDMR_CANBUS_DIR", str(chan_dir))
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    with UnixSocketBus("7", receive_own_messages=True) as tx:
+        assert tx.path == chan_dir / "7"
+        logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "ddmr_socket", "-c", "7"],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
+        try:
+            line = logger.stdout.readline()
+            assert line.startswith("Connected to UnixSocketBus"), line + logger.stderr.read()
+            for m in FRAMES[:3] + [SENTINEL]:
+                tx.send(m)
+            lines = []
+            while not any(" 7aa " in ln.lower() or "0x7aa" in ln.lower() for ln in lines[-1:]):
+                ln = logger.stdout.readline()
+                assert ln, "the logger ended before the sentinel: " + logger.stderr.read()
+                if ln.startswith("Timestamp:"):
+                    lines.append(ln)
+        finally:
+            logger.send_signal(signal.SIGINT)
+            logger.wait(timeout=30)
+    assert len(lines) == 4, lines
+    assert all(ln.rstrip().endswith("Channel: 7") for ln in lines), lines
+    assert "123" in lines[0] and "1abcde01" in lines[1].lower()
+
+
+def test_shutdown_follows_busabc_and_a_closed_bus_says_closed(chan_dir):
+    from unittest import mock
+
+    bus = UnixSocketBus(str(chan_dir / "closing"))
+    with mock.patch.object(can.BusABC, "shutdown", autospec=True,
+                           side_effect=can.BusABC.shutdown) as parent:
+        bus.shutdown()
+        bus.shutdown()  # idempotent, and BusABC.shutdown is reached every time
+    assert parent.call_count == 2
+    for use in (lambda: bus.send(FRAMES[0]), lambda: bus.recv(0.1)):
+        with pytest.raises(can.CanOperationError, match="closed") as exc:
+            use()
+        assert "broker" not in str(exc.value)
+
+
+def test_any_channel_python_can_passes_is_a_name_or_a_path(monkeypatch, tmp_path):
+    from hil.canbus.unix_socket import ChannelPathError, channel_path
+
+    monkeypatch.setenv("DDMR_CANBUS_DIR", str(tmp_path))
+    assert channel_path(7) == channel_path("7") == tmp_path / "7"
+    assert channel_path(0) == tmp_path / "0"
+    assert channel_path(tmp_path / "x") == tmp_path / "x"
+    for bad in (None, "", True, 1.5):
+        with pytest.raises(ChannelPathError):
+            channel_path(bad)

@@ -75,6 +75,7 @@ __all__ = [
     "ChannelPathError",
     "BrokerChoiceError",
     "BrokerLostError",
+    "BusClosedError",
     "FrameError",
     "default_socket_dir",
     "channel_path",
@@ -118,6 +119,10 @@ class BrokerLostError(can.CanOperationError):
     """The broker of the channel vanished: frames in flight may be lost; open the channel again."""
 
 
+class BusClosedError(can.CanOperationError):
+    """This node was shut down: a closed bus neither sends nor receives; open the channel again."""
+
+
 class FrameError(can.CanOperationError, ValueError):
     """A frame that no CAN bus could carry: data too long for its type, bad FD length, bad id."""
 
@@ -134,7 +139,12 @@ def default_socket_dir() -> Path:
 
 
 def channel_path(channel: str) -> Path:
-    """The socket path of a channel: a name without '/' lives in :func:`default_socket_dir`."""
+    """The socket path of a channel: a name without '/' lives in :func:`default_socket_dir`.
+
+    An int is the name of its digits: python-can turns a digit-only channel of the command
+    line or of a config file into an int (``-c 7`` arrives as ``7``)."""
+    if isinstance(channel, int) and not isinstance(channel, bool):
+        channel = str(channel)
     if not isinstance(channel, (str, os.PathLike)) or not str(channel):
         raise ChannelPathError(f"ddmr_socket channel must be a non-empty path or name, got {channel!r}")
     text = os.fspath(channel)
@@ -412,7 +422,7 @@ class UnixSocketBus(can.BusABC):
 
     def _send_record(self, record: bytes, timeout: Optional[float]) -> None:
         if self._lost:
-            raise BrokerLostError(self._lost)
+            raise self._unusable()
         try:
             self._sock.send(record, _DONTWAIT)
             return
@@ -521,7 +531,7 @@ class UnixSocketBus(can.BusABC):
         if self._rx_queue:
             return self._rx_queue.popleft(), False
         if self._lost:
-            raise BrokerLostError(self._lost)
+            raise self._unusable()
         if not self._rx_lock.acquire(timeout=-1 if timeout is None else max(0.0, timeout)):
             return None, False
         try:
@@ -548,7 +558,13 @@ class UnixSocketBus(can.BusABC):
         finally:
             self._rx_lock.release()
 
+    def _unusable(self) -> can.CanOperationError:
+        """Why this node can no longer be used: it was shut down, or its broker vanished."""
+        return (BusClosedError if self._is_shutdown else BrokerLostError)(self._lost)
+
     def _broker_lost(self, why: str) -> None:
+        if self._is_shutdown:  # our own close() woke another thread's send or recv
+            raise self._unusable()
         self._lost = (
             f"the broker of CAN channel {self.path} vanished ({why}); frames in flight may be lost. "
             "Open the channel again to start a new broker"
@@ -557,9 +573,14 @@ class UnixSocketBus(can.BusABC):
 
     # -- leaving ---------------------------------------------------------
     def shutdown(self) -> None:
-        if self._is_shutdown:
-            return
+        """Leave the channel; safe to call again. BusABC.shutdown always runs first (it is
+        idempotent and stops the periodic tasks), then this node closes its socket once."""
+        was_open = not self._is_shutdown  # BusABC says True until __init__ completed
         super().shutdown()
+        if not was_open:
+            return
+        self._lost = f"CAN channel {self.path} is closed: this bus was shut down; open the channel again"
+        self._rx_queue.clear()
         try:
             self._sock.close()
         except OSError:
