@@ -20,7 +20,9 @@ HERE = Path(__file__).resolve().parent
 DEFAULT_SCENARIO = HERE.parent / "scenarios" / "circle.toml"
 
 BUS_HELP = ("CAN bus: socket:PATH|NAME (default; the project's own Unix-socket bus, a fresh channel per run), "
-            "socketcan:vcan0, remote:ws://127.0.0.1:54701, udp_multicast:239.74.163.2, virtual:NAME")
+            "socketcan:vcan0, remote:ws://127.0.0.1:54701, udp_multicast:239.74.163.2, virtual:NAME, or "
+            "INTERFACE:CHANNEL[?KEY=VALUE&...] for any python-can interface (pcan:PCAN_USBBUS1?bitrate=500000)")
+BUS_OPTION_HELP = "KEY=VALUE keyword argument of the bus interface, e.g. bitrate=500000 (repeatable)"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -32,6 +34,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("scenario", help="scenario TOML file (see scenarios/)")
     run.add_argument("--controller", help="controller to use instead of the scenario's (fo-sta-ac, sta-ac, smc-ac, pi)")
     run.add_argument("--bus", help=BUS_HELP)
+    run.add_argument("--bus-option", action="append", metavar="KEY=VALUE", help=BUS_OPTION_HELP)
     run.add_argument("--mode", choices=("lockstep", "realtime"), help="lockstep (deterministic, as fast as possible) "
                      "or realtime (paced to the wall clock times the scenario's speed)")
     run.add_argument("--duration", type=float, help="override the scenario's duration (s of sim time)")
@@ -47,6 +50,7 @@ def _parser() -> argparse.ArgumentParser:
                      "control period to use")
     ctl.add_argument("--controller", help="controller name instead of the scenario's")
     ctl.add_argument("--bus", default="socket:ddmr0", help=BUS_HELP + " (default socket:ddmr0)")
+    ctl.add_argument("--bus-option", action="append", metavar="KEY=VALUE", help=BUS_OPTION_HELP)
     ctl.add_argument("--pose", default="udpin:127.0.0.1:14560", help="MAVLink link the pose (ODOMETRY) arrives on")
     ctl.add_argument("--gcs", default=GCS_DEFAULT, help=f"ground-station link (default {GCS_DEFAULT}), or none")
     ctl.add_argument("--arm", action="store_true", help="start armed (else a ground station must arm it)")
@@ -61,6 +65,7 @@ def _parser() -> argparse.ArgumentParser:
                            description="Step the plant FMU in lockstep with an external controller on the bus.")
     plant.add_argument("scenario")
     plant.add_argument("--bus", default="socket:ddmr0", help=BUS_HELP + " (default socket:ddmr0)")
+    plant.add_argument("--bus-option", action="append", metavar="KEY=VALUE", help=BUS_OPTION_HELP)
     plant.add_argument("--pose", default="udpout:127.0.0.1:14560", help="where to send the pose (ODOMETRY)")
     plant.add_argument("--mode", choices=("lockstep", "realtime"))
     plant.add_argument("--out", default=None, help="output folder for run.mcap")
@@ -122,6 +127,12 @@ def _is_user_error(e: Exception) -> bool:
 
 
 def _dispatch(args) -> int:
+    if getattr(args, "bus_option", None):  # --bus-option folds into the spec: one string reaches every process
+        from hil.canbus.spec import BusSpecError, with_options
+
+        if not args.bus:
+            raise BusSpecError("--bus-option needs --bus (the options belong to that interface)")
+        args.bus = with_options(args.bus, args.bus_option)
     if getattr(args, "handler", None) is not None:
         return args.handler(args)
     if args.command == "fmu":

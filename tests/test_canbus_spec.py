@@ -48,7 +48,10 @@ def test_default_bus_is_the_socket_bus():
 
 @pytest.mark.parametrize("spec, words", [
     ("can0", ("'can0'", "no scheme", "socket:")),
-    ("pcan:PCAN_USBBUS1", ("'pcan'", "unknown scheme", *(f"{s}:" for s in SCHEMES))),
+    ("nosuchcan:0", ("'nosuchcan'", "unknown scheme", *(f"{s}:" for s in SCHEMES), "pcan", "kvaser")),
+    ("pcan:", ("nothing after", "'pcan'")),
+    ("pcan:PCAN_USBBUS1?bitrate", ("'bitrate'", "KEY=VALUE")),
+    ("pcan:PCAN_USBBUS1?1x=2", ("'1x=2'", "KEY=VALUE")),
     ("socket:", ("'socket:'", "nothing after")),
     ("socketcan:not an interface", ("'not an interface'", "network interface")),
     ("socketcan:waytoolonginterfacename", ("waytoolong",)),
@@ -188,3 +191,42 @@ def test_open_socketcan_vcan0():
         pytest.skip(why)
     with open_bus("socketcan:vcan0") as a, open_bus("socketcan:vcan0") as b:
         _exchange(a, b)
+
+
+@pytest.mark.parametrize("spec, expected", [
+    ("pcan:PCAN_USBBUS1", BusSpec("pcan", "pcan", "PCAN_USBBUS1")),
+    ("kvaser:0", BusSpec("kvaser", "kvaser", 0)),  # digit-only: an int, as python-can's tools make it
+    ("pcan:PCAN_USBBUS1?bitrate=500000", BusSpec("pcan", "pcan", "PCAN_USBBUS1", {"bitrate": 500000})),
+    ("slcan:/dev/ttyACM0?bitrate=500000&sleep_after_open=0.5&rtscts=true&tty_baudrate=115200",
+     BusSpec("slcan", "slcan", "/dev/ttyACM0",
+             {"bitrate": 500000, "sleep_after_open": 0.5, "rtscts": True, "tty_baudrate": 115200})),
+    ("vector:1?app_name=My%20App", BusSpec("vector", "vector", 1, {"app_name": "My App"})),
+    ("socket:robot0?connect_timeout=2.5", BusSpec("socket", "ddmr_socket", "robot0", {"connect_timeout": 2.5})),
+    ("udp_multicast:239.74.163.2?ttl=2", BusSpec("udp_multicast", "udp_multicast", "239.74.163.2",
+                                                 {"port": 43113, "ttl": 2})),
+])
+def test_any_python_can_interface_with_options(spec, expected):
+    parsed = parse_bus_spec(spec)
+    assert parsed == expected and parsed.options == expected.options
+    again = parse_bus_spec(str(parsed))
+    assert again == parsed and again.options == parsed.options
+
+
+def test_bus_options_from_the_command_line_append_to_the_spec():
+    from hil.canbus.spec import with_options
+
+    spec = with_options("pcan:PCAN_USBBUS1", ["bitrate=500000", "fd=false"])
+    assert spec == "pcan:PCAN_USBBUS1?bitrate=500000&fd=false"
+    assert parse_bus_spec(spec).options == {"bitrate": 500000, "fd": False}
+    assert with_options(spec, ["state=PASSIVE"]).endswith("&state=PASSIVE")
+    with pytest.raises(BusSpecError, match="--bus-option 'bitrate'"):
+        with_options("pcan:PCAN_USBBUS1", ["bitrate"])
+
+
+def test_an_interface_that_cannot_open_names_itself_and_python_cans_message():
+    # python-can's serial-port adapter on a device that does not exist: its own error, named
+    with pytest.raises(BusSpecError) as err:
+        open_bus("slcan:/dev/ddmr-no-such-tty?bitrate=500000")
+    text = str(err.value)
+    assert "python-can interface 'slcan' cannot open channel '/dev/ddmr-no-such-tty'" in text
+    assert "ddmr-no-such-tty" in text.split("cannot open channel")[1].split(":", 1)[1]

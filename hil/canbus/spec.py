@@ -22,7 +22,19 @@ spec                                   when to use it
                                        under load; a node hears its own frames (multicast
                                        loopback) and cannot be told not to.
 ``virtual:NAME``                       python-can's in-process bus: unit tests inside one process.
+``INTERFACE:CHANNEL``                  Any other interface python-can can load, by its name in
+                                       python-can's registry (``can.interfaces.BACKENDS``, which holds
+                                       its built-in interfaces and every ``can.interface`` entry
+                                       point): ``pcan:PCAN_USBBUS1``, ``kvaser:0``, ``slcan:/dev/ttyACM0``,
+                                       ``gs_usb:0``, ``vector:0`` ... A digit-only channel is an int, as
+                                       python-can's own tools make it.
 =====================================  ==============================================================
+
+Options. ``SPEC?KEY=VALUE&KEY=VALUE`` passes keyword arguments to the interface, e.g.
+``pcan:PCAN_USBBUS1?bitrate=500000`` or ``slcan:/dev/ttyACM0?bitrate=500000&sleep_after_open=0.5``;
+on the command line ``--bus-option bitrate=500000`` (repeatable) appends the same. Values are
+read as python-can reads them (``can.util.cast_from_string``): ints, floats, ``true``/``false``,
+else strings. ``remote:`` takes none (its URL keeps its own query).
 """
 from __future__ import annotations
 
@@ -34,8 +46,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import can
+import can.interfaces
+from can.util import cast_from_string
 
-__all__ = ["BusSpec", "BusSpecError", "DEFAULT_BUS", "SCHEMES", "parse_bus_spec", "open_bus"]
+__all__ = ["BusSpec", "BusSpecError", "DEFAULT_BUS", "SCHEMES", "parse_bus_spec", "open_bus",
+           "python_can_interfaces", "with_options"]
 
 DEFAULT_BUS = "socket:ddmr0"
 
@@ -50,6 +65,12 @@ SCHEMES = {
 
 _UDP_MULTICAST_DEFAULT_PORT = 43113  # python-can's default
 _IFNAME = re.compile(r"^[A-Za-z0-9_.\-]{1,15}$")  # Linux IFNAMSIZ is 16 with the NUL
+_OPTION_KEY = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+def python_can_interfaces() -> list[str]:
+    """The interfaces python-can can load here, by name: its registry, entry points included."""
+    return sorted(can.interfaces.BACKENDS)
 
 
 class BusSpecError(ValueError):
@@ -63,14 +84,17 @@ class BusSpec:
 
     scheme: str
     interface: str
-    channel: str
+    channel: str | int
     options: dict[str, Any] = field(default_factory=dict, hash=False)
 
     def __str__(self) -> str:
+        options = dict(self.options)
         if self.scheme == "udp_multicast":
             host = f"[{self.channel}]" if ":" in self.channel else self.channel
-            return f"udp_multicast:{host}:{self.options['port']}"
-        return f"{self.scheme}:{self.channel}"
+            text = f"udp_multicast:{host}:{options.pop('port')}"
+        else:
+            text = f"{self.scheme}:{self.channel}"
+        return text + ("?" + "&".join(f"{k}={_option_text(v)}" for k, v in options.items()) if options else "")
 
     def bus_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of ``can.Bus`` for this spec."""
@@ -81,19 +105,65 @@ def _err(spec: str, what: str) -> BusSpecError:
     return BusSpecError(f"bus spec {spec!r}: {what}")
 
 
+def _option_text(value: Any) -> str:
+    return str(value).lower() if isinstance(value, bool) else urllib.parse.quote(str(value), safe="/:.-_")
+
+
+def _parse_options(spec: str, query: str) -> dict[str, Any]:
+    options: dict[str, Any] = {}
+    for item in query.split("&"):
+        key, eq, value = item.partition("=")
+        key = urllib.parse.unquote(key)
+        if not eq or not _OPTION_KEY.match(key):
+            raise _err(spec, f"option {item!r} is not KEY=VALUE with KEY a keyword argument name "
+                             "(e.g. ?bitrate=500000)")
+        options[key] = cast_from_string(urllib.parse.unquote(value))
+    return options
+
+
+def with_options(spec: str, options: list[str] | None) -> str:
+    """``spec`` with ``KEY=VALUE`` options (``--bus-option``) appended as ``?KEY=VALUE&...``."""
+    if not options:
+        return spec
+    for item in options:
+        key, eq, _ = item.partition("=")
+        if not eq or not _OPTION_KEY.match(key):
+            raise BusSpecError(f"--bus-option {item!r}: write KEY=VALUE with KEY a keyword argument of the "
+                               "interface (e.g. --bus-option bitrate=500000)")
+    joined = "&".join(k + "=" + urllib.parse.quote(v, safe="/:.-_")
+                      for k, _, v in (item.partition("=") for item in options))
+    return spec + ("&" if "?" in spec else "?") + joined
+
+
 def parse_bus_spec(spec: str) -> BusSpec:
-    """Parse ``SCHEME:WHERE`` (see the module's table); raise :class:`BusSpecError` naming the problem."""
+    """Parse ``SCHEME:WHERE[?KEY=VALUE&...]`` (see the module's table); raise :class:`BusSpecError`
+    naming the problem."""
     if not isinstance(spec, str):
         raise BusSpecError(f"bus spec must be a string like {DEFAULT_BUS!r}, got {spec!r}")
     scheme, sep, rest = spec.strip().partition(":")
     known = ", ".join(f"{s}:" for s in SCHEMES)
     if not sep:
-        raise _err(spec, f"no scheme; write SCHEME:WHERE with a scheme of {known} (e.g. {DEFAULT_BUS!r})")
+        raise _err(spec, f"no scheme; write SCHEME:WHERE with a scheme of {known} or INTERFACE:CHANNEL for "
+                         f"a python-can interface (e.g. {DEFAULT_BUS!r}, 'pcan:PCAN_USBBUS1')")
+    options: dict[str, Any] = {}
+    if scheme != "remote" and "?" in rest:
+        rest, _, query = rest.partition("?")
+        options = _parse_options(spec, query)
     if scheme not in SCHEMES:
-        raise _err(spec, f"unknown scheme {scheme!r}; known schemes: {known}")
+        if scheme not in can.interfaces.BACKENDS:
+            raise _err(spec, f"unknown scheme {scheme!r}; known schemes: {known}; or a python-can "
+                             f"interface: {', '.join(python_can_interfaces())}")
+        if not rest:
+            raise _err(spec, f"nothing after {scheme + ':'!r}; give the channel of python-can's "
+                             f"{scheme!r} interface")
+        channel: str | int = int(rest) if rest.isdigit() else rest
+        return BusSpec(scheme, scheme, channel, options)
     if not rest:
         raise _err(spec, f"nothing after {scheme + ':'!r}; " + _EXAMPLES[scheme])
-    return _PARSERS[scheme](spec, rest)
+    parsed = _PARSERS[scheme](spec, rest)
+    if options:
+        parsed = BusSpec(parsed.scheme, parsed.interface, parsed.channel, {**parsed.options, **options})
+    return parsed
 
 
 _EXAMPLES = {
@@ -186,7 +256,7 @@ def open_bus(spec: str, *, receive_own_messages: bool = False, send_only: bool =
         from hil.canbus.unix_socket import UnixSocketBus
 
         return UnixSocketBus(parsed.channel, receive_own_messages=receive_own_messages, send_only=send_only,
-                             **kwargs)
+                             **{**parsed.options, **kwargs})
     if parsed.scheme == "udp_multicast" and receive_own_messages:
         raise BusSpecError(f"bus spec {spec!r}: python-can's udp_multicast does not take "
                            "receive_own_messages=True (its multicast loopback delivers own frames anyway, "
@@ -194,6 +264,12 @@ def open_bus(spec: str, *, receive_own_messages: bool = False, send_only: bool =
     options = {**parsed.bus_kwargs(), **kwargs}
     if parsed.scheme != "udp_multicast":
         options["receive_own_messages"] = receive_own_messages
+    if parsed.scheme not in SCHEMES:  # any python-can interface: its own words on why it cannot open
+        try:
+            return can.Bus(**options)
+        except Exception as e:  # an interface may raise anything (ImportError, ValueError, its own errors)
+            raise BusSpecError(f"bus spec {spec!r}: python-can interface {parsed.interface!r} cannot open "
+                               f"channel {parsed.channel!r}: {type(e).__name__}: {e}") from None
     try:
         return can.Bus(**options)
     except (OSError, can.CanError) as e:
