@@ -16,8 +16,7 @@ from pathlib import Path
 EXIT_RUN_FAILED, EXIT_BAD_INPUT = 1, 2
 COMMAND_MODULES = ("hil.replay", "hil.paper", "hil.sweep")
 GCS_DEFAULT = "udpout:127.0.0.1:14550"
-HERE = Path(__file__).resolve().parent
-DEFAULT_SCENARIO = HERE.parent / "scenarios" / "circle.toml"
+DEFAULT_SCENARIO = "circle.toml"  # of the scenarios shipped with the package (hil.resources)
 
 BUS_HELP = ("CAN bus: socket:PATH|NAME (default; the project's own Unix-socket bus, a fresh channel per run), "
             "socketcan:vcan0, remote:ws://127.0.0.1:54701, udp_multicast:239.74.163.2, virtual:NAME, or "
@@ -46,8 +45,8 @@ def _parser() -> argparse.ArgumentParser:
 
     ctl = sub.add_parser("controller", help="the controller process alone (for a real robot or another sim)",
                          description="Answer every Sync on the bus with a TorqueCommand; MAVLink ground rover toward ground stations.")
-    ctl.add_argument("--scenario", default=str(DEFAULT_SCENARIO), help="file whose [controller], [trajectory] and "
-                     "control period to use")
+    ctl.add_argument("--scenario", help="file whose [controller], [trajectory] and control period to use "
+                     "(default: the shipped circle scenario)")
     ctl.add_argument("--controller", help="controller name instead of the scenario's")
     ctl.add_argument("--bus", default="socket:ddmr0", help=BUS_HELP + " (default socket:ddmr0)")
     ctl.add_argument("--bus-option", action="append", metavar="KEY=VALUE", help=BUS_OPTION_HELP)
@@ -147,7 +146,7 @@ def _dispatch(args) -> int:
 
         _check_link("--gcs", args.gcs, args.gcs_allow_remote, "--gcs-allow-remote")
         _check_link("--pose", args.pose)
-        sc = load_scenario(args.scenario)
+        sc = load_scenario(args.scenario or _shipped_scenario())
         if args.controller:
             sc = sc.with_overrides(controller=args.controller)
         return run_controller(scenario=sc, bus_spec=args.bus, pose_url=args.pose, gcs_url=args.gcs,
@@ -167,6 +166,12 @@ def _dispatch(args) -> int:
         _check_link("--pose", args.pose)
         return _plant(args)
     raise AssertionError(args.command)
+
+
+def _shipped_scenario() -> Path:
+    from hil.resources import packaged
+
+    return packaged("scenarios", DEFAULT_SCENARIO)
 
 
 class MavlinkOptionError(ValueError):
@@ -222,7 +227,7 @@ def _run(args) -> int:
     from hil.scenario import load_scenario
 
     if args.command == "demo":
-        sc = load_scenario(DEFAULT_SCENARIO)
+        sc = load_scenario(_shipped_scenario())
         out = Path(args.out) / sc.name
         gcs, in_process, report = GCS_DEFAULT, False, True
     else:

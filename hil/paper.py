@@ -35,10 +35,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hil.resources import packaged
 from hil.scenario import Scenario, ScenarioError, parse_scenario
 
-HERE = Path(__file__).resolve().parent
-STUDIES_DIR = HERE.parent / "scenarios" / "paper"
+STUDIES_DIR = packaged("scenarios", "paper")  # shipped with the package (hil.resources)
 QUICK_DURATION = 30.0
 EXIT_RUN_FAILED = 1
 
