@@ -83,6 +83,14 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("-o", "--out", default="report", help="output folder (default report)")
     rep.add_argument("--transient", type=float, default=10.0, help="seconds left out of steady-state figures")
 
+    exp = sub.add_parser("export", help="a run's CAN frames as a python-can capture, or its time series for pandas",
+                         description="RUN.mcap -o capture.blf|.asc|.log|.csv|.trc: every CAN frame through python-can's "
+                         "writer; -o series.csv|.parquet --topics ...: the decoded topics as one table (see logs/export.py)")
+    exp.add_argument("run", help="run.mcap")
+    exp.add_argument("-o", "--output", required=True, help="output file; its suffix chooses the format")
+    exp.add_argument("--topics", help="comma-separated topics for a time series (default with .parquet: "
+                     "/plant/state,/controller/state); with .csv it makes a time series instead of a CAN capture")
+
     # Commands that live in their own module: each has add_parser(subparsers) and
     # run(args) -> exit status (set as the parser's handler).
     for name in COMMAND_MODULES:
@@ -152,6 +160,17 @@ def _dispatch(args) -> int:
         return run_controller(scenario=sc, bus_spec=args.bus, pose_url=args.pose, gcs_url=args.gcs,
                               armed=args.arm, telemetry_fd=args.telemetry_fd, sysid=args.sysid,
                               gcs_allow_remote=args.gcs_allow_remote, signing_key=_signing_key(args.mavlink_key))
+    if args.command == "export":
+        from logs import export
+        from logs.reader import load_run
+
+        run, out = load_run(args.run), Path(args.output)
+        topics = [t.strip() for t in args.topics.split(",") if t.strip()] if args.topics else None
+        if topics or out.suffix.lower() == ".parquet":
+            print(f"wrote {out}: {export.export_series(run, out, topics)} rows")
+        else:
+            print(f"wrote {out}: {export.export_can(run, out)} CAN frames")
+        return 0
     if args.command == "report":
         from logs.report import write_report
 
