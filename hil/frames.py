@@ -111,6 +111,7 @@ class FrameCodec:
         # The newest decode per frame id: a frame is decoded by several readers in one step
         # (the frame log, the drives, the runner's answer check), so the same bytes come back.
         self._last: dict[int, tuple[bytes, Decoded]] = {}
+        self.cycle_times, self.e2e = dbc_timing_and_e2e(self.db)  # from the DBC's attributes
         self._layouts = {}
         for m in self.db.messages:
             try:
@@ -181,3 +182,47 @@ def counter_delta(previous: int | None, counter: int) -> int:
     if previous is None:
         return 1
     return (counter - previous) % COUNTER_MODULO
+
+
+# --------------------------------------------------------------------------
+# cycle times and E2E layout, from the DBC's attributes
+#
+# GenMsgCycleTime (BO_, INT, ms): the nominal period of the frame (the de-facto
+# standard attribute of Vector's tools; cantools reads it as Message.cycle_time).
+# E2EProfile (BO_, STRING): "P01" for AUTOSAR E2E profile 1 style protection;
+# E2ECounterSignal and E2ECRCSignal (BO_, STRING): the names of the frame's
+# rolling-counter and CRC signals. The CRC covers the frame id (2 bytes LE) and
+# every data byte before the CRC's byte.
+
+
+@dataclass(frozen=True)
+class E2ELayout:
+    profile: str
+    counter: str  # signal name
+    crc: str  # signal name
+    counter_modulo: int  # 2 ** the counter's length
+    crc_byte: int  # the byte the CRC is in
+
+
+def dbc_timing_and_e2e(db) -> tuple[dict[int, float], dict[int, E2ELayout]]:
+    """Frame id -> cycle time (s) and frame id -> E2E layout, from the DBC's attributes.
+
+    Refuses a layout this codec cannot honour (a CRC not a whole byte, a counter modulo
+    other than COUNTER_MODULO), so a DBC edit fails loudly here instead of mis-coding.
+    """
+    cycle_times, e2e = {}, {}
+    for m in db.messages:
+        attrs = {k: a.value for k, a in (m.dbc.attributes.items() if m.dbc else ())}
+        if m.cycle_time:
+            cycle_times[m.frame_id] = m.cycle_time / 1000
+        profile = attrs.get("E2EProfile") or ""
+        if not profile:
+            continue
+        counter, crc = m.get_signal_by_name(attrs["E2ECounterSignal"]), m.get_signal_by_name(attrs["E2ECRCSignal"])
+        layout = E2ELayout(profile, counter.name, crc.name, 1 << counter.length, crc.start // 8)
+        if profile != "P01" or crc.length != 8 or crc.start % 8 or layout.counter_modulo != COUNTER_MODULO \
+                or layout.crc_byte != m.length - 1:
+            raise ValueError(f"{DBC_PATH.name}: {m.name}: E2E layout {layout} is not what hil/frames.py codes "
+                             f"(profile P01, an 8-bit CRC in the last byte, a counter modulo {COUNTER_MODULO})")
+        e2e[m.frame_id] = layout
+    return cycle_times, e2e

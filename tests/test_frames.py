@@ -129,3 +129,20 @@ def test_repeated_decodes_follow_the_bytes():
     corrupt = bytearray(a.data)
     corrupt[0] ^= 0x01
     assert codec.decode(can.Message(arbitration_id=TORQUE_ID, data=bytes(corrupt), is_extended_id=False)).crc_ok is False
+
+
+def test_cycle_times_and_e2e_layout_come_from_the_dbc_attributes():
+    from hil.frames import COUNTER_MODULO, E2ELayout
+
+    codec = FrameCodec()
+    assert codec.cycle_times == {SYNC_ID: 0.01, TORQUE_ID: 0.01, FEEDBACK_ID: 0.01}
+    for fid in (TORQUE_ID, FEEDBACK_ID):
+        assert codec.e2e[fid] == E2ELayout("P01", "counter", "crc", COUNTER_MODULO, 7)
+    assert SYNC_ID not in codec.e2e
+
+
+def test_a_dbc_whose_e2e_layout_the_codec_cannot_code_is_refused(tmp_path):
+    text = DBC_PATH.read_text().replace('BA_ "E2ECRCSignal" BO_ 288 "crc";', 'BA_ "E2ECRCSignal" BO_ 288 "omega_L";')
+    (tmp_path / "bad.dbc").write_text(text)
+    with pytest.raises(ValueError, match="WheelFeedback: E2E layout"):
+        FrameCodec(tmp_path / "bad.dbc")
