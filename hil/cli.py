@@ -19,11 +19,12 @@ from ddmr_errors import EXIT_RUN_FAILED, UserError
 
 COMMAND_MODULES = ("hil.replay", "hil.paper", "hil.sweep")
 GCS_DEFAULT = "udpout:127.0.0.1:14550"
-HERE = Path(__file__).resolve().parent
-DEFAULT_SCENARIO = HERE.parent / "scenarios" / "circle.toml"
+DEFAULT_SCENARIO = "circle.toml"  # of the scenarios shipped with the package (hil.resources)
 
 BUS_HELP = ("CAN bus: socket:PATH|NAME (default; the project's own Unix-socket bus, a fresh channel per run), "
-            "socketcan:vcan0, remote:ws://127.0.0.1:54701, udp_multicast:239.74.163.2, virtual:NAME")
+            "socketcan:vcan0, remote:ws://127.0.0.1:54701, udp_multicast:239.74.163.2, virtual:NAME, or "
+            "INTERFACE:CHANNEL[?KEY=VALUE&...] for any python-can interface (pcan:PCAN_USBBUS1?bitrate=500000)")
+BUS_OPTION_HELP = "KEY=VALUE keyword argument of the bus interface, e.g. bitrate=500000 (repeatable)"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -35,6 +36,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("scenario", help="scenario TOML file (see scenarios/)")
     run.add_argument("--controller", help="controller to use instead of the scenario's (fo-sta-ac, sta-ac, smc-ac, pi)")
     run.add_argument("--bus", help=BUS_HELP)
+    run.add_argument("--bus-option", action="append", metavar="KEY=VALUE", help=BUS_OPTION_HELP)
     run.add_argument("--mode", choices=("lockstep", "realtime"), help="lockstep (deterministic, as fast as possible) "
                      "or realtime (paced to the wall clock times the scenario's speed)")
     run.add_argument("--duration", type=float, help="override the scenario's duration (s of sim time)")
@@ -46,10 +48,11 @@ def _parser() -> argparse.ArgumentParser:
 
     ctl = sub.add_parser("controller", help="the controller process alone (for a real robot or another sim)",
                          description="Answer every Sync on the bus with a TorqueCommand; MAVLink ground rover toward ground stations.")
-    ctl.add_argument("--scenario", default=str(DEFAULT_SCENARIO), help="file whose [controller], [trajectory] and "
-                     "control period to use")
+    ctl.add_argument("--scenario", help="file whose [controller], [trajectory] and control period to use "
+                     "(default: the shipped circle scenario)")
     ctl.add_argument("--controller", help="controller name instead of the scenario's")
     ctl.add_argument("--bus", default="socket:ddmr0", help=BUS_HELP + " (default socket:ddmr0)")
+    ctl.add_argument("--bus-option", action="append", metavar="KEY=VALUE", help=BUS_OPTION_HELP)
     ctl.add_argument("--pose", default="udpin:127.0.0.1:14560", help="MAVLink link the pose (ODOMETRY) arrives on")
     ctl.add_argument("--gcs", default=GCS_DEFAULT, help=f"ground-station link (default {GCS_DEFAULT}), or none")
     ctl.add_argument("--arm", action="store_true", help="start armed (else a ground station must arm it)")
@@ -64,6 +67,7 @@ def _parser() -> argparse.ArgumentParser:
                            description="Step the plant FMU in lockstep with an external controller on the bus.")
     plant.add_argument("scenario")
     plant.add_argument("--bus", default="socket:ddmr0", help=BUS_HELP + " (default socket:ddmr0)")
+    plant.add_argument("--bus-option", action="append", metavar="KEY=VALUE", help=BUS_OPTION_HELP)
     plant.add_argument("--pose", default="udpout:127.0.0.1:14560", help="where to send the pose (ODOMETRY)")
     plant.add_argument("--mode", choices=("lockstep", "realtime"))
     plant.add_argument("--out", default=None, help="output folder for run.mcap")
@@ -81,6 +85,14 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("runs", nargs="+", help="run.mcap files")
     rep.add_argument("-o", "--out", default="report", help="output folder (default report)")
     rep.add_argument("--transient", type=float, default=10.0, help="seconds left out of steady-state figures")
+
+    exp = sub.add_parser("export", help="a run's CAN frames as a python-can capture, or its time series for pandas",
+                         description="RUN.mcap -o capture.blf|.asc|.log|.csv|.trc: every CAN frame through python-can's "
+                         "writer; -o series.csv|.parquet --topics ...: the decoded topics as one table (see logs/export.py)")
+    exp.add_argument("run", help="run.mcap")
+    exp.add_argument("-o", "--output", required=True, help="output file; its suffix chooses the format")
+    exp.add_argument("--topics", help="comma-separated topics for a time series (default with .parquet: "
+                     "/plant/state,/controller/state); with .csv it makes a time series instead of a CAN capture")
 
     # Commands that live in their own module: each has add_parser(subparsers) and
     # run(args) -> exit status (set as the parser's handler).
@@ -135,6 +147,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _dispatch(args) -> int:
+    if getattr(args, "bus_option", None):  # --bus-option folds into the spec: one string reaches every process
+        from hil.canbus.spec import BusSpecError, with_options
+
+        if not args.bus:
+            raise BusSpecError("--bus-option needs --bus (the options belong to that interface)")
+        args.bus = with_options(args.bus, args.bus_option)
     if getattr(args, "handler", None) is not None:
         return args.handler(args)
     if args.command == "fmu":
@@ -149,12 +167,23 @@ def _dispatch(args) -> int:
 
         _check_link("--gcs", args.gcs, args.gcs_allow_remote, "--gcs-allow-remote")
         _check_link("--pose", args.pose)
-        sc = load_scenario(args.scenario)
+        sc = load_scenario(args.scenario or _shipped_scenario())
         if args.controller:
             sc = sc.with_overrides(controller=args.controller)
         return run_controller(scenario=sc, bus_spec=args.bus, pose_url=args.pose, gcs_url=args.gcs,
                               armed=args.arm, telemetry_fd=args.telemetry_fd, sysid=args.sysid,
                               gcs_allow_remote=args.gcs_allow_remote, signing_key=_signing_key(args.mavlink_key))
+    if args.command == "export":
+        from logs import export
+        from logs.reader import load_run
+
+        run, out = load_run(args.run), Path(args.output)
+        topics = [t.strip() for t in args.topics.split(",") if t.strip()] if args.topics else None
+        if topics or out.suffix.lower() == ".parquet":
+            print(f"wrote {out}: {export.export_series(run, out, topics)} rows")
+        else:
+            print(f"wrote {out}: {export.export_can(run, out)} CAN frames")
+        return 0
     if args.command == "report":
         from hil.outdir import make_out_dir
         from logs.report import write_report
@@ -170,6 +199,12 @@ def _dispatch(args) -> int:
         _check_link("--pose", args.pose)
         return _plant(args)
     raise AssertionError(args.command)
+
+
+def _shipped_scenario() -> Path:
+    from hil.resources import packaged
+
+    return packaged("scenarios", DEFAULT_SCENARIO)
 
 
 class MavlinkOptionError(UserError, ValueError):
@@ -228,7 +263,7 @@ def _run(args) -> int:
     from hil.scenario import load_scenario
 
     if args.command == "demo":
-        sc = load_scenario(DEFAULT_SCENARIO)
+        sc = load_scenario(_shipped_scenario())
         out = Path(args.out) / sc.name
         gcs, in_process, report = GCS_DEFAULT, False, True
     else:

@@ -36,10 +36,10 @@ from pathlib import Path
 from typing import Any
 
 import ddmr_errors as _errors
+from hil.resources import packaged
 from hil.scenario import Scenario, ScenarioError, parse_scenario
 
-HERE = Path(__file__).resolve().parent
-STUDIES_DIR = HERE.parent / "scenarios" / "paper"
+STUDIES_DIR = packaged("scenarios", "paper")  # shipped with the package (hil.resources)
 QUICK_DURATION = 30.0
 EXIT_RUN_FAILED = _errors.EXIT_RUN_FAILED
 
