@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= out
 
-.PHONY: setup run test bench clean
+.PHONY: setup run test test-vcan bench clean
 
 setup: $(STAMP)
 
@@ -29,6 +29,12 @@ run: setup
 
 test: setup
 	$(PY) -m pytest -q
+
+# the SocketCAN tests (-m socketcan) on vcan0 in a throwaway Linux VM (.ci/vcan-vm: QEMU,
+# Debian's kernel), where a skip fails; skipped with a line saying why without qemu and root
+test-vcan: setup
+	.ci/vcan-vm --skip-if-unavailable --timeout 1200 -e DDMR_REQUIRE_SOCKETCAN=1 -- \
+	  $(PY) -m pytest -q -m socketcan -p no:cacheprovider
 
 bench: setup
 	$(PY) -m bench --json bench.json

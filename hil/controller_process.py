@@ -60,6 +60,7 @@ class Telemetry:
 def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | None, armed: bool,
                    telemetry_fd: int | None, sysid: int = 1, pose_wait: float = 0.05,
                    gcs_allow_remote: bool = False, signing_key: bytes | None = None) -> int:
+    from hil.canbus.socketcan_rx import DropWatch
     from hil.canbus.spec import open_bus
     from hil.mavlink import GroundStationLink, ParamTable, PoseReceiver
 
@@ -87,6 +88,14 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
     node = ControllerNode(ctrl, armed=armed, stale_after=scenario.drive_timeout, on_state_change=status)
     codec = FrameCodec()
     bus = open_bus(bus_spec)
+    drops = DropWatch(bus, "controller")  # frames a SocketCAN receive queue dropped: logged as events
+
+    def check_drops() -> None:
+        drop = drops.check(t_now)
+        if drop is not None:
+            telemetry.emit("/events", t_now, drop[0])
+            telemetry.emit("/bus/drops", t_now, drop[1])
+
     pose_rx = PoseReceiver(pose_url)
     try:
         if gcs_url and gcs_url != "none":
@@ -142,6 +151,7 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
             if cmd is None:
                 continue
             t = node.t
+            check_drops()
             telemetry.emit("/controller/state", t, node.state_record())
             telemetry.flush()
             frames_sent += 1  # before the send: the runner may end this process as soon as the frame is out
@@ -165,7 +175,8 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
         return 0
     finally:
         # what this process sent, so the runner's log can be checked against it
-        summary: dict[str, Any] = {"frames_sent": frames_sent}
+        check_drops()
+        summary: dict[str, Any] = {"frames_sent": frames_sent, "rx_dropped": drops.seen}
         if gcs is not None:
             summary.update({f"gcs_sent_{k}": v for k, v in gcs.messages_sent.items()})
             summary.update({f"gcs_received_{k}": v for k, v in gcs.messages_received.items()})

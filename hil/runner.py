@@ -43,6 +43,7 @@ from hil.frames import COUNTER_MODULO, SYNC_ID, TORQUE_ID, FrameCodec, dbc_sha25
 from hil.node import ControllerNode, Pose, build_controller
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import SimSide, StepOut
+from logs.topics import BUS_DROPS
 
 Record = Callable[[str, float, dict], None]
 SAFE_STOP_S = 1.0  # s of sim time recorded after a controller failure
@@ -207,6 +208,8 @@ class ProcessTransport:
         self._buf = b""
         self.codec = FrameCodec()
         self.pose_codec = PoseCodec()
+        self._drops = None
+        self._t_last = 0.0
 
     # -- start-up and process faults ----------------------------------------
     def start(self) -> None:
@@ -214,7 +217,10 @@ class ProcessTransport:
         from hil.mavlink import PoseSender
 
         if self.bus is None:
+            from hil.canbus.socketcan_rx import DropWatch
+
             self.bus = open_bus(self.bus_spec)
+            self._drops = DropWatch(self.bus, "sim")  # frames a SocketCAN receive queue dropped
         if self.external_pose_url is not None:
             self.name = f"external controller on {self.bus_spec}"
             self.pose_tx = PoseSender(self.external_pose_url)
@@ -262,6 +268,7 @@ class ProcessTransport:
                  while_waiting: Callable[[], None] = lambda: None) -> list[can.Message]:
         self._send(so, frames, send_pose)
         while_waiting()  # the sim side's bookkeeping overlaps the controller's step
+        self._check_drops(so.t)
         expected = _expected_answers(self.codec, frames)
         got: list[can.Message] = []
         first = self.external_pose_url is not None and not self._answered and bool(expected)
@@ -303,7 +310,15 @@ class ProcessTransport:
             got.append(msg)
         self._check_alive(so.t)
         self._drain_telemetry(so.t, states=0)
+        self._check_drops(so.t)
         return got
+
+    def _check_drops(self, t: float) -> None:
+        self._t_last = t
+        drop = self._drops.check(t) if self._drops is not None else None
+        if drop is not None:
+            self.record("/events", t, drop[0])
+            self.record(BUS_DROPS, t, drop[1])
 
     # -- the controller's telemetry pipe ----------------------------------
     def _check_alive(self, t: float) -> None:
@@ -404,6 +419,7 @@ class ProcessTransport:
         if self.pose_tx is not None:
             self.pose_tx.close()
         if self.bus is not None:
+            self._check_drops(self._t_last)  # drops after the last frame received count too
             self.bus.shutdown()
 
 

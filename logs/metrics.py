@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from .reader import LogError, Run
-from .topics import (CAN_PREFIX, CAN_RAW, CONTROLLER_STATE, DRIVE_STATUS, EVENTS, LOG_TIME_COLUMN,
+from .topics import (BUS_DROPS, CAN_PREFIX, CAN_RAW, CONTROLLER_STATE, DRIVE_STATUS, EVENTS, LOG_TIME_COLUMN,
                      MAVLINK_PREFIX, PLANT_STATE, REFERENCE, RUN_SUMMARY)
 
 __all__ = ["METRIC_DOCS", "compute_metrics", "position_error", "reference_jumps", "steady_mask",
@@ -91,6 +91,8 @@ METRIC_DOCS: list[tuple[str, str, str]] = [
     ("bus.crc_failures, counter_gaps, duplicates, timeouts", "1", "last value of the running counts in /drive/status"),
     ("bus.timeout_fraction", "1", "fraction of /drive/status steps with timeout != 0"),
     ("bus.cmd_age_max", "s", "max /drive/status cmd_age"),
+    ("bus.rx_dropped", "1", "CAN frames the kernel dropped at a SocketCAN receiver (full queue), summed over "
+     "/bus/drops (each also a bus_drop event); 0 on the socket: bus, which cannot drop"),
     ("bus.decoded_messages", "1", "messages per decoded CAN topic /can/<Name>"),
     ("mavlink_messages", "1", "messages per /mavlink/<MSGNAME> topic"),
     ("adaptive_final", "-", "last value of every KA_hat_*, KB_hat_* field of /controller/state"),
@@ -340,6 +342,10 @@ def _bus(run: Run) -> dict[str, Any]:
         age = _float(status, "cmd_age")
         if age is not None and age.size and np.isfinite(age).any():
             bus["cmd_age_max"] = _num(np.nanmax(age))
+    # frames a SocketCAN receiver's kernel queue dropped (hil.canbus.socketcan_rx): 0 when no
+    # node logged a drop (the socket: bus cannot drop: its broker holds a sender back instead)
+    drops = run.table(BUS_DROPS).get("dropped") if run.has(BUS_DROPS) else None
+    bus["rx_dropped"] = 0 if drops is None else int(np.nansum(np.asarray(drops, dtype=np.float64)))
     counts = run.counts()
     bus["decoded_messages"] = {topic[len(CAN_PREFIX):]: n for topic, n in counts.items()
                                if topic.startswith(CAN_PREFIX) and topic != CAN_RAW}

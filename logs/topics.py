@@ -20,6 +20,7 @@ MAVLINK_PREFIX = "/mavlink/"
 DRIVE_STATUS = "/drive/status"
 EVENTS = "/events"
 RUN_SUMMARY = "/run/summary"
+BUS_DROPS = "/bus/drops"  # t, node, dropped, total: frames a SocketCAN receive queue dropped
 
 # Metadata record names and the keys the runner fills in.
 META_RUN = "run"  # version, controller, bus, mode, fmu_sha256, dbc_sha256, schema_version

@@ -14,3 +14,20 @@ settings.register_profile("dev")
 settings.register_profile("ci", derandomize=True, print_blob=True)
 settings.register_profile("deep", max_examples=2000)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "dev"))
+
+
+# SocketCAN tests (marked socketcan) skip on a kernel without AF_CAN or vcan0. Inside the
+# VM of .ci/vcan-vm (DDMR_REQUIRE_SOCKETCAN=1) they are what is being tested: a skip there
+# is a failure, so a broken VM cannot pass by skipping everything.
+import pytest  # noqa: E402
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    if (report.skipped and os.environ.get("DDMR_REQUIRE_SOCKETCAN") == "1"
+            and item.get_closest_marker("socketcan") is not None):
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        report.outcome = "failed"
+        report.longrepr = f"skipped where SocketCAN is required (DDMR_REQUIRE_SOCKETCAN=1): {reason}"

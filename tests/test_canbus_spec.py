@@ -182,6 +182,7 @@ def _vcan0_usable() -> str | None:
     return None
 
 
+@pytest.mark.socketcan
 def test_open_socketcan_vcan0():
     why = _vcan0_usable()
     if why:

@@ -195,6 +195,10 @@ def open_bus(spec: str, *, receive_own_messages: bool = False, send_only: bool =
     if parsed.scheme != "udp_multicast":
         options["receive_own_messages"] = receive_own_messages
     try:
+        if parsed.scheme == "socketcan":  # sized receive buffer, kernel drop counter: hil.canbus.socketcan_rx
+            from hil.canbus.socketcan_rx import open_socketcan
+
+            return open_socketcan(options)
         return can.Bus(**options)
     except (OSError, can.CanError) as e:
         raise BusSpecError(f"bus spec {spec!r}: cannot open it: {_why_not(parsed, e)}") from None
