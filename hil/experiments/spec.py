@@ -1,0 +1,304 @@
+"""The sweep file: its keys, its distributions and their validation (``ddmr-hil sweep``'s input).
+
+The format is described in hil/sweep.py; SweepError names the file, the key and the value.
+"""
+from __future__ import annotations
+
+import math
+import os
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+from ddmr_errors import UserError
+from hil.scenario import ScenarioError, read_toml
+
+from .sampling import sample_data
+from .table import METRIC_COLUMNS
+
+FORMAT = "ddmr-hil-sweep/1"
+DISTRIBUTIONS: dict[str, tuple[str, ...]] = {
+    "uniform": ("low", "high"), "normal": ("mean", "std"), "integers": ("low", "high"), "list": ("values",)}
+RANDOM = ("uniform", "normal", "integers")
+VARIABLE_SECTIONS = ("run", "trajectory", "start", "controller", "plant", "noise", "disturbance", "drives")
+# keys a sweep sets itself: the controller comes from sweep.controllers, and
+# lockstep is what makes a sample repeatable over the full stack
+RESERVED_KEYS = {"controller.name": "list controllers in sweep.controllers",
+                 "run.mode": "sweeps run in lockstep, so every sample re-runs to the same numbers"}
+# Figures of logs.metrics.compute_metrics kept in the table (dotted = nested);
+# per-event recovery times are added as events[i].recovery_time_s.
+_SWEEP_KEYS = ("name", "scenario", "controllers", "samples", "seed", "rank_by", "keep_worst", "transient_s")
+_TOP_SECTIONS = ("sweep", "fixed", "vary")
+
+__all__ = ["FORMAT", "METRIC_COLUMNS", "Quantity", "Sample", "SweepError", "SweepOutcome", "SweepSpec",
+           "add_parser", "load_sweep", "make_samples", "parse_sweep", "run", "run_sample", "run_sweep"]
+
+
+class SweepError(UserError, ValueError):
+    """A sweep file (or output folder) that cannot run: names the file, the key and the value."""
+
+    def __init__(self, file: str | Path | None, key: str, value: Any, reason: str):
+        file = str(file) if file else "<sweep>"
+        self.reason = reason
+        super().__init__(f"{file}: {key} = {value!r}: {reason}", file=file, key=key, value=value)
+
+
+@dataclass(frozen=True)
+class Quantity:
+    """One varied scenario key and its distribution."""
+
+    key: str
+    dist: str
+    params: Mapping[str, Any]
+
+    @property
+    def is_random(self) -> bool:
+        return self.dist in RANDOM
+
+    def nominal(self) -> Any:
+        """A representative value, to validate the key against the scenario loader."""
+        p = self.params
+        if self.dist == "uniform":
+            return (p["low"] + p["high"]) / 2.0
+        if self.dist == "normal":
+            return p["mean"]
+        if self.dist == "integers":
+            return p["low"]
+        return p["values"][0]
+
+    def draw(self, seed: int, n: int) -> list[Any]:
+        """n values; the generator is seeded by (seed, crc32(key)): independent of the other keys."""
+        import numpy as np
+
+        rng = np.random.default_rng([seed, zlib.crc32(self.key.encode())])
+        p = self.params
+        if self.dist == "uniform":
+            return [float(v) for v in rng.uniform(p["low"], p["high"], n)]
+        if self.dist == "normal":
+            return [float(v) for v in rng.normal(p["mean"], p["std"], n)]
+        if self.dist == "integers":
+            return [int(v) for v in rng.integers(p["low"], p["high"], n, endpoint=True)]
+        raise ValueError(f"{self.key}: a {self.dist} quantity is a grid, not drawn")
+
+    def describe(self) -> str:
+        p = self.params
+        if self.dist == "uniform":
+            return f"uniform on [{p['low']:g}, {p['high']:g}]"
+        if self.dist == "normal":
+            return f"normal, mean {p['mean']:g}, std {p['std']:g}"
+        if self.dist == "integers":
+            return f"integers {p['low']} to {p['high']}"
+        return "grid: " + ", ".join(str(v) for v in p["values"])
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    path: str
+    name: str
+    scenario_path: str
+    base_text: str
+    base_controller: str
+    controllers: tuple[str, ...]
+    samples: int
+    seed: int
+    quantities: tuple[Quantity, ...]
+    fixed: Mapping[str, Any]
+    rank_by: str
+    keep_worst: int
+    transient_s: float
+
+    def describe(self) -> dict[str, Any]:
+        """The definition as plain JSON (sweep.json, read by logs.sweep_report)."""
+        return {"format": FORMAT, "name": self.name, "sweep_file": self.path, "scenario": self.scenario_path,
+                "controllers": list(self.controllers), "samples": self.samples, "seed": self.seed,
+                "rank_by": self.rank_by, "keep_worst": self.keep_worst, "transient_s": self.transient_s,
+                "quantities": [{"key": q.key, "dist": q.dist, **dict(q.params), "describe": q.describe()}
+                               for q in self.quantities],
+                "fixed": dict(self.fixed), "controller_keys_reach": self.base_controller}
+
+
+
+def load_sweep(path: str | Path) -> SweepSpec:
+    """Read and validate a sweep file; SweepError names the file, the key and the value."""
+    p = Path(path)
+    _, data = read_toml(p, SweepError)
+    return parse_sweep(data, path=str(p))
+
+
+def flatten(table: Mapping[str, Any], prefix: str, is_leaf) -> Iterator[tuple[str, Any]]:
+    # both `"plant.m" = ...` and TOML dotted keys `plant.m = ...` name the key plant.m
+    for k, v in table.items():
+        key = f"{prefix}.{k}" if prefix else k
+        if isinstance(v, Mapping) and not is_leaf(v):
+            yield from flatten(v, key, is_leaf)
+        else:
+            yield key, v
+
+
+def number(key: str, value: Any, err, *, whole: bool = False) -> float | int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise err(key, value, "must be a number")
+    if not math.isfinite(value):
+        raise err(key, value, "must be a finite number")
+    if whole and not isinstance(value, int):
+        raise err(key, value, "must be a whole number")
+    return value
+
+
+def check_key(where: str, key: str, value: Any, err) -> tuple[str, str]:
+    parts = key.split(".")
+    if len(parts) != 2 or not all(parts):
+        raise err(where, value, "name a scenario key as section.key, e.g. plant.m (events cannot be varied)")
+    if parts[0] not in VARIABLE_SECTIONS:
+        raise err(where, value, f"unknown scenario section {parts[0]!r}; known: {', '.join(VARIABLE_SECTIONS)}")
+    if key in RESERVED_KEYS:
+        raise err(where, value, RESERVED_KEYS[key])
+    return parts[0], parts[1]
+
+
+def _quantity(key: str, spec: Any, err) -> Quantity:
+    where = f"vary.{key}"
+    check_key(where, key, spec, err)
+    if not isinstance(spec, Mapping):
+        raise err(where, spec, 'must be a table, e.g. { dist = "uniform", low = 1.0, high = 2.0 }')
+    dist = spec.get("dist")
+    if dist not in DISTRIBUTIONS:
+        raise err(f"{where}.dist", dist, f"must be one of {', '.join(DISTRIBUTIONS)}")
+    needed = DISTRIBUTIONS[dist]
+    for k in spec:
+        if k != "dist" and k not in needed:
+            raise err(f"{where}.{k}", spec[k], f"unknown key for {dist}; known: dist, {', '.join(needed)}")
+    for k in needed:
+        if k not in spec:
+            raise err(f"{where}.{k}", None, f"missing: a {dist} quantity needs {', '.join(needed)}")
+    params: dict[str, Any] = {}
+    if dist == "list":
+        values = spec["values"]
+        if not isinstance(values, list) or not values:
+            raise err(f"{where}.values", values, "must be a non-empty list")
+        for i, v in enumerate(values):
+            if isinstance(v, (list, dict)):
+                raise err(f"{where}.values[{i}]", v, "must be a number, a string or true/false")
+            if isinstance(v, float) and not math.isfinite(v):
+                raise err(f"{where}.values[{i}]", v, "must be a finite number")
+        params["values"] = list(values)
+    elif dist == "normal":
+        params["mean"] = float(number(f"{where}.mean", spec["mean"], err))
+        std = float(number(f"{where}.std", spec["std"], err))
+        if std < 0:
+            raise err(f"{where}.std", std, "a standard deviation cannot be negative")
+        params["std"] = std
+    else:
+        whole = dist == "integers"
+        low = number(f"{where}.low", spec["low"], err, whole=whole)
+        high = number(f"{where}.high", spec["high"], err, whole=whole)
+        if (high < low) if whole else not (high > low):
+            raise err(f"{where}.high", high, f"must be {'>=' if whole else '>'} low = {low}")
+        params["low"], params["high"] = (low, high) if whole else (float(low), float(high))
+    return Quantity(key, dist, params)
+
+
+def parse_sweep(data: Mapping[str, Any], *, path: str = "<sweep>") -> SweepSpec:
+    """Validate a parsed sweep file: its own keys, then the base scenario with nominal values."""
+    from hil.scenario import load_scenario
+
+    def err(key: str, value: Any, reason: str) -> SweepError:
+        return SweepError(path, key, value, reason)
+
+    for sec in data:
+        if sec not in _TOP_SECTIONS:
+            raise err(sec, data[sec], f"unknown section; known: {', '.join(_TOP_SECTIONS)}")
+        if not isinstance(data[sec], Mapping):
+            raise err(sec, data[sec], "must be a table")
+    sw = dict(data.get("sweep", {}))
+    for k in sw:
+        if k not in _SWEEP_KEYS:
+            raise err(f"sweep.{k}", sw[k], f"unknown key; known: {', '.join(_SWEEP_KEYS)}")
+    if "scenario" not in sw:
+        raise err("sweep.scenario", None, "missing: name the base scenario file")
+    if not isinstance(sw["scenario"], str) or not sw["scenario"]:
+        raise err("sweep.scenario", sw["scenario"], "must be a path (relative to the sweep file)")
+    scenario_path = Path(sw["scenario"])
+    if not scenario_path.is_absolute():
+        scenario_path = Path(os.path.normpath(Path(path).parent / scenario_path))
+    if not scenario_path.is_file():
+        raise err("sweep.scenario", sw["scenario"], f"no such file ({scenario_path})")
+    base = load_scenario(scenario_path)  # its own errors name the scenario file
+
+    name = sw.get("name", Path(path).stem)
+    if not isinstance(name, str) or not name or any(c in name for c in "/\\\0"):
+        raise err("sweep.name", name, "must be a non-empty string without slashes")
+    seed = number("sweep.seed", sw.get("seed", 0), err, whole=True)
+    if seed < 0:
+        raise err("sweep.seed", seed, "must be >= 0")
+    keep_worst = number("sweep.keep_worst", sw.get("keep_worst", 3), err, whole=True)
+    if keep_worst < 0:
+        raise err("sweep.keep_worst", keep_worst, "must be >= 0")
+    transient_s = float(number("sweep.transient_s", sw.get("transient_s", 10.0), err))
+    if transient_s < 0:
+        raise err("sweep.transient_s", transient_s, "must be >= 0")
+    rank_by = sw.get("rank_by", "position_rmse_m")
+    if rank_by not in METRIC_COLUMNS:
+        raise err("sweep.rank_by", rank_by, f"unknown figure; known: {', '.join(METRIC_COLUMNS)}")
+
+    controllers = sw.get("controllers", [base.controller_name])
+    if isinstance(controllers, str):
+        controllers = [controllers]
+    if not isinstance(controllers, list) or not controllers or not all(isinstance(c, str) for c in controllers):
+        raise err("sweep.controllers", controllers, "must be a non-empty list of controller names")
+    if len(set(controllers)) != len(controllers):
+        raise err("sweep.controllers", controllers, "lists a controller twice")
+
+    quantities = tuple(_quantity(k, v, err) for k, v in
+                       flatten(data.get("vary", {}), "", lambda t: "dist" in t))
+    if not quantities:
+        raise err("vary", data.get("vary", {}), "nothing varied: give at least one section.key = { dist = ... }")
+    fixed: dict[str, Any] = {}
+    for k, v in flatten(data.get("fixed", {}), "", lambda t: False):
+        check_key(f"fixed.{k}", k, v, err)
+        fixed[k] = v
+    for q in quantities:
+        if q.key in fixed:
+            raise err(f"fixed.{q.key}", fixed[q.key], "is also varied in [vary]")
+
+    random_qs = [q for q in quantities if q.is_random]
+    if "samples" in sw:
+        samples = number("sweep.samples", sw["samples"], err, whole=True)
+        if samples < 1:
+            raise err("sweep.samples", samples, "must be >= 1")
+        if not random_qs and samples != 1:
+            raise err("sweep.samples", samples, "only grid (list) quantities: every draw would be the same run; "
+                      "leave samples out or set it to 1")
+    elif random_qs:
+        raise err("sweep.samples", None, f"missing: how many draws of {', '.join(q.key for q in random_qs)}")
+    else:
+        samples = 1
+
+    spec = SweepSpec(path=str(path), name=name, scenario_path=str(scenario_path), base_text=base.text,
+                     base_controller=base.controller_name, controllers=tuple(controllers), samples=int(samples),
+                     seed=int(seed), quantities=quantities, fixed=fixed, rank_by=rank_by,
+                     keep_worst=int(keep_worst), transient_s=transient_s)
+    _check_nominal(spec, err)
+    return spec
+
+
+def _check_nominal(spec: SweepSpec, err) -> None:
+    """The base with nominal values must pass the scenario loader, for every controller."""
+    from hil.scenario import parse_scenario
+
+    nominal = {q.key: q.nominal() for q in spec.quantities}
+    data = sample_data(spec, nominal, "nominal")
+    try:
+        sc = parse_scenario(data, path=spec.path)
+    except ScenarioError as e:
+        where = f"fixed.{e.key}" if e.key in spec.fixed else f"vary.{e.key}" if e.key in nominal else e.key
+        raise err(where, e.value, e.reason) from None
+    for c in spec.controllers:
+        try:
+            sc.with_overrides(controller=c)
+        except ScenarioError as e:
+            raise err("sweep.controllers", c, e.reason if e.key == "controller.name" else f"{e.key}: {e.reason}") \
+                from None
+
+
