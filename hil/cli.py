@@ -17,7 +17,7 @@ from pathlib import Path
 
 from ddmr_errors import EXIT_RUN_FAILED, UserError
 
-COMMAND_MODULES = ("hil.replay", "hil.paper", "hil.sweep")
+COMMAND_MODULES = ("hil.replay", "hil.paper", "hil.sweep", "hil.tune")
 GCS_DEFAULT = "udpout:127.0.0.1:14550"
 DEFAULT_SCENARIO = "circle.toml"  # of the scenarios shipped with the package (hil.resources)
 

@@ -30,7 +30,6 @@ import sys
 import time
 import tomllib
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -202,116 +201,65 @@ def _value_in(sc: Scenario, key: str) -> float | None:
     return None
 
 
-# ------------------------------------------------------------------ one run, in a worker process
+# ------------------------------------------------------------------ runs, on the shared experiments layer
+
+_KEY = ("study", "controller", "value", "sweep", "sweep_keys", "variant")
+
+
+def _shared_task(task: dict[str, Any]) -> dict[str, Any]:
+    """A study run as a task of the shared worker (hil.experiments.worker), measured by study_metrics."""
+    return {"key": {k: task.get(k) for k in _KEY}, "scenario": task["data"], "path": task["path"],
+            "out_dir": task["out_dir"], "in_process": task["in_process"],
+            "measure": "logs.paper_report:study_metrics", "measure_args": {"thresholds": task["thresholds"]},
+            "drop_log": bool(task.get("drop_log"))}
+
+
+def _paper_result(rec: dict[str, Any]) -> dict[str, Any]:
+    """The shared record as the study entry's run: ok, error, mcap, transport, wall_time_s, metrics."""
+    wall = rec.get("run_wall_s")
+    return {**{k: rec["key"].get(k) for k in _KEY}, "ok": rec["status"] == "ok", "error": rec["error"],
+            "mcap": rec["mcap"], "transport": rec["transport"],
+            "wall_time_s": wall if wall is not None else rec.get("wall_s"), "metrics": rec["metrics"]}
+
 
 def _run_one(task: dict[str, Any]) -> dict[str, Any]:
-    """Run one scenario and compute its metrics (in a pool worker). Never raises."""
-    from hil.runner import run_scenario
-    from logs.paper_report import study_metrics
+    """Run one study task here and compute its metrics. Never raises."""
+    from hil.experiments.worker import run_task
 
-    t0 = time.perf_counter()
-    out = {"study": task["study"], "controller": task["controller"], "value": task.get("value"),
-           "sweep": task.get("sweep"), "sweep_keys": task.get("sweep_keys"), "ok": False, "error": None, "mcap": None,
-           "transport": "in-process" if task["in_process"] else "process", "wall_time_s": None, "metrics": None}
-    try:
-        sc = parse_scenario(task["data"], path=task["path"], text=_dumps(task["data"]))
-        res = run_scenario(sc, out_dir=task["out_dir"], in_process=task["in_process"], gcs="none", report=False)
-        out["wall_time_s"] = res.wall_time
-        out["mcap"] = str(res.mcap_path) if res.mcap_path else None
-        if not res.ok:
-            out["error"] = res.error
-        elif res.mcap_path is None:
-            out["error"] = "no recording"
-        else:
-            out["metrics"] = study_metrics(res.mcap_path, task["thresholds"])
-            out["ok"] = True
-        if task.get("drop_log") and res.mcap_path is not None:
-            shutil.rmtree(task["out_dir"], ignore_errors=True)
-            out["mcap"] = None
-    except Exception as e:  # a worker reports, the parent decides
-        out["error"] = f"{type(e).__name__}: {e}"
-    if out["wall_time_s"] is None:
-        out["wall_time_s"] = time.perf_counter() - t0
-    return out
-
-
-# ------------------------------------------------------------------ the pool and its progress display
-
-class _Progress:
-    """rich.progress on a terminal; one line per finished run otherwise."""
-
-    def __init__(self, total: int, label: str):
-        self.total, self.done, self.label = total, 0, label
-        self.t0 = time.monotonic()
-        self.live = sys.stderr.isatty()
-        self.bar = None
-        if self.live:
-            from rich.console import Console
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-            )
-
-            self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                                TextColumn("runs"), TimeElapsedColumn(), console=Console(stderr=True))
-            self.task = self.bar.add_task(label, total=total)
-            self.bar.start()
-
-    def advance(self, text: str) -> None:
-        self.done += 1
-        if self.bar is not None:
-            self.bar.update(self.task, completed=self.done)
-            self.bar.console.print(text, markup=False, highlight=False)
-        else:
-            print(f"[{self.done}/{self.total} {time.monotonic() - self.t0:6.1f} s] {text}", file=sys.stderr, flush=True)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.stop()
-
-
-def _preload() -> None:
-    """Import what the workers run before forking them: every worker then runs the same code,
-    even if the files change on disk during a long run."""
-    import hil.canbus.spec
-    import hil.mavlink
-    import hil.runner  # noqa: F401
-    import logs.paper_report
-    import logs.recorder  # noqa: F401
+    return _paper_result(run_task(_shared_task(task)))
 
 
 def _pool_map(tasks: list[dict[str, Any]], jobs: int, label: str) -> list[dict[str, Any]]:
+    """Every task on local worker processes (hil.experiments.pool), a line per finished run."""
+    from concurrent.futures import BrokenExecutor
+
+    from hil.experiments.pool import LocalWorkers
+    from hil.experiments.progress import Progress
+    from hil.experiments.record import failure
+
     if not tasks:
         return []
-    _preload()
-    progress = _Progress(len(tasks), label)
+    shared = [_shared_task(t) for t in tasks]
+    progress = Progress(label, len(tasks), every_run=True).start(len(tasks))
     results: list[dict[str, Any] | None] = [None] * len(tasks)
+    pool = LocalWorkers(min(jobs, len(tasks)))
     try:
-        with ProcessPoolExecutor(max_workers=max(1, min(jobs, len(tasks)))) as pool:
-            futures: dict[Future, int] = {pool.submit(_run_one, t): i for i, t in enumerate(tasks)}
-            pending = set(futures)
-            while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for f in done:
-                    i = futures[f]
-                    try:
-                        r = f.result()
-                    except Exception as e:  # the worker itself died
-                        t = tasks[i]
-                        r = {"study": t["study"], "controller": t["controller"], "value": t.get("value"),
-                             "sweep": t.get("sweep"), "sweep_keys": t.get("sweep_keys"), "ok": False, "error": f"worker failed: {e}", "mcap": None,
-                             "transport": "in-process" if t["in_process"] else "process",
-                             "wall_time_s": None, "metrics": None}
-                    results[i] = r
-                    what = f"{r['study']} {r['controller']}" + (
-                        f" {r['sweep_keys']}={r['value']:g}" if r.get("sweep") is not None else "")
-                    status = "ok" if r["ok"] else f"FAILED: {r['error']}"
-                    progress.advance(f"{what}: {status} ({r['wall_time_s']:.1f} s)" if r["wall_time_s"] else f"{what}: {status}")
+        try:
+            for i, rec in pool.results(shared):
+                r = results[i] = _paper_result(rec)
+                what = f"{r['study']} {r['controller']}" + (
+                    f" {r['sweep_keys']}={r['value']:g}" if r.get("sweep") is not None else "") + (
+                    " (tuned gains)" if r.get("variant") == "tuned" else "")
+                status = "ok" if r["ok"] else f"FAILED: {r['error']}"
+                progress.advance(not r["ok"], f"{what}: {status} ({r['wall_time_s']:.1f} s)"
+                                 if r["wall_time_s"] else f"{what}: {status}")
+        except BrokenExecutor as e:  # a worker died: the runs without a result failed with it
+            for i, t in enumerate(shared):
+                if results[i] is None:
+                    results[i] = _paper_result(failure(t, f"worker failed: {e}"))
     finally:
-        progress.close()
+        progress.stop()
+        pool.close()
     return [r for r in results if r is not None]
 
 
@@ -319,11 +267,16 @@ def _pool_map(tasks: list[dict[str, Any]], jobs: int, label: str) -> list[dict[s
 
 def run_studies(studies: list[Study], out_dir: str | Path, *, jobs: int | None = None, duration: float | None = None,
                 in_process: bool = False, sensitivity: str = "auto", keep_sensitivity_logs: bool = False,
-                log: Callable[[str], None] | None = None) -> tuple[list[dict[str, Any]], list[str]]:
+                log: Callable[[str], None] | None = None, gains: dict[str, dict[str, Any]] | None = None,
+                gains_file: str | None = None) -> tuple[list[dict[str, Any]], list[str]]:
     """Run, judge and report every study; returns (evaluated studies, names of failed runs).
 
     sensitivity: "auto" runs a study's sweeps when its verdict is not
-    "holds", "all" always, "none" never.
+    "holds", "all" always, "none" never. gains: {controller: {gain: value}}
+    (``ddmr-hil tune``'s best.toml, hil.experiments.tuning.load_gains): every
+    study runs a second time with each controller at these gains (a controller
+    not in it keeps the study's), and each entry gets "tuned" = {runs,
+    judgement, gains}: the verdict after equal tuning beside the paper's.
     """
     from logs.paper_report import judge_study, study_thresholds, write_paper_report
 
@@ -345,9 +298,21 @@ def run_studies(studies: list[Study], out_dir: str | Path, *, jobs: int | None =
             tasks.append({"study": st.id, "controller": c, "data": controller_variant(base_data(st), c),
                           "path": str(st.path), "out_dir": str(out / st.name / c), "in_process": in_process,
                           "thresholds": th})
-    log(f"paper: {len(studies)} studies, {len(tasks)} runs "
-        f"({'in-process' if in_process else 'controller as its own process on the default bus'}), {jobs} jobs")
-    results = _pool_map(tasks, jobs, "paper studies")
+    tuned_tasks = []
+    for st in (studies if gains else []):
+        th = study_thresholds(st.verdict)
+        for c in st.compare:
+            data = controller_variant(base_data(st), c)
+            data["controller"].update(gains.get(c, {}))
+            tuned_tasks.append({"study": st.id, "controller": c, "data": data, "path": str(st.path),
+                                "out_dir": str(out / st.name / "tuned" / c), "in_process": in_process,
+                                "thresholds": th, "variant": "tuned"})
+    log(f"paper: {len(studies)} studies, {len(tasks)} runs"
+        + (f" at the paper's gains and {len(tuned_tasks)} at the tuned gains of {gains_file}" if gains else "")
+        + f" ({'in-process' if in_process else 'controller as its own process on the default bus'}), {jobs} jobs")
+    all_results = _pool_map(tasks + tuned_tasks, jobs, "paper studies")
+    results = [r for r in all_results if r.get("variant") != "tuned"]
+    tuned_results = [r for r in all_results if r.get("variant") == "tuned"]
     t_main = time.monotonic() - t_start
 
     evaluated: list[dict[str, Any]] = []
@@ -362,6 +327,13 @@ def run_studies(studies: list[Study], out_dir: str | Path, *, jobs: int | None =
                                              {c: r.get("metrics") for c, r in entry["runs"].items()})
         except ValueError as e:
             raise _err(st.path, "scenario.verdict", st.verdict, str(e)) from None
+        if gains:
+            truns = {r["controller"]: r for r in tuned_results if r["study"] == st.id}
+            entry["tuned"] = {
+                "runs": {c: {k: truns[c][k] for k in ("ok", "error", "mcap", "transport", "wall_time_s", "metrics")}
+                         for c in st.compare if c in truns},
+                "gains": {c: gains.get(c) for c in st.compare},
+                "judgement": judge_study(st.verdict, st.compare, {c: r.get("metrics") for c, r in truns.items()})}
         evaluated.append(entry)
 
     # sensitivity studies, in-process
@@ -425,7 +397,8 @@ def run_studies(studies: list[Study], out_dir: str | Path, *, jobs: int | None =
                     sw["verdicts"][repr(v)] = judge_study(st.verdict, st.compare, by_ctrl)
 
     failed = [f"{r['study']} {r['controller']}" + (f" ({r['sweep_keys']} = {r['value']:g})" if r.get("sweep") else "")
-              + f": {r['error']}" for r in results + sweep_results if not r["ok"]]
+              + (" (tuned gains)" if r.get("variant") == "tuned" else "")
+              + f": {r['error']}" for r in results + tuned_results + sweep_results if not r["ok"]]
     wall = time.monotonic() - t_start
     main_runs = [r for r in results if r["ok"]]
     meta = {
@@ -434,6 +407,7 @@ def run_studies(studies: list[Study], out_dir: str | Path, *, jobs: int | None =
         "duration_s": duration if duration is not None else "as in each study file (120 s)",
         "shortened": duration is not None,
         "runs": len(tasks), "sensitivity_runs": len(sweep_tasks), "jobs": jobs,
+        **({"tuned_gains_file": gains_file, "tuned_runs": len(tuned_tasks), "tuned_gains": gains} if gains else {}),
         "wall_time_s": round(wall, 2), "wall_time_studies_s": round(t_main, 2),
         "run_wall_time_sum_s": round(sum(r["wall_time_s"] or 0.0 for r in main_runs), 2),
         "failed_runs": failed,
@@ -464,6 +438,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--sensitivity", choices=("auto", "all", "none"), default="auto",
                    help="sensitivity studies: where a claim does not hold (auto, default), always, or never")
     p.add_argument("--keep-sensitivity-logs", action="store_true", help="keep the sensitivity runs' MCAP files")
+    p.add_argument("--gains", metavar="BEST.toml", help="also judge every claim with each controller at these tuned "
+                   "gains (DIR/best.toml of ddmr-hil tune): the report shows both verdicts side by side")
     p.add_argument("--studies", default=str(STUDIES_DIR), help=argparse.SUPPRESS)
     p.set_defaults(handler=run)
 
@@ -477,10 +453,19 @@ def run(args) -> int:
     if args.jobs is not None and args.jobs < 1:
         raise ScenarioError(None, "--jobs", args.jobs, "must be >= 1")
     studies = load_studies(args.studies, args.only)
+    gains = None
+    if args.gains:
+        from hil.experiments.tuning import load_gains
+
+        gains = load_gains(args.gains)
     evaluated, failed = run_studies(studies, args.out, jobs=args.jobs, duration=duration, in_process=args.in_process,
-                                    sensitivity=args.sensitivity, keep_sensitivity_logs=args.keep_sensitivity_logs)
+                                    sensitivity=args.sensitivity, keep_sensitivity_logs=args.keep_sensitivity_logs,
+                                    gains=gains, gains_file=args.gains)
+    if gains:
+        print(f"{'study':5s} {'paper gains':14s} {'tuned gains':14s} claim")
     for e in evaluated:
-        print(f"{e['id']:5s} {e['judgement']['verdict']:14s} {e['claim']}")
+        tuned = f"{e['tuned']['judgement']['verdict']:14s} " if "tuned" in e else ""
+        print(f"{e['id']:5s} {e['judgement']['verdict']:14s} {tuned}{e['claim']}")
     out = Path(args.out)
     print(f"summary: {out / 'summary.json'}")
     print(f"report: {out / 'report.html'}")

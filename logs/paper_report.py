@@ -488,8 +488,32 @@ def _study_section(study: Mapping[str, Any], base: Path) -> str:
             ("Adaptive estimates", _plot_estimates(data)),
         ]
         parts.extend(_img(f"{study['id']}: {t}", p) for t, p in figures)
+    if study.get("tuned"):
+        parts.append(_tuned_section(study))
     for sweep in study.get("sensitivity") or []:
         parts.append(_sweep_section(study, sweep))
+    return "\n".join(parts)
+
+
+def _tuned_section(study: Mapping[str, Any]) -> str:
+    """The same claim judged with every controller at its tuned gains (ddmr-hil paper --gains)."""
+    t = study["tuned"]
+    j = t.get("judgement") or {}
+    parts = [f"<h3>After equal tuning {_badge(j.get('verdict', UNDETERMINED))}</h3>",
+             "<p>The same study with each controller at the gains <code>ddmr-hil tune</code> found on its training "
+             "scenarios (held out: not this study); a controller without tuned gains keeps the study's.</p>"]
+    if j.get("checks"):
+        parts.append("<ul>" + "".join(f"<li>{_badge(c['verdict'])} <b>{html.escape(c['kind'])}</b>: "
+                                      f"{html.escape(c['reason'])}</li>" for c in j["checks"]) + "</ul>")
+    rows = "".join(f"<tr><th>{html.escape(c)}</th><td>{html.escape(', '.join(f'{k} = {v:.4g}' for k, v in g.items()) if g else 'the study gains')}"
+                   f"</td></tr>" for c, g in (t.get("gains") or {}).items())
+    parts.append(f"<table><thead><tr><th>controller</th><th>tuned gains</th></tr></thead><tbody>{rows}</tbody></table>")
+    ok = [(c, r) for c, r in t["runs"].items() if r["ok"] and r.get("metrics")]
+    if ok:
+        parts.append(_comparison_table([c for c, _ in ok], [r["metrics"] for _, r in ok]))
+    failed = [f"{c}: {r.get('error')}" for c, r in t["runs"].items() if not r["ok"]]
+    if failed:
+        parts.append(f"<p class=warn>failed: {html.escape('; '.join(failed))}</p>")
     return "\n".join(parts)
 
 
@@ -507,6 +531,11 @@ def _summary_json(studies: Sequence[Mapping[str, Any]], meta: Mapping[str, Any])
             "thresholds": j.get("thresholds"), "error": j.get("error"),
             "runs": {c: {k: (str(v) if isinstance(v, Path) else v) for k, v in r.items()} for c, r in s["runs"].items()},
             "sensitivity": s.get("sensitivity") or [],
+            **({"tuned": {"verdict": (s["tuned"].get("judgement") or {}).get("verdict", UNDETERMINED),
+                          "checks": (s["tuned"].get("judgement") or {}).get("checks", []),
+                          "gains": s["tuned"].get("gains"),
+                          "runs": {c: {k: (str(v) if isinstance(v, Path) else v) for k, v in r.items()}
+                                   for c, r in s["tuned"]["runs"].items()}}} if s.get("tuned") else {}),
         })
     return {"format": SUMMARY_FORMAT, **meta, "rule": RULE_TEXT, "default_thresholds": DEFAULT_THRESHOLDS,
             "studies": out_studies}
@@ -532,11 +561,14 @@ def write_paper_report(studies: Sequence[Mapping[str, Any]], out_dir: str | Path
     spath.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
 
     rows = []
+    tuned = any(s.get("tuned") for s in studies)
     for s in studies:
         j = s.get("judgement") or {}
+        tj = (s.get("tuned") or {}).get("judgement") or {}
         rows.append(f"<tr><th><a href=\"#s{html.escape(s['id'])}\">{html.escape(s['id'])}</a></th>"
                     f"<td>{html.escape(s['claim'])}</td><td>{html.escape(', '.join(s['compare']))}</td>"
-                    f"<td>{_badge(j.get('verdict', UNDETERMINED))}</td></tr>")
+                    f"<td>{_badge(j.get('verdict', UNDETERMINED))}</td>"
+                    + (f"<td>{_badge(tj.get('verdict', UNDETERMINED))}</td>" if tuned else "") + "</tr>")
     meta_rows = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(format_number(v))}</td></tr>"
                         for k, v in meta.items() if not isinstance(v, (dict, list)))
     notes = meta.get("notes") or []
@@ -547,7 +579,9 @@ def write_paper_report(studies: Sequence[Mapping[str, Any]], out_dir: str | Path
         "Verdicts follow the rule stated at the end of this page, applied to those figures.</p>",
         f"<table>{meta_rows}</table>",
         *(f"<p>{html.escape(n)}</p>" for n in notes),
-        "<table><thead><tr><th>study</th><th>claim</th><th>compared</th><th>verdict</th></tr></thead>"
+        "<table><thead><tr><th>study</th><th>claim</th><th>compared</th>"
+        + ("<th>verdict at the paper's gains</th><th>verdict after equal tuning</th>" if tuned else "<th>verdict</th>")
+        + "</tr></thead>"
         f"<tbody>{''.join(rows)}</tbody></table>",
         *(_study_section(s, out) for s in studies),
         "<h2>Verdict rule</h2>", f"<pre>{html.escape(RULE_TEXT)}</pre>",
