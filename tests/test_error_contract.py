@@ -40,6 +40,8 @@ CASES = {
     "SweepError": (lambda tmp: ["sweep", _write(tmp / "w.toml", f"[sweep]\nname = \"x\"\nscenario = "
                                                  f"\"{REPO}/scenarios/circle.toml\"\n")],
                    None, ["w.toml", "vary = {}", "nothing varied"]),
+    "TuneError": (lambda tmp: ["tune", _write(tmp / "t.toml", "[tune]\ncontrollers = [\"smc-ac\"]\ntrials = 0\n")],
+                  None, ["t.toml", "tune.trials", "0", "must be >= 1"]),
     # found by the scenario's check of [controller]; named in the scenario's terms
     "SettingsError": (lambda tmp: ["run", _write(tmp / "c.toml", "[run]\nduration = 1.0\n[controller]\nk1 = -7.0\n")],
                       None, ["c.toml", "k1", "-7.0"]),
@@ -84,13 +86,14 @@ def test_every_user_facing_error_class_carries_the_marker():
     from hil.canbus.unix_socket import BrokerChoiceError, BrokerLostError, ChannelPathError
     from hil.cli import MavlinkOptionError
     from hil.scenario import ScenarioError
+    from hil.experiments.tuning import TuneError
     from hil.sweep import DaskConnectError, SweepError
     from logs.reader import LogError
     from plant_fmu.build import CompilerNotFoundError
     from plant_fmu.plant import PlantParameterError
 
     bad_input = [SettingsError, BusSpecError, BrokerChoiceError, ChannelPathError, MavlinkOptionError, ScenarioError,
-                 DaskConnectError, SweepError, LogError, CompilerNotFoundError, PlantParameterError]
+                 DaskConnectError, SweepError, TuneError, LogError, CompilerNotFoundError, PlantParameterError]
     for cls in bad_input:
         assert issubclass(cls, UserError) and cls.exit_status == EXIT_BAD_INPUT, cls
     assert issubclass(BrokerLostError, RunFailedError) and BrokerLostError.exit_status == EXIT_RUN_FAILED

@@ -41,7 +41,8 @@ def test_the_wheel_carries_what_the_command_line_needs(installed):
     wheel, _ = installed
     names = set(zipfile.ZipFile(wheel).namelist())
     for shipped in ("hil/scenarios/circle.toml", "hil/scenarios/paper/6_3_friction_change.toml",
-                    "hil/sweeps/mass_friction.toml", "hil/ddmr.dbc", "hil/canbus/broker.c",
+                    "hil/sweeps/mass_friction.toml", "hil/tuning/fair.toml", "hil/scenarios/training/figure8.toml",
+                    "hil/ddmr.dbc", "hil/canbus/broker.c",
                     "plant_fmu/c/model.c", "plant_fmu/c/include/fmi3Functions.h"):
         assert shipped in names, shipped
 
