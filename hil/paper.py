@@ -3,7 +3,8 @@
 Every study of scenarios/paper/ runs with each controller of its
 ``[scenario] compare`` list, by default over the full stack (the controller
 as its own process on a fresh channel of the default bus, recorded), in
-parallel on a process pool. The verdict of each claim comes from the
+parallel on local worker processes (the experiments layer shared with
+``sweep`` and ``tune``: hil.experiments's worker, pool and progress). The verdict of each claim comes from the
 recorded figures by the rule of ``logs.paper_report`` (stated in its
 docstring and in the report). Where a claim does not hold, the sensitivity
 studies the TOML lists (``[[scenario.sensitivity]]``) run in-process: the
@@ -14,6 +15,12 @@ and states (hil.runner), only faster.
 Writes DIR/<study>/<controller>/run.mcap, DIR/summary.json and
 DIR/report.html. Exit status 0 when every run completed (whatever the
 verdicts), 1 when a run failed (named on stderr), 2 for bad input.
+
+With ``--gains DIR/best.toml`` (``ddmr-hil tune``'s output) every study runs a
+second time with each controller at its tuned gains (DIR/<study>/tuned/<controller>),
+and the report puts both verdicts side by side: at the paper's gains and after
+equal tuning. The tuning's training scenarios are not the studies, so the
+studies judge the tuned gains on held-out cases.
 
 A shortened study (--duration, --quick) keeps its structure: event times
 and the concentric trajectory's switch period scale with
