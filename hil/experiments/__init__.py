@@ -10,6 +10,11 @@
 - the sweep's parts, one purpose each: :mod:`.spec` (the sweep file),
   :mod:`.sampling` (concrete samples from distributions), :mod:`.ledger`
   (resume: what is done), :mod:`.table` (the results table), and
-  :mod:`.sweep` (the orchestration); the command lines stay in ``hil.sweep``,
-  ``hil.paper`` and ``hil.tune``.
+  :mod:`.sweep` (the orchestration).
+- :mod:`.tuning`: the tuning file and its orchestration (Optuna), on the same
+  worker (measured by the sweep table's figures), pool and progress display.
+
+The command lines stay in ``hil.sweep``, ``hil.paper`` and ``hil.tune``;
+``hil.paper`` keeps its study files and verdicts, and hands its runs to the
+same worker and pool.
 """
