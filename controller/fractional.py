@@ -5,12 +5,20 @@ the Riemann-Liouville / Grunwald-Letnikov (GL) derivative of e(t) - e(0), so
 every implementation here subtracts the first sample it is fed and works on
 f = e - e(0), which is zero at t = 0 and has zero history before it.
 
-Three implementations behind one interface (``update(e) -> D^alpha e``,
-``reset()``), chosen by name with :func:`make_fractional`:
+Four implementations behind one interface (``update(e) -> D^alpha e``,
+``reset()``, ``rebuilt(alpha)``, ``options()``), chosen by name with
+:func:`make_fractional`:
 
+``"gl-soe"``    GL, full memory, its history compressed by a sum of
+                exponentials: O(1) per step, within ~1e-7 of ``gl-full``
+                (the default of every fractional controller).
 ``"gl-full"``   GL with full memory (the reference). O(k) work at step k.
 ``"gl-short"``  GL with the short-memory principle: only the last L seconds.
 ``"oustaloup"`` Oustaloup's recursive filter, O(1) per step.
+
+Measured against ``gl-full`` on the same samples (tests/test_fractional.py,
+alpha = 0.81, after the first second, error / max |gl-full output|; the
+figures per signal and rate are in each class's docstring and the README).
 
 The GL sum is
 
@@ -34,7 +42,7 @@ import numpy as np
 
 from .errors import SettingsError
 
-METHODS = ("gl-full", "gl-short", "oustaloup")
+METHODS = ("gl-soe", "gl-full", "gl-short", "oustaloup")
 
 
 def _check_common(alpha: float, h: float, dim: int) -> None:
@@ -214,6 +222,214 @@ class GLShort(FractionalDerivative):
         return new
 
 
+# ------------------------------------------------------------------ gl-soe
+
+SOE_WINDOW = 64            # exact local window n0 (samples)
+SOE_HORIZON = 1e8          # J_max: the fit is checked on n0 <= j <= J_max (samples)
+SOE_PER_DECADE = 5         # exponentials per decade of rate
+SOE_RATE_SPAN = (0.02, 50.0)  # rates s_i from SOE_RATE_SPAN[0] / J_max to SOE_RATE_SPAN[1] / n0
+SOE_TOLERANCE = 1e-6       # max |fitted w_j / w_j - 1| over [n0, J_max], checked at construction
+
+
+def gl_weight(alpha: float, j: np.ndarray) -> np.ndarray:
+    """w_j = Gamma(j - alpha) / (Gamma(-alpha) Gamma(j + 1)) in closed form, for large j.
+
+    Through the Pochhammer symbol (scipy.special.poch), not lgamma differences,
+    which lose ~1e-7 of relative accuracy at j ~ 1e8; agrees with the recursion
+    of :func:`gl_weights` to ~4e-11 (relative) up to j = 2e5.
+    """
+    from scipy import special
+
+    return special.poch(np.asarray(j, dtype=float) + 1.0, -1.0 - alpha) / math.gamma(-alpha)
+
+
+def _soe_rates(window: int, horizon: int, per_decade: int) -> np.ndarray:
+    lo, hi = SOE_RATE_SPAN[0] / horizon, SOE_RATE_SPAN[1] / window
+    m = int(math.ceil(per_decade * math.log10(hi / lo))) + 1
+    return np.logspace(math.log10(lo), math.log10(hi), m)
+
+
+def _soe_grids(window: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """The fit grid (every j up to 8 n0, then 1500 log-spaced j) and the check grid
+    (every j up to 40 n0, then 10000 log-spaced j up to J_max)."""
+    def grid(dense: int, n_log: int) -> np.ndarray:
+        log = np.round(np.logspace(math.log10(window), math.log10(horizon), n_log))
+        return np.unique(np.concatenate([np.arange(window, dense * window), log, [float(horizon)]]))
+
+    return grid(8, 1500), grid(40, 10000)
+
+
+_SOE_CACHE: dict[tuple[float, int, int, int], tuple[np.ndarray, np.ndarray, float]] = {}
+
+
+def soe_fit(alpha: float, window: int = SOE_WINDOW, horizon: int = SOE_HORIZON,
+            per_decade: int = SOE_PER_DECADE) -> tuple[np.ndarray, np.ndarray, float]:
+    """Rates r_i and coefficients c_i with w_j ~= sum_i c_i r_i^(j - n0) for n0 <= j <= J_max.
+
+    (The coefficients of the recursion in :class:`GLSOE` are these c_i: the
+    r_i^n0 of the issue's form w_j = sum c'_i r_i^j is folded into c_i.)
+    Rates r_i = exp(-s_i), s_i log-spaced, ``per_decade`` a decade, from
+    0.02 / J_max to 50 / n0: they depend on (n0, J_max) only, not on alpha,
+    so the recursion states of one alpha serve every alpha (``rebuilt``).
+    The c_i solve a relative-error linear least-squares problem
+    (scipy.linalg.lstsq, columns scaled to unit norm: the relative rows span
+    16 decades) on the exact weights :func:`gl_weight` at every j from n0 to
+    8 n0 and 1500 log-spaced j up to J_max. Returns (r, c, err), err the max
+    relative error of the fitted weights on a denser grid (every j up to
+    40 n0, 10000 log-spaced j up to J_max). Cached per (alpha, n0, J_max,
+    per_decade); ~0.1 s the first time (more on a loaded machine: the
+    lstsq runs on the multithreaded BLAS; the per-step sums never do).
+    """
+    key = (float(alpha), int(window), int(horizon), int(per_decade))
+    hit = _SOE_CACHE.get(key)
+    if hit is not None:
+        return hit
+    from scipy import linalg
+
+    s = _soe_rates(window, horizon, per_decade)
+    jf, jc = _soe_grids(window, horizon)
+    wf = gl_weight(alpha, jf)
+    A = np.exp(-np.outer(jf - window, s)) / wf[:, None]
+    norms = np.sqrt((A * A).sum(axis=0))
+    c, *_ = linalg.lstsq(A / norms, np.ones(jf.size), cond=1e-15, lapack_driver="gelsd")
+    c = c / norms
+    approx = np.exp(-np.outer(jc - window, s)) @ c
+    err = float(np.max(np.abs(approx / gl_weight(alpha, jc) - 1.0)))
+    out = (np.exp(-s), c, err)
+    _SOE_CACHE[key] = out
+    return out
+
+
+class GLSOE(FractionalDerivative):
+    """Grunwald-Letnikov with full memory, its history compressed by a sum of exponentials.
+
+    The same sum as :class:`GLFull`, h^-alpha sum_{j=0}^{k} w_j f_{k-j}, split
+    at j = n0 (``window``, default 64 samples):
+
+    - local part, exact: the last n0 samples with the exact weights
+      w_0..w_{n0-1} (the kernel's singular part);
+    - history, j >= n0: the weights are fitted by m exponentials,
+      w_j ~= sum_i c_i r_i^(j - n0) (:func:`soe_fit`, relative error at most
+      ``tol`` = 1e-6 for every j in [n0, J_max], checked at construction:
+      measured 1e-8 .. 1.3e-7 over alpha in [0.02, 0.99]), so that
+      H_k = sum_i c_i S_i with S_i <- r_i S_i + f_{k-n0} fed each step with
+      the sample leaving the window. Given the fitted weights this is exact:
+      the only approximation is the weight fit.
+
+    With n0 = 64, J_max = 1e8 samples: m = 49 exponentials (rates from
+    2e-10 to 0.78 per sample), O(n0 + m) work per step whatever k.
+
+    Error against gl-full: at most tol * h^-alpha * sum_{j>=n0} |w_j| * max |f|
+    < tol * (n0 h)^-alpha / (alpha Gamma(1-alpha)) * max |f|, about 4e-7 max |f|
+    at alpha = 0.81, h = 0.01; measured (tests/test_fractional.py, alpha 0.81,
+    after 1 s, relative to max |gl-full output|): below 1e-6 on decays
+    from e0, steps, ramps and sines at 100 Hz over 600 s and 1 kHz over 120 s.
+    Rounding in the recursion is of order 1e-14 relative.
+
+    Beyond the horizon (k > J_max = 1e8 samples: 11.6 days at 100 Hz, 27.8 h
+    at 1 kHz) the fit is not checked: the fitted weights keep decaying (the
+    slowest rate has an e-folding time of 50 J_max) but no longer follow
+    j^(-1-alpha); the error from samples older than J_max is then of the
+    short-memory kind, at most ~ 2 max|f| (J_max h)^-alpha / Gamma(1-alpha).
+    Set ``horizon`` (samples) higher for longer runs (~5 more exponentials a decade).
+
+    ``rebuilt(alpha)`` (a ground station setting ALPHA mid-run) keeps the
+    window and the states S_i (the rates do not depend on alpha) and refits
+    only the c_i: the result is the operator that had run with the new alpha
+    from the start, as for gl-full's re-weighting (to within the fit).
+
+    Per step: a ring buffer of the last n0 samples and the m states sit in one
+    (dim, n0 + m) array; a precomputed table holds, for each ring position,
+    the weights rotated to it followed by the c_i (h^-alpha folded in), so a
+    step is five numpy calls (S *= r, S += leaving sample, write the new
+    sample, one elementwise product, one add.reduce per channel): no BLAS, no
+    threads, bit-for-bit reproducible.
+    """
+
+    method = "gl-soe"
+
+    def __init__(self, alpha: float, h: float, dim: int = 2, window: int = SOE_WINDOW,
+                 horizon: int | float = SOE_HORIZON, tol: float = SOE_TOLERANCE):
+        super().__init__(alpha, h, dim)
+        if isinstance(window, bool) or not isinstance(window, int) or not 8 <= window <= 4096:
+            raise SettingsError("fractional_window", window, "must be an integer in [8, 4096] (samples)")
+        if (isinstance(horizon, bool) or not isinstance(horizon, (int, float)) or not math.isfinite(horizon)
+                or not 100 * window <= horizon <= 1e12):
+            raise SettingsError("fractional_horizon", horizon,
+                                f"must be a number of samples in [100 x window = {100 * window}, 1e12]")
+        if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 < tol < 0.1:
+            raise SettingsError("fractional_tolerance", tol, "must be in (0, 0.1)")
+        self.window, self.horizon, self.tol = int(window), int(horizon), float(tol)
+        self._fit()
+        self._clear()
+
+    def options(self) -> dict:
+        return {"window": self.window, "horizon": self.horizon, "tol": self.tol}
+
+    def _fit(self) -> None:
+        r, c, err = soe_fit(self.alpha, self.window, self.horizon)
+        if not err <= self.tol:
+            raise SettingsError("alpha", self.alpha,
+                                f"gl-soe: the sum-of-exponentials fit of the GL weights misses its tolerance "
+                                f"(max relative error {err:.3g} > {self.tol:g} over j in "
+                                f"[{self.window}, {self.horizon}])")
+        self.fit_error = err
+        self.n_exp = r.size
+        n0 = self.window
+        scale = self.h ** -self.alpha
+        w = gl_weights(self.alpha, n0)
+        q = np.arange(n0)
+        # row p: the weights as seen from ring position p (slot q holds f_{k-j},
+        # j = (p - q) mod n0), then the c_i; h^-alpha folded in
+        self._table = [np.concatenate([w[(p - q) % n0], c]) * scale for p in range(n0)]
+        self._rates = r.copy()
+
+    def _clear(self) -> None:
+        n0 = self.window
+        self._state = np.zeros((self.dim, n0 + self.n_exp))  # per channel: ring of f, then S_i
+        self._tmp = np.empty_like(self._state)
+        self._views()
+        self._pos = -1
+
+    def _views(self) -> None:
+        st, n0 = self._state, self.window
+        self._S = st[:, n0:]
+        self._cols = [st[:, p: p + 1] for p in range(n0)]  # (dim, 1): broadcasts over the S_i
+        self._slots = [st[:, p] for p in range(n0)]
+
+    def update(self, e: np.ndarray) -> np.ndarray:
+        # the base class's update and _push in one, for speed (a few numpy calls a step)
+        x = np.asarray(e, dtype=float).reshape(self.dim)
+        if self._e0 is None:
+            self._e0 = x.copy()  # Caputo: differentiate e - e(0)
+        p = self._pos = (self._pos + 1) % self.window
+        S = self._S
+        S *= self._rates
+        S += self._cols[p]  # f_{k-n0}, the sample leaving the window (zero before the start)
+        np.subtract(x, self._e0, out=self._slots[p])
+        self.steps += 1
+        return np.add.reduce(np.multiply(self._state, self._table[p], out=self._tmp), 1)
+
+    def _push(self, f: np.ndarray) -> np.ndarray:  # the same step for an f = e - e(0) given directly
+        p = self._pos = (self._pos + 1) % self.window
+        S = self._S
+        S *= self._rates
+        S += self._cols[p]
+        self._slots[p][:] = f
+        return np.add.reduce(np.multiply(self._state, self._table[p], out=self._tmp), 1)
+
+    def rebuilt(self, alpha: float) -> "GLSOE":
+        """New alpha, same window and states (alpha-independent rates): only the c_i are refitted."""
+        new = GLSOE(alpha, self.h, self.dim, self.window, self.horizon, self.tol)
+        new._e0 = None if self._e0 is None else self._e0.copy()
+        new.steps = self.steps
+        new._state = self._state.copy()
+        new._tmp = np.empty_like(new._state)
+        new._views()
+        new._pos = self._pos
+        return new
+
+
 def oustaloup_sections(alpha: float, omega_low: float, omega_high: float,
                        order: int) -> tuple[float, list[tuple[float, float]]]:
     """Gain and (zero, pole) pairs of Oustaloup's approximation of s^alpha.
@@ -295,13 +511,13 @@ class Oustaloup(FractionalDerivative):
         return out
 
 
-_CLASSES = {"gl-full": GLFull, "gl-short": GLShort, "oustaloup": Oustaloup}
+_CLASSES = {"gl-soe": GLSOE, "gl-full": GLFull, "gl-short": GLShort, "oustaloup": Oustaloup}
 
 
 def make_fractional(method: str, alpha: float, h: float, dim: int = 2, **options) -> FractionalDerivative:
     """The implementation named ``method`` (one of METHODS), with its own options:
     gl-full: initial_capacity; gl-short: memory (s); oustaloup: omega_low,
-    omega_high (rad/s), order."""
+    omega_high (rad/s), order; gl-soe: window, horizon (samples), tol."""
     try:
         cls = _CLASSES[method]
     except (KeyError, TypeError):

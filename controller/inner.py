@@ -121,14 +121,15 @@ class AdaptiveSliding(Controller):
 
     def _make_fractional(self, alpha: float):
         s = self.settings
-        opts = {"gl-full": {}, "gl-short": {"memory": s.fractional_memory},
+        opts = {"gl-soe": {"window": s.fractional_window, "horizon": s.fractional_horizon},
+                "gl-full": {}, "gl-short": {"memory": s.fractional_memory},
                 "oustaloup": {"omega_low": s.oustaloup_low, "omega_high": s.oustaloup_high,
                               "order": s.oustaloup_order}}[s.fractional_method]
         return make_fractional(s.fractional_method, alpha, self.dt, 2, **opts)
 
     def _retuned(self, old: Settings, new: Settings) -> None:
         if self.fractional and new.alpha != old.alpha:
-            # GL variants keep their history (re-weighted); Oustaloup restarts at rest.
+            # GL variants keep their history (re-weighted; gl-soe refits its c_i); Oustaloup restarts at rest.
             self._frac = self._frac.rebuilt(new.alpha)
 
     def _project(self, M: Mat2, box) -> Mat2:

@@ -273,8 +273,15 @@ FRACTIONAL = (
           lo=0.0, lo_open=True, tunable=True),
     Param("alpha", float, 0.81, "order of the Caputo derivative (Table 1)", lo=0.0, hi=1.0,
           lo_open=True, hi_open=True, tunable=True),
-    Param("fractional_method", str, "gl-short", "implementation of D^alpha (controller.fractional)",
-          choices=("gl-full", "gl-short", "oustaloup")),
+    Param("fractional_method", str, "gl-soe", "implementation of D^alpha (controller.fractional): 'gl-soe' "
+          "full-memory GL with its history as a sum of exponentials (O(1) a step, within ~1e-6 of 'gl-full'), "
+          "'gl-full' the O(k) reference, 'gl-short' the last fractional_memory s only (biased once the start "
+          "leaves the window), 'oustaloup' a band-limited filter",
+          choices=("gl-soe", "gl-full", "gl-short", "oustaloup")),
+    Param("fractional_window", int, 64, "exact local window n0 of 'gl-soe'", "samples", lo=8, hi=4096),
+    Param("fractional_horizon", int, 100_000_000, "history over which 'gl-soe''s exponential fit of the GL "
+          "weights is checked (1e8 samples: 11.6 days at 100 Hz); older samples get weights of the "
+          "short-memory kind", "samples", lo=6400, hi=10**12),
     Param("fractional_memory", float, 10.0, "memory length of 'gl-short'", "s", lo=0.0, lo_open=True),
     Param("oustaloup_low", float, 1e-3, "lower edge of the Oustaloup band", "rad/s", lo=0.0, lo_open=True),
     Param("oustaloup_high", float, 1e2, "upper edge of the Oustaloup band (below pi/dt)", "rad/s",
@@ -305,8 +312,14 @@ def _check_band(values: dict[str, Any]) -> None:
                             f"must be below oustaloup_high = {values['oustaloup_high']}")
 
 
+def _check_soe_horizon(values: dict[str, Any]) -> None:
+    if values["fractional_horizon"] < 100 * values["fractional_window"]:
+        raise SettingsError("fractional_horizon", values["fractional_horizon"],
+                            f"must be at least 100 x fractional_window = {100 * values['fractional_window']}")
+
+
 FO_STA_AC = Schema("fo-sta-ac", PLANT + OUTER + ADAPTIVE + SUPER_TWISTING + FRACTIONAL,
-                   (_check_plant, _check_band))
+                   (_check_plant, _check_band, _check_soe_horizon))
 STA_AC = Schema("sta-ac", PLANT + OUTER + ADAPTIVE + SUPER_TWISTING, (_check_plant,))
 SMC_AC = Schema("smc-ac", PLANT + OUTER + ADAPTIVE, (_check_plant,))
 PI = Schema("pi", PLANT + OUTER + PI_GAINS, (_check_plant,))
