@@ -16,9 +16,13 @@ Four implementations behind one interface (``update(e) -> D^alpha e``,
 ``"gl-short"``  GL with the short-memory principle: only the last L seconds.
 ``"oustaloup"`` Oustaloup's recursive filter, O(1) per step.
 
-Measured against ``gl-full`` on the same samples (tests/test_fractional.py,
-alpha = 0.81, after the first second, error / max |gl-full output|; the
-figures per signal and rate are in each class's docstring and the README).
+Measured against ``gl-full`` on the same samples (tests/test_fractional.py:
+decay from e0, step, ramp, sine; alpha 0.81; 100 Hz over 600 s and 1 kHz
+over 120 s; after the first second), worst case over the signals, of max
+|gl-full output| / of max |e|: gl-soe 1.1e-7 / 5.1e-9, gl-short (10 s)
+4.6 / 5.6e-2, oustaloup 0.96 / 9.5 (a step, above its band; 1e-2 on the
+sine). The figures per signal and rate are in each class's docstring and
+the README.
 
 The GL sum is
 
@@ -177,6 +181,13 @@ class GLShort(FractionalDerivative):
     ever, where the full sum decays like t^-alpha. On the sliding surface
     this leaves a small constant velocity error (1.7 mm position error on
     the default circle with L = 10 s).
+
+    Measured against gl-full (tests/test_fractional.py signals, alpha 0.81,
+    L = 10 s, after the first second; max error / max |gl-full output| and
+    / max |e|): 100 Hz over 600 s: decay from e0 8.6e-2 / 3.1e-2, step
+    7.4e-4 / 2.4e-2, ramp 4.6 / 5.6e-2, sine 2.6e-3 / 2.8e-3; 1 kHz over
+    120 s: decay 7.7e-2 / 2.8e-2, step 2.1e-3 / 2.1e-2, ramp 0.93 / 4.2e-2,
+    sine 2.6e-3 / 2.8e-3. Hence not the default (gl-soe: <= 1.1e-7).
     """
 
     method = "gl-short"
@@ -286,7 +297,10 @@ def soe_fit(alpha: float, window: int = SOE_WINDOW, horizon: int = SOE_HORIZON,
         return hit
     from scipy import linalg
 
-    s = _soe_rates(window, horizon, per_decade)
+    r = np.exp(-_soe_rates(window, horizon, per_decade))
+    # the rates the recursion really runs with: r is rounded (1 - 2e-10 carries a relative error
+    # of ~5e-7 in its s), and r^j at j ~ 1e8 would feel it; fit and check with s = -log(r)
+    s = -np.log(r)
     jf, jc = _soe_grids(window, horizon)
     wf = gl_weight(alpha, jf)
     A = np.exp(-np.outer(jf - window, s)) / wf[:, None]
@@ -295,7 +309,7 @@ def soe_fit(alpha: float, window: int = SOE_WINDOW, horizon: int = SOE_HORIZON,
     c = c / norms
     approx = np.exp(-np.outer(jc - window, s)) @ c
     err = float(np.max(np.abs(approx / gl_weight(alpha, jc) - 1.0)))
-    out = (np.exp(-s), c, err)
+    out = (r, c, err)
     _SOE_CACHE[key] = out
     return out
 
@@ -318,12 +332,17 @@ class GLSOE(FractionalDerivative):
 
     With n0 = 64, J_max = 1e8 samples: m = 49 exponentials (rates from
     2e-10 to 0.78 per sample), O(n0 + m) work per step whatever k.
+    The fit's rates are the rounded r_i the recursion runs with (r_i = 1 - 2e-10
+    carries a relative error of ~5e-7 in its rate, which r_i^j at j ~ 1e8 feels).
 
     Error against gl-full: at most tol * h^-alpha * sum_{j>=n0} |w_j| * max |f|
     < tol * (n0 h)^-alpha / (alpha Gamma(1-alpha)) * max |f|, about 4e-7 max |f|
     at alpha = 0.81, h = 0.01; measured (tests/test_fractional.py, alpha 0.81,
-    after 1 s, relative to max |gl-full output|): below 1e-6 on decays
-    from e0, steps, ramps and sines at 100 Hz over 600 s and 1 kHz over 120 s.
+    after 1 s; max error / max |gl-full output| and / max |e|): 100 Hz over
+    600 s: decay from e0 1.2e-9 / 4.5e-10, step 1.5e-11 / 5e-10, ramp
+    6.4e-8 / 7.8e-10, sine 8.6e-10 / 9e-10; 1 kHz over 120 s: decay
+    7.2e-9 / 2.6e-9, step 3.2e-10 / 3.2e-9, ramp 1.1e-7 / 5.1e-9, sine
+    2.6e-9 / 2.7e-9.
     Rounding in the recursion is of order 1e-14 relative.
 
     Beyond the horizon (k > J_max = 1e8 samples: 11.6 days at 100 Hz, 27.8 h
@@ -466,6 +485,13 @@ class Oustaloup(FractionalDerivative):
     in magnitude inside the band; a signal's D^alpha is well approximated at
     times between about 1/w_h and 1/w_b after it starts. Caputo handling as
     for GL: the filter starts at rest and is fed e - e(0).
+
+    Measured against gl-full (tests/test_fractional.py signals, alpha 0.81,
+    defaults, after the first second; max error / max |gl-full output| and
+    / max |e|): 100 Hz over 600 s: decay from e0 7.8e-3 / 2.8e-3, step
+    0.28 / 8.9 (the step's first samples, above the band), ramp 0.39 /
+    4.8e-3, sine 5.7e-3 / 6.0e-3; 1 kHz over 120 s: decay 5.9e-3 / 2.1e-3,
+    step 0.96 / 9.5, ramp 8.0e-2 / 3.6e-3, sine 1.0e-2 / 1.1e-2.
     """
 
     method = "oustaloup"
@@ -512,6 +538,27 @@ class Oustaloup(FractionalDerivative):
 
 
 _CLASSES = {"gl-soe": GLSOE, "gl-full": GLFull, "gl-short": GLShort, "oustaloup": Oustaloup}
+
+
+def operator_summary(settings, h: float) -> str:
+    """One line naming the D^alpha operator a controller's settings select (for a run's metadata,
+    metrics and reports): e.g. "gl-soe (window 64, 49 exponentials, fit checked to 1e+08 samples)";
+    "none" for a controller without a fractional term. Pure: builds nothing."""
+    get = settings.get if hasattr(settings, "get") else (lambda k, d=None: getattr(settings, k, d))
+    method = get("fractional_method")
+    if method is None:
+        return "none"
+    if method == "gl-soe":
+        window, horizon = int(get("fractional_window", SOE_WINDOW)), int(get("fractional_horizon", SOE_HORIZON))
+        m = _soe_rates(window, horizon, SOE_PER_DECADE).size
+        return (f"gl-soe (exact window {window} samples, {m} exponentials, weight fit checked to "
+                f"{SOE_TOLERANCE:g} over {horizon:.3g} samples = {horizon * h:.3g} s)")
+    if method == "gl-short":
+        return f"gl-short (memory {get('fractional_memory'):g} s)"
+    if method == "oustaloup":
+        return (f"oustaloup (band {get('oustaloup_low'):g}-{get('oustaloup_high'):g} rad/s, "
+                f"order {get('oustaloup_order')})")
+    return str(method)
 
 
 def make_fractional(method: str, alpha: float, h: float, dim: int = 2, **options) -> FractionalDerivative:

@@ -407,6 +407,18 @@ class ProcessTransport:
             self.bus.shutdown()
 
 
+def _fractional_operator(scenario: Scenario) -> str:
+    """The D^alpha operator the scenario's controller uses, as one line (controller.fractional)."""
+    from controller.fractional import operator_summary
+    from controller.settings import SCHEMAS
+
+    try:
+        settings = SCHEMAS[scenario.controller_name].parse(scenario.controller_settings)
+    except Exception:  # a plugin's schema the runner cannot read: the run still records
+        return "unknown"
+    return operator_summary(settings, scenario.control_period)
+
+
 def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_process: bool = False,
                  gcs: str | None = None, record: bool = True, progress: bool = False,
                  report: bool = False, mode: str | None = None, external_pose_url: str | None = None) -> RunResult:
@@ -452,6 +464,7 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
         if recorder is not None:
             recorder.add_metadata("scenario", {"path": str(scenario.path), "name": scenario.name, "toml": scenario.text})
             recorder.add_metadata("run", {"version": package_version(), "controller": scenario.controller_name,
+                                          "fractional_operator": _fractional_operator(scenario),
                                           "bus": "in-process" if in_process else bus, "mode": mode,
                                           "transport": transport_name, "fmu_sha256": sim.plant.fmu_sha256,
                                           "dbc_sha256": dbc_sha256(), "schema_version": "1",

@@ -404,6 +404,8 @@ def compute_metrics(run: Run, *, transient_s: float = 10.0, recovery_band_m: flo
         "transient_s": float(transient_s),
         "recovery_band_m": float(recovery_band_m),
         "controller": run.metadata.get("run", {}).get("controller"),
+        # the D^alpha implementation (hil.runner; None in a file recorded before it was written)
+        "fractional_operator": run.metadata.get("run", {}).get("fractional_operator"),
         "samples": int(e.size),
         "position_rmse_m": _num(_rms(e)),
         "position_max_m": _num(e.max()) if e.size else None,

@@ -246,6 +246,10 @@ def _comparison_table(labels: list[str], metrics: list[Mapping[str, Any]]) -> st
     head = "".join(f"<th>{html.escape(lb)}</th>" for lb in labels)
     rows = ["<tr><th>controller</th><td class=u></td>"
             + "".join(f"<td>{html.escape(format_number(m.get('controller')))}</td>" for m in metrics) + "</tr>"]
+    if any(m.get("fractional_operator") not in (None, "none") for m in metrics):
+        rows.append("<tr><th>D^alpha operator</th><td class=u></td>"
+                    + "".join(f"<td>{html.escape(str(m.get('fractional_operator') or '-'))}</td>" for m in metrics)
+                    + "</tr>")
     for name, lower_is_better in COMPARED_METRICS:
         values = [metric_value(m, name) for m in metrics]
         if all(v is None for v in values):
