@@ -111,9 +111,13 @@ def load_study(path: str | Path) -> Study:
         keys, values = sw.get("keys"), sw.get("values")
         if not isinstance(keys, list) or not keys or not all(isinstance(k, str) and k.count(".") == 1 for k in keys):
             raise _err(p, f"{where}.keys", keys, 'must be a list of "section.key" names, e.g. ["controller.k2"]')
-        if not isinstance(values, list) or not values or not all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
-            raise _err(p, f"{where}.values", values, "must be a non-empty list of numbers")
+        if not isinstance(values, list) or not values or not (
+                all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+                or all(isinstance(v, str) and v for v in values)):
+            raise _err(p, f"{where}.values", values,
+                       "must be a non-empty list of numbers, or of names (e.g. fractional_method)")
+        if "always" in sw and not isinstance(sw["always"], bool):
+            raise _err(p, f"{where}.always", sw["always"], "must be true or false")
         for v in values:  # each value must make a valid scenario for the subject
             try:
                 with_value(controller_variant(data, compare[0]), keys, v, path=str(p))
@@ -175,6 +179,11 @@ def with_value(data: dict[str, Any], keys: list[str], value: float, *, path: str
         sec, name = key.split(".")
         out.setdefault(sec, {})[name] = value
     return parse_scenario(out, path=path, text=_dumps(out))
+
+
+def _fmt(value: Any) -> str:
+    """A sweep value in names and progress lines: numbers as %g, names as they are."""
+    return f"{value:g}" if isinstance(value, (int, float)) and not isinstance(value, bool) else str(value)
 
 
 def _dumps(data: dict[str, Any]) -> str:
@@ -306,12 +315,48 @@ def _pool_map(tasks: list[dict[str, Any]], jobs: int, label: str) -> list[dict[s
                              "wall_time_s": None, "metrics": None}
                     results[i] = r
                     what = f"{r['study']} {r['controller']}" + (
-                        f" {r['sweep_keys']}={r['value']:g}" if r.get("sweep") is not None else "")
+                        f" {r['sweep_keys']}={_fmt(r['value'])}" if r.get("sweep") is not None else "")
                     status = "ok" if r["ok"] else f"FAILED: {r['error']}"
                     progress.advance(f"{what}: {status} ({r['wall_time_s']:.1f} s)" if r["wall_time_s"] else f"{what}: {status}")
     finally:
         progress.close()
     return [r for r in results if r is not None]
+
+
+# ------------------------------------------------------------------ what the figures rest on
+
+def rests_on(control_period: float = 0.01) -> list[str]:
+    """The approximations and tolerances a verdict's figures rest on, with the values in force
+    (controller defaults, the DBC's scalings, the rule's thresholds), for the report."""
+    from controller.fractional import operator_summary
+    from controller.settings import SCHEMAS
+    from hil.frames import FrameCodec
+    from logs.paper_report import DEFAULT_THRESHOLDS as TH
+
+    d = SCHEMAS["fo-sta-ac"].defaults()
+    db = FrameCodec().db
+    tq = db.get_message_by_name("TorqueCommand").get_signal_by_name("tau_L").scale
+    om = db.get_message_by_name("WheelFeedback").get_signal_by_name("omega_L").scale
+    r, track = d["r"], d["L"]
+    return [
+        f"D^alpha: {operator_summary(d, control_period)}; the Grunwald-Letnikov sum itself is first order in h "
+        f"(h = {control_period:g} s). Each fractional study's operator sensitivity gives the verdict with the exact "
+        "sum (gl-full), the default (gl-soe), the 10 s short memory (gl-short) and Oustaloup's filter.",
+        f"Switching laws: s_hat = s / max(|s|, eps) with eps = {d['eps']:g} (errata 7), in -k1 |s|^mu s_hat "
+        f"(mu = {d['mu']:g}) and the integrator's -k2 s_hat; no sign smoothing by default (boundary_layer = "
+        f"{str(d['boundary_layer']).lower()}; with it on, s / max(|s|, {d['boundary_width']:g})). With so small "
+        "an eps the law is the discontinuous one: FO-STA-AC settles into a period-2 chattering at the control "
+        "rate (controller/inner.py), which the steady-state errors include; the torque total variation "
+        "of each study measures it.",
+        f"Steady state: every RMSE_ss and max_ss leaves out the first {TH['transient_s']:g} s and, after each jump "
+        f"of the reference, min({TH['transient_s']:g} s, half the time to the next jump); \"lower error\" needs "
+        f"an RMSE_ss lower by more than {TH['rmse_margin'] * 100:.0f} % and a max_ss not worse by more than "
+        f"{TH['max_tolerance'] * 100:.0f} %.",
+        f"CAN quantisation: torques are sent in steps of {tq:g} N m and wheel speeds in steps of {om:g} rad/s "
+        f"(hil/ddmr.dbc): v and w as the controller sees them move in steps of r {om:g} / 2 = {r * om / 2:.3g} m/s "
+        f"and r {om:g} / L = {r * om / track:.3g} rad/s (r = {r:g} m, L = {track:g} m).",
+        "Pose: MAVLink ODOMETRY carries positions as float32 (about 2.4e-7 m resolution at 2 m from the origin).",
+    ]
 
 
 # ------------------------------------------------------------------ the whole command
@@ -322,7 +367,9 @@ def run_studies(studies: list[Study], out_dir: str | Path, *, jobs: int | None =
     """Run, judge and report every study; returns (evaluated studies, names of failed runs).
 
     sensitivity: "auto" runs a study's sweeps when its verdict is not
-    "holds", "all" always, "none" never.
+    "holds" (and a sweep marked ``always = true`` whatever the verdict: the
+    operator sensitivity, which says what a verdict rests on), "all" every
+    sweep, "none" none.
     """
     from logs.paper_report import judge_study, study_thresholds, write_paper_report
 
@@ -366,12 +413,14 @@ def run_studies(studies: list[Study], out_dir: str | Path, *, jobs: int | None =
     # sensitivity studies, in-process
     sweep_tasks = []
     for st, entry in zip(studies, evaluated):
-        wanted = sensitivity == "all" or (sensitivity == "auto" and entry["judgement"]["verdict"] != "holds")
-        if not wanted or not st.sensitivity:
+        not_holding = entry["judgement"]["verdict"] != "holds"
+        sweeps = [sw for sw in st.sensitivity
+                  if sensitivity == "all" or (sensitivity == "auto" and (not_holding or sw.get("always")))]
+        if not sweeps:
             continue
         entry["sensitivity"] = []
         th = study_thresholds(st.verdict)
-        for i, sw in enumerate(st.sensitivity):
+        for i, sw in enumerate(sweeps):
             label = sw.get("label") or ", ".join(sw["keys"])
             entry["sensitivity"].append({"label": label, "keys": sw["keys"], "values": sw["values"],
                                          "why": sw.get("why", ""), "paper_value": _value_in(st.scenario, sw["keys"][0]),
@@ -395,7 +444,7 @@ def run_studies(studies: list[Study], out_dir: str | Path, *, jobs: int | None =
                     for key in sw["keys"]:
                         sec, name = key.split(".")
                         data.setdefault(sec, {})[name] = v
-                    safe = re.sub(r"[^A-Za-z0-9_.-]", "_", f"{'+'.join(sw['keys'])}={v:g}")
+                    safe = re.sub(r"[^A-Za-z0-9_.-]", "_", f"{'+'.join(sw['keys'])}={_fmt(v)}")
                     sweep_tasks.append({"study": st.id, "controller": c, "data": data, "path": str(st.path),
                                         "out_dir": str(out / st.name / "sensitivity" / safe / c), "in_process": True,
                                         "thresholds": th, "value": v, "sweep": label, "sweep_index": i,
@@ -423,7 +472,7 @@ def run_studies(studies: list[Study], out_dir: str | Path, *, jobs: int | None =
                 if all(c in by_ctrl for c in st.compare):
                     sw["verdicts"][repr(v)] = judge_study(st.verdict, st.compare, by_ctrl)
 
-    failed = [f"{r['study']} {r['controller']}" + (f" ({r['sweep_keys']} = {r['value']:g})" if r.get("sweep") else "")
+    failed = [f"{r['study']} {r['controller']}" + (f" ({r['sweep_keys']} = {_fmt(r['value'])})" if r.get("sweep") else "")
               + f": {r['error']}" for r in results + sweep_results if not r["ok"]]
     wall = time.monotonic() - t_start
     main_runs = [r for r in results if r["ok"]]
@@ -436,6 +485,7 @@ def run_studies(studies: list[Study], out_dir: str | Path, *, jobs: int | None =
         "wall_time_s": round(wall, 2), "wall_time_studies_s": round(t_main, 2),
         "run_wall_time_sum_s": round(sum(r["wall_time_s"] or 0.0 for r in main_runs), 2),
         "failed_runs": failed,
+        "rests_on": rests_on(studies[0].scenario.control_period if studies else 0.01),
         "notes": [
             "Sensitivity runs are in-process: hil.runner's in-process transport calls the same controller node "
             "through the same CAN frame and MAVLink pose encodings, in lockstep, and gives bit-identical torques "

@@ -352,11 +352,14 @@ def _plot_sweep(sweep: Mapping[str, Any]) -> str | None:
     fig = Figure(figsize=(9.5, 3.4), layout="constrained")
     axes = [fig.add_subplot(1, 2, i + 1) for i in range(2)]
     drawn = False
+    values = list(dict.fromkeys(p["value"] for p in sweep["points"]))
+    named = any(isinstance(v, str) for v in values)  # e.g. fractional_method: one tick per name
+    position = {v: i for i, v in enumerate(values)}
     for i, c in enumerate(controllers):
         pts = [p for p in sweep["points"] if p["controller"] == c and p.get("metrics")]
         if not pts:
             continue
-        xs = [p["value"] for p in pts]
+        xs = [position[p["value"]] if named else p["value"] for p in pts]
         for ax, key in zip(axes, ("position_rmse_ss_m", "position_max_ss_m")):
             ys = [(metric_value(p["metrics"], key) or float("nan")) * 1000 for p in pts]
             ax.plot(xs, ys, "o-", color=f"C{i}", label=c)
@@ -364,8 +367,11 @@ def _plot_sweep(sweep: Mapping[str, Any]) -> str | None:
     if not drawn:
         return None
     for ax, title in zip(axes, ("steady-state RMSE [mm]", "steady-state max error [mm]")):
-        if sweep.get("paper_value") is not None:
-            ax.axvline(sweep["paper_value"], color="0.5", linestyle=":", linewidth=1)
+        paper = sweep.get("paper_value")
+        if paper is not None and (not named or paper in position):
+            ax.axvline(position[paper] if named else paper, color="0.5", linestyle=":", linewidth=1)
+        if named:
+            ax.set_xticks(range(len(values)), [str(v) for v in values], fontsize=8)
         ax.set_xlabel(" = ".join(k.split(".", 1)[-1] for k in sweep["keys"]))
         ax.set_title(title, fontsize=10)
         ax.set_yscale("log")
@@ -390,7 +396,7 @@ def _sweep_section(study: Mapping[str, Any], sweep: Mapping[str, Any]) -> str:
             cells.append(f"<td>{_mm(p['metrics']['position_rmse_ss_m']) if p['metrics'].get('position_rmse_ss_m') is not None else '-'}</td>"
                          f"<td>{_mm(p['metrics']['position_max_ss_m']) if p['metrics'].get('position_max_ss_m') is not None else '-'}</td>")
         verdict = sweep.get("verdicts", {}).get(repr(v))
-        mark = " (paper)" if sweep.get("paper_value") == v else ""
+        mark = (" (default)" if isinstance(v, str) else " (paper)") if sweep.get("paper_value") == v else ""
         rows.append(f"<tr><th>{html.escape(format_number(v))}{mark}</th>{''.join(cells)}"
                     f"<td>{_badge(verdict['verdict']) if verdict else '-'}</td></tr>")
     png = _plot_sweep(sweep)
@@ -456,11 +462,12 @@ def _study_section(study: Mapping[str, Any], base: Path) -> str:
     for c, r in study["runs"].items():
         mcap = r.get("mcap")
         rel = html.escape(_relative(mcap, base))
+        op = (r.get("metrics") or {}).get("fractional_operator") or "-"
         run_rows.append(f"<tr><th>{html.escape(c)}</th><td>{'ok' if r['ok'] else 'FAILED: ' + html.escape(str(r.get('error')))}</td>"
                         f"<td>{html.escape(r.get('transport', ''))}</td><td>{format_number(r.get('wall_time_s'))}</td>"
-                        f"<td><code>{rel}</code></td></tr>")
+                        f"<td>{html.escape(str(op))}</td><td><code>{rel}</code></td></tr>")
     parts.append("<table><thead><tr><th>controller</th><th>run</th><th>transport</th><th>wall time [s]</th>"
-                 f"<th>recording</th></tr></thead><tbody>{''.join(run_rows)}</tbody></table>")
+                 f"<th>D^alpha operator</th><th>recording</th></tr></thead><tbody>{''.join(run_rows)}</tbody></table>")
     ok = [(c, r) for c, r in study["runs"].items() if r["ok"] and r.get("metrics")]
     if ok:
         metrics = [r["metrics"] for _, r in ok]
@@ -550,6 +557,10 @@ def write_paper_report(studies: Sequence[Mapping[str, Any]], out_dir: str | Path
         "<table><thead><tr><th>study</th><th>claim</th><th>compared</th><th>verdict</th></tr></thead>"
         f"<tbody>{''.join(rows)}</tbody></table>",
         *(_study_section(s, out) for s in studies),
+        *(["<h2>What these figures rest on</h2><p>Approximations and tolerances that the verdicts' figures "
+           "depend on, with the values in force:</p><ul>"
+           + "".join(f"<li>{html.escape(str(x))}</li>" for x in meta["rests_on"]) + "</ul>"]
+          if meta.get("rests_on") else []),
         "<h2>Verdict rule</h2>", f"<pre>{html.escape(RULE_TEXT)}</pre>",
         "<p>Default thresholds: " + ", ".join(f"<code>{k} = {v:g}</code>" for k, v in DEFAULT_THRESHOLDS.items())
         + " (a study may override them in its <code>[scenario.verdict]</code> table; the values used are in "
