@@ -238,7 +238,8 @@ class GLShort(FractionalDerivative):
 SOE_WINDOW = 64            # exact local window n0 (samples)
 SOE_HORIZON = 1e8          # J_max: the fit is checked on n0 <= j <= J_max (samples)
 SOE_PER_DECADE = 5         # exponentials per decade of rate
-SOE_RATE_SPAN = (0.02, 50.0)  # rates s_i from SOE_RATE_SPAN[0] / J_max to SOE_RATE_SPAN[1] / n0
+SOE_RATE_SPAN = (0.3, 50.0)  # rates s_i from SOE_RATE_SPAN[0] / J_max to SOE_RATE_SPAN[1] / n0
+SOE_BEYOND = 10.0          # beyond J_max (checked up to 1e5 J_max): |fitted w_j| <= SOE_BEYOND |w_j|
 SOE_TOLERANCE = 1e-6       # max |fitted w_j / w_j - 1| over [n0, J_max], checked at construction
 
 
@@ -280,14 +281,15 @@ def soe_fit(alpha: float, window: int = SOE_WINDOW, horizon: int = SOE_HORIZON,
     (The coefficients of the recursion in :class:`GLSOE` are these c_i: the
     r_i^n0 of the issue's form w_j = sum c'_i r_i^j is folded into c_i.)
     Rates r_i = exp(-s_i), s_i log-spaced, ``per_decade`` a decade, from
-    0.02 / J_max to 50 / n0: they depend on (n0, J_max) only, not on alpha,
+    0.3 / J_max to 50 / n0: they depend on (n0, J_max) only, not on alpha,
     so the recursion states of one alpha serve every alpha (``rebuilt``).
     The c_i solve a relative-error linear least-squares problem
     (scipy.linalg.lstsq, columns scaled to unit norm: the relative rows span
     16 decades) on the exact weights :func:`gl_weight` at every j from n0 to
     8 n0 and 1500 log-spaced j up to J_max. Returns (r, c, err), err the max
     relative error of the fitted weights on a denser grid (every j up to
-    40 n0, 10000 log-spaced j up to J_max). Cached per (alpha, n0, J_max,
+    40 n0, 10000 log-spaced j up to J_max), or inf if beyond J_max (to 1e5
+    J_max) a fitted weight exceeds SOE_BEYOND = 10 times the true one. Cached per (alpha, n0, J_max,
     per_decade); ~0.1 s the first time (more on a loaded machine: the
     lstsq runs on the multithreaded BLAS; the per-step sums never do).
     """
@@ -298,8 +300,8 @@ def soe_fit(alpha: float, window: int = SOE_WINDOW, horizon: int = SOE_HORIZON,
     from scipy import linalg
 
     r = np.exp(-_soe_rates(window, horizon, per_decade))
-    # the rates the recursion really runs with: r is rounded (1 - 2e-10 carries a relative error
-    # of ~5e-7 in its s), and r^j at j ~ 1e8 would feel it; fit and check with s = -log(r)
+    # the rates the recursion really runs with: r is rounded (1 - 3e-9 carries a relative error
+    # of ~4e-8 in its s), and r^j at j ~ 1e8 would feel it; fit and check with s = -log(r)
     s = -np.log(r)
     jf, jc = _soe_grids(window, horizon)
     wf = gl_weight(alpha, jf)
@@ -309,6 +311,14 @@ def soe_fit(alpha: float, window: int = SOE_WINDOW, horizon: int = SOE_HORIZON,
     c = c / norms
     approx = np.exp(-np.outer(jc - window, s)) @ c
     err = float(np.max(np.abs(approx / gl_weight(alpha, jc) - 1.0)))
+    # beyond the horizon the fit must not grow: there |fitted w_j| <= SOE_BEYOND |w_j|, so the
+    # error from samples older than J_max is at most (1 + SOE_BEYOND) x the short-memory bound
+    # of a memory J_max h (a slowest rate of 0.02 / J_max instead of 0.3 / J_max gave 7e8 x
+    # and a summed weight error of 1.4 beyond J_max at alpha 0.81)
+    jb = np.geomspace(horizon, 1e5 * horizon, 2000)
+    beyond = np.exp(-np.outer(jb - window, s)) @ c / gl_weight(alpha, jb)
+    if not np.all(np.abs(beyond) <= SOE_BEYOND):
+        err = max(err, float("inf"))
     out = (r, c, err)
     _SOE_CACHE[key] = out
     return out
@@ -325,15 +335,15 @@ class GLSOE(FractionalDerivative):
     - history, j >= n0: the weights are fitted by m exponentials,
       w_j ~= sum_i c_i r_i^(j - n0) (:func:`soe_fit`, relative error at most
       ``tol`` = 1e-6 for every j in [n0, J_max], checked at construction:
-      measured 1e-8 .. 1.3e-7 over alpha in [0.02, 0.99]), so that
+      measured 1e-8 .. 1e-7 over alpha in [0.02, 0.99]), so that
       H_k = sum_i c_i S_i with S_i <- r_i S_i + f_{k-n0} fed each step with
       the sample leaving the window. Given the fitted weights this is exact:
       the only approximation is the weight fit.
 
-    With n0 = 64, J_max = 1e8 samples: m = 49 exponentials (rates from
-    2e-10 to 0.78 per sample), O(n0 + m) work per step whatever k.
-    The fit's rates are the rounded r_i the recursion runs with (r_i = 1 - 2e-10
-    carries a relative error of ~5e-7 in its rate, which r_i^j at j ~ 1e8 feels).
+    With n0 = 64, J_max = 1e8 samples: m = 44 exponentials (rates from
+    3e-9 to 0.78 per sample), O(n0 + m) work per step whatever k.
+    The fit's rates are the rounded r_i the recursion runs with (r_i = 1 - 3e-9
+    carries a relative error of ~4e-8 in its rate, which r_i^j at j ~ 1e8 feels).
 
     Error against gl-full: at most tol * h^-alpha * sum_{j>=n0} |w_j| * max |f|
     < tol * (n0 h)^-alpha / (alpha Gamma(1-alpha)) * max |f|, about 4e-7 max |f|
@@ -346,11 +356,15 @@ class GLSOE(FractionalDerivative):
     Rounding in the recursion is of order 1e-14 relative.
 
     Beyond the horizon (k > J_max = 1e8 samples: 11.6 days at 100 Hz, 27.8 h
-    at 1 kHz) the fit is not checked: the fitted weights keep decaying (the
-    slowest rate has an e-folding time of 50 J_max) but no longer follow
-    j^(-1-alpha); the error from samples older than J_max is then of the
-    short-memory kind, at most ~ 2 max|f| (J_max h)^-alpha / Gamma(1-alpha).
-    Set ``horizon`` (samples) higher for longer runs (~5 more exponentials a decade).
+    at 1 kHz) the fitted weights no longer follow j^(-1-alpha) but decay (the
+    slowest rate's e-folding is J_max / 0.3), and the constructor checks that
+    there (up to 1e5 J_max) they stay within 10 x the true weights (measured:
+    2.8 x at alpha 0.81, 7.3 x at 0.999): the error from samples older than
+    J_max is then of the short-memory kind, at most 11 max|f| (J_max h)^-alpha
+    / Gamma(1-alpha)
+    (measured: the summed weight error beyond J_max is 0.3-0.5 x the true
+    weights' sum there). Set ``horizon`` (samples) higher for longer runs
+    (~5 more exponentials a decade).
 
     ``rebuilt(alpha)`` (a ground station setting ALPHA mid-run) keeps the
     window and the states S_i (the rates do not depend on alpha) and refits
@@ -542,7 +556,7 @@ _CLASSES = {"gl-soe": GLSOE, "gl-full": GLFull, "gl-short": GLShort, "oustaloup"
 
 def operator_summary(settings, h: float) -> str:
     """One line naming the D^alpha operator a controller's settings select (for a run's metadata,
-    metrics and reports): e.g. "gl-soe (window 64, 49 exponentials, fit checked to 1e+08 samples)";
+    metrics and reports): e.g. "gl-soe (exact window 64 samples, 44 exponentials, ...)";
     "none" for a controller without a fractional term. Pure: builds nothing."""
     get = settings.get if hasattr(settings, "get") else (lambda k, d=None: getattr(settings, k, d))
     method = get("fractional_method")

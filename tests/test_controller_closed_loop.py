@@ -90,9 +90,10 @@ def circle_controller(name, **settings):
 @pytest.mark.parametrize("name", ["fo-sta-ac", "sta-ac", "smc-ac", "pi"])
 def test_tracks_default_circle_under_model_uncertainty(name):
     """Default circle from (2.2, -0.2, pi/2); plant with Coulomb friction and motor lag,
-    controller model at 0.8 x. Measured max error on [30, 60] s: fo-sta-ac 1.7 mm
-    (the residual comes from the short-memory tail of D^alpha of e - e(0), which
-    never decays: see controller/fractional.py), smc-ac 1.1 mm, sta-ac and pi < 0.1 mm."""
+    controller model at 0.8 x. Measured max error on [30, 60] s: fo-sta-ac 0.73 mm with
+    the default gl-soe (1.7 mm with gl-short's 10 s memory, whose tail of D^alpha of
+    e - e(0) never decays: see controller/fractional.py), smc-ac 1.1 mm, sta-ac and
+    pi < 0.1 mm."""
     hist = simulate(circle_controller(name), Plant(coulomb=True, lag=0.02), 60.0)
     err = position_error(hist)
     assert err[0] == pytest.approx(math.hypot(0.2, 0.2))

@@ -36,7 +36,7 @@ def make(name, **settings):
 
 PURE = {"projection": False, "freeze_on_saturation": False}
 DETERMINISM_CASES = [(n, {}) for n in NAMES] + [("fo-sta-ac", {"fractional_method": m}) for m in
-                                                ("gl-full", "oustaloup")] + \
+                                                ("gl-full", "gl-short", "oustaloup")] + \
     [(n, PURE) for n in ("fo-sta-ac", "sta-ac", "smc-ac")]
 
 

@@ -257,7 +257,9 @@ def test_closed_forms_match_quadrature():
 @pytest.mark.parametrize("alpha", [0.02, 0.3, 0.5, 0.81, 0.95, 0.99])
 def test_soe_weight_fit_meets_its_tolerance_everywhere(alpha):
     """The fitted weights against the exact ones at every j from n0 to 50 n0 and on a log grid
-    (not the fit's own grid) up to J_max. Measured: 1.1e-8 (alpha 0.02) .. 1.5e-7 (0.99)."""
+    (not the fit's own grid) up to J_max. Measured: 7.7e-9 (alpha 0.02) .. 9.7e-8 (0.99).
+    Beyond J_max they stay within 10 x the true weights (measured <= 6.3 x) and the summed error
+    there stays below twice the true weights' sum (the short-memory bound of a memory J_max h)."""
     op = GLSOE(alpha, 0.01, 1)
     r, c, err = soe_fit(alpha, op.window, op.horizon)
     assert err <= SOE_TOLERANCE and op.fit_error == err
@@ -265,6 +267,11 @@ def test_soe_weight_fit_meets_its_tolerance_everywhere(alpha):
                                   np.round(np.logspace(math.log10(op.window), math.log10(op.horizon), 7777))]))
     fitted = np.exp(np.outer(j - op.window, np.log(r))) @ c
     assert np.max(np.abs(fitted / gl_weight(alpha, j) - 1)) <= SOE_TOLERANCE
+    jb = np.geomspace(op.horizon, 1e4 * op.horizon, 5001)
+    fb, wb = np.exp(np.outer(jb - op.window, np.log(r))) @ c, gl_weight(alpha, jb)
+    assert np.max(np.abs(fb / wb)) <= 10.0
+    dj = np.gradient(jb)
+    assert np.sum(np.abs(fb - wb) * dj) <= 2.0 * np.sum(np.abs(wb) * dj)
     # the closed-form weights are the recursion's
     n = 20000
     np.testing.assert_allclose(gl_weight(alpha, np.arange(1, n)), gl_weights(alpha, n)[1:], rtol=1e-10)
