@@ -19,7 +19,7 @@ Four implementations behind one interface (``update(e) -> D^alpha e``,
 Measured against ``gl-full`` on the same samples (tests/test_fractional.py:
 decay from e0, step, ramp, sine; alpha 0.81; 100 Hz over 600 s and 1 kHz
 over 120 s; after the first second), worst case over the signals, of max
-|gl-full output| / of max |e|: gl-soe 1.1e-7 / 5.1e-9, gl-short (10 s)
+|gl-full output| / of max |e|: gl-soe 4.0e-8 / 2.1e-9, gl-short (10 s)
 4.6 / 5.6e-2, oustaloup 0.96 / 9.5 (a step, above its band; 1e-2 on the
 sine). The figures per signal and rate are in each class's docstring and
 the README.
@@ -187,7 +187,7 @@ class GLShort(FractionalDerivative):
     / max |e|): 100 Hz over 600 s: decay from e0 8.6e-2 / 3.1e-2, step
     7.4e-4 / 2.4e-2, ramp 4.6 / 5.6e-2, sine 2.6e-3 / 2.8e-3; 1 kHz over
     120 s: decay 7.7e-2 / 2.8e-2, step 2.1e-3 / 2.1e-2, ramp 0.93 / 4.2e-2,
-    sine 2.6e-3 / 2.8e-3. Hence not the default (gl-soe: <= 1.1e-7).
+    sine 2.6e-3 / 2.8e-3. Hence not the default (gl-soe: <= 4e-8).
     """
 
     method = "gl-short"
@@ -349,10 +349,10 @@ class GLSOE(FractionalDerivative):
     < tol * (n0 h)^-alpha / (alpha Gamma(1-alpha)) * max |f|, about 4e-7 max |f|
     at alpha = 0.81, h = 0.01; measured (tests/test_fractional.py, alpha 0.81,
     after 1 s; max error / max |gl-full output| and / max |e|): 100 Hz over
-    600 s: decay from e0 1.2e-9 / 4.5e-10, step 1.5e-11 / 5e-10, ramp
-    6.4e-8 / 7.8e-10, sine 8.6e-10 / 9e-10; 1 kHz over 120 s: decay
-    7.2e-9 / 2.6e-9, step 3.2e-10 / 3.2e-9, ramp 1.1e-7 / 5.1e-9, sine
-    2.6e-9 / 2.7e-9.
+    600 s: decay from e0 4.8e-10 / 1.7e-10, step 1e-11 / 3.3e-10, ramp
+    2.3e-8 / 2.8e-10, sine 4.5e-10 / 4.7e-10; 1 kHz over 120 s: decay
+    2.6e-9 / 9.4e-10, step 2.1e-10 / 2.1e-9, ramp 4.0e-8 / 1.8e-9, sine
+    8.2e-10 / 8.5e-10.
     Rounding in the recursion is of order 1e-14 relative.
 
     Beyond the horizon (k > J_max = 1e8 samples: 11.6 days at 100 Hz, 27.8 h

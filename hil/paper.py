@@ -6,7 +6,10 @@ as its own process on a fresh channel of the default bus, recorded), in
 parallel on a process pool. The verdict of each claim comes from the
 recorded figures by the rule of ``logs.paper_report`` (stated in its
 docstring and in the report). Where a claim does not hold, the sensitivity
-studies the TOML lists (``[[scenario.sensitivity]]``) run in-process: the
+studies the TOML lists (``[[scenario.sensitivity]]``) run in-process (and a
+sweep marked ``always = true`` runs whatever the verdict: the operator
+sensitivity, values named rather than numbers, which says whether a verdict
+rests on the approximation of D^alpha): the
 in-process transport calls the same controller node through the same CAN
 frame and MAVLink encodings in lockstep, so it gives bit-identical torques
 and states (hil.runner), only faster.
@@ -511,7 +514,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--in-process", action="store_true", help="call the controllers in-process (same numbers, faster)")
     p.add_argument("--only", action="append", metavar="STUDY", help="run only this study (id like 6.3, or name); repeatable")
     p.add_argument("--sensitivity", choices=("auto", "all", "none"), default="auto",
-                   help="sensitivity studies: where a claim does not hold (auto, default), always, or never")
+                   help="sensitivity studies: where a claim does not hold, plus the sweeps marked always (auto, "
+                        "default), every sweep (all), or none")
     p.add_argument("--keep-sensitivity-logs", action="store_true", help="keep the sensitivity runs' MCAP files")
     p.add_argument("--studies", default=str(STUDIES_DIR), help=argparse.SUPPRESS)
     p.set_defaults(handler=run)

@@ -9,10 +9,10 @@ for these signals e(0) = 0 so Caputo = GL). Tolerances:
   (band [1e-3, 1e2] rad/s, N = 5, h = 0.01) the measured relative error on
   t in [1, 10] s is below 1.2 %; asserted < 3 %.
 - gl-soe (the default): the same GL sum as gl-full with the history's weights
-  fitted by exponentials to a relative 1e-6 (measured <= 1.6e-7): against the
+  fitted by exponentials to a relative 1e-6 (measured <= 1e-7): against the
   exact values it has gl-full's O(h) error; against gl-full, on the four
   long-run signals (decay from e0, step, ramp, sine) at 100 Hz over 600 s and
-  1 kHz over 120 s, at most 1.1e-7 of max |gl-full output| and 5e-9 of max |e|
+  1 kHz over 120 s, at most 4e-8 of max |gl-full output| and 2.1e-9 of max |e|
   (asserted: 1e-4, the goal of issue 12). gl-short with a 10 s memory misses
   that bound by ~3 orders of magnitude on the decay from e0 (pinned below).
 """
@@ -326,9 +326,9 @@ def operator_errors(op, h: float, n: int, alpha: float) -> dict[str, tuple[float
 def test_soe_matches_full_memory_over_long_runs(h, duration):
     """gl-soe against full-memory GL on the same samples, after the first second, at 100 Hz over
     600 s and 1 kHz over 120 s. Scale: max |gl-full output| after 1 s, and max |e|. Measured
-    (alpha 0.81; of max |output| / of max |e|): 100 Hz decay 1.2e-9 / 4.5e-10, step 1.5e-11 / 5e-10,
-    ramp 6.4e-8 / 7.8e-10, sine 8.6e-10 / 9e-10; 1 kHz decay 7.2e-9 / 2.6e-9, step 3.2e-10 / 3.2e-9,
-    ramp 1.1e-7 / 5.1e-9, sine 2.6e-9 / 2.7e-9. The goal of issue 12, 1e-4, is asserted."""
+    (alpha 0.81; of max |output| / of max |e|): 100 Hz decay 4.8e-10 / 1.7e-10, step 1e-11 / 3.3e-10,
+    ramp 2.3e-8 / 2.8e-10, sine 4.5e-10 / 4.7e-10; 1 kHz decay 2.6e-9 / 9.4e-10, step 2.1e-10 /
+    2.1e-9, ramp 4.0e-8 / 1.8e-9, sine 8.2e-10 / 8.5e-10. The goal of issue 12, 1e-4, is asserted."""
     alpha = 0.81
     n = int(round(duration / h)) + 1
     errs = operator_errors(GLSOE(alpha, h, 4), h, n, alpha)

@@ -222,7 +222,9 @@ def test_sensitivity_runs_in_process_and_repeats_the_study_at_its_own_value(tmp_
     """A noise sweep of 6.4b (15 s): the point at the study's own sigma gives the main run's figures
     exactly, no noise gives less error, and the sweep's logs are not kept."""
     def edit(d):
-        d["scenario"]["sensitivity"][0]["values"] = [0.0, 0.05]
+        d["scenario"]["sensitivity"] = [dict(next(sw for sw in d["scenario"]["sensitivity"]
+                                                 if sw["keys"] == ["noise.sigma_v", "noise.sigma_w"]),
+                                             values=[0.0, 0.05])]
 
     study, sweep = _one_sweep(tmp_path, "6_4b_sensor_noise.toml", edit)
     assert sweep["paper_value"] == 0.05
@@ -280,3 +282,24 @@ def test_bad_input_names_the_key(tmp_path):
     (tmp_path / "6_9_x.toml").write_text('[scenario]\nclaim = "x."\ncompare = ["nope"]\n')
     with pytest.raises(ScenarioError, match="scenario.compare"):
         load_studies(tmp_path)
+
+
+def test_operator_sensitivity_names_its_values_and_runs_whatever_the_verdict(tmp_path):
+    """6.1's operator sweep (15 s) with gl-full and gl-soe: named values, the default marked as the
+    study's own value, both operators within a few micrometres of each other (gl-soe is within 1e-7
+    of gl-full on D^alpha), and each run's metrics name the operator it used."""
+    def edit(d):
+        (sw,) = [sw for sw in d["scenario"]["sensitivity"] if sw["keys"] == ["controller.fractional_method"]]
+        assert sw["always"] is True
+        d["scenario"]["sensitivity"] = [dict(sw, values=["gl-full", "gl-soe"])]
+
+    study, sweep = _one_sweep(tmp_path, "6_1_model_uncertainty.toml", edit)
+    assert sweep["paper_value"] == "gl-soe"
+    fo = {p["value"]: p["metrics"] for p in sweep["points"] if p["controller"] == "fo-sta-ac"}
+    assert fo["gl-full"]["fractional_operator"] == "gl-full"
+    assert fo["gl-soe"]["fractional_operator"].startswith("gl-soe (exact window 64 samples")
+    assert study["runs"]["fo-sta-ac"]["metrics"]["fractional_operator"] == fo["gl-soe"]["fractional_operator"]
+    assert abs(fo["gl-full"]["position_rmse_ss_m"] - fo["gl-soe"]["position_rmse_ss_m"]) < 5e-6
+    assert set(sweep["verdicts"]) == {"'gl-full'", "'gl-soe'"}
+    page = (tmp_path / "out" / "report.html").read_text()
+    assert "gl-soe (default)" in page and "What these figures rest on" in page
