@@ -7,7 +7,7 @@ draining of every datagram, optional MAVLink 2 signing, per-type counters and
 a hook that sees every message in both directions (for the MCAP log).
 
 Connection strings are pymavlink's: ``udpout:HOST:PORT`` (send to HOST:PORT,
-answers come back to our ephemeral port), ``udpin:HOST:PORT`` / ``udp:`` (bind
+answers come back to our ephemeral port, bound to 127.0.0.1 when HOST is loopback), ``udpin:HOST:PORT`` / ``udp:`` (bind
 HOST:PORT, answer whoever sent last; port 0 picks a free port, read it back
 from ``local_address``), ``tcp:HOST:PORT`` (client), ``tcpin:HOST:PORT``
 (server), or a serial device path ``/dev/...`` (a telemetry radio).
@@ -141,6 +141,15 @@ class MavlinkEndpoint:
         self._lock = threading.RLock()
         self._closed = False
         self._conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
+        if self.scheme == "udpout" and _is_loopback(self.host):
+            # pymavlink leaves a udpout socket unbound, so its first send binds it to
+            # 0.0.0.0: anyone reaching this machine's network address could then send
+            # it commands. Bound to loopback, it hears only local peers.
+            try:
+                self._conn.port.bind(("127.0.0.1", 0))
+            except OSError:
+                self._conn.close()
+                raise
         # Force the MAVLink 2 "common" codec: mavutil's own choice depends on
         # global state (MAVLINK20 at import, set_dialect calls by others).
         self._conn.mav = mavlink2.MAVLink(self._conn, srcSystem=sysid, srcComponent=compid)
