@@ -41,7 +41,8 @@
 #if !defined(WIRE_FRAME_SIZE) || !defined(WIRE_MAX_FRAMES_PER_RECORD) || !defined(WIRE_MAGIC_BYTES) ||   \
     !defined(WIRE_VERSION) || !defined(WIRE_HELLO_SIZE) || !defined(WIRE_WELCOME_SIZE) ||                \
     !defined(WIRE_STAMP_SIZE) || !defined(WIRE_HELLO_ECHO_OWN) || !defined(WIRE_HELLO_SEND_ONLY) ||      \
-    !defined(WIRE_SOCKET_BUFFER) ||                                                                       \
+    !defined(WIRE_SOCKET_BUFFER) || !defined(WIRE_HELLO_PEERS) || !defined(WIRE_HELLO_CLAIM) ||          \
+    !defined(WIRE_NAME_SIZE) || !defined(WIRE_PEER_SIZE) || !defined(WIRE_PEER_MAGIC_BYTES) ||            \
     !defined(WIRE_LISTEN_BACKLOG) || !defined(WIRE_EXIT_RETRY_MS)
 #error "build with hil/canbus/broker_build.py: the wire constants (WIRE_*) come from broker.py"
 #endif
@@ -49,13 +50,18 @@
 #define FRAME_SIZE WIRE_FRAME_SIZE
 #define MAX_RECORD (WIRE_FRAME_SIZE * WIRE_MAX_FRAMES_PER_RECORD)
 static const unsigned char MAGIC[] = {WIRE_MAGIC_BYTES};
+static const unsigned char PEER_MAGIC[] = {WIRE_PEER_MAGIC_BYTES};
 #define MAGIC_SIZE 8
+#define NAME_SIZE WIRE_NAME_SIZE
 
 /* The layouts packed below; broker_build.py refuses to build if broker.py's differ. */
 _Static_assert(sizeof MAGIC == MAGIC_SIZE, "MAGIC is 8 bytes (HELLO/WELCOME '8s')");
 _Static_assert(WIRE_HELLO_SIZE == MAGIC_SIZE + 2 + 1, "HELLO is <8sHB: magic, version, flags");
 _Static_assert(WIRE_WELCOME_SIZE == MAGIC_SIZE + 2 + 2 + 4, "WELCOME is <8sHHI: magic, version, node id, pid");
 _Static_assert(WIRE_STAMP_SIZE == 8 + 2, "STAMP is <dH: timestamp, origin");
+_Static_assert(sizeof PEER_MAGIC == MAGIC_SIZE, "PEER_MAGIC is 8 bytes (PEER '8s')");
+_Static_assert(WIRE_NAME_SIZE == 32, "HELLO_NAME is <32s");
+_Static_assert(WIRE_PEER_SIZE == MAGIC_SIZE + 2 + 4 + NAME_SIZE, "PEER is <8sHI32s: magic, node id, pid, name");
 _Static_assert(WIRE_FRAME_SIZE == 8 + 2 + 1 + 1 + 4 + 64, "FRAME is <dHBBI64s");
 _Static_assert(sizeof(double) == 8, "the bus time is an IEEE 754 binary64 ('d')");
 
@@ -70,6 +76,10 @@ struct node {
     bool joined;    /* HELLO received, WELCOME sent */
     bool can_write; /* false once a send failed with EPIPE: keep reading until EOF */
     bool pending;   /* a record that did not fit in its socket buffer is parked in pending_buf */
+    bool claim;     /* HELLO_CLAIM: the name is exclusive on the channel */
+    bool peers;     /* HELLO_PEERS: send it a PEER record for each node */
+    uint32_t pid;   /* SO_PEERCRED at accept (0 if unknown) */
+    unsigned char name[NAME_SIZE]; /* HELLO_NAME, NUL padded */
     size_t pending_len;
     unsigned char *pending_buf; /* MAX_RECORD bytes, allocated the first time the node is congested */
 };
@@ -218,6 +228,9 @@ static int accept_all(void) {
         int size = WIRE_SOCKET_BUFFER;
         (void)setsockopt(fd, SOL_SOCKET, SO_SNDBUF, &size, sizeof size); /* the kernel may cap it */
         add_node(fd);
+        struct ucred cred;
+        socklen_t cred_len = sizeof cred;
+        node_of(fd)->pid = getsockopt(fd, SOL_SOCKET, SO_PEERCRED, &cred, &cred_len) == 0 ? (uint32_t)cred.pid : 0;
         accepted++;
     }
 }
@@ -259,30 +272,104 @@ static void drop(struct node *node) {
     rebuild();
 }
 
+static bool send_all(int fd, const void *p, size_t n) { /* a blocking-style send; EAGAIN is a failure */
+    ssize_t r;
+    do {
+        r = send(fd, p, n, MSG_NOSIGNAL);
+    } while (r < 0 && errno == EINTR);
+    return r >= 0;
+}
+
+static void pack_welcome(unsigned char *welcome, uint16_t node_id, uint32_t pid) {
+    memcpy(welcome, MAGIC, MAGIC_SIZE);
+    put_le16(welcome + MAGIC_SIZE, WIRE_VERSION);
+    put_le16(welcome + MAGIC_SIZE + 2, node_id);
+    put_le32(welcome + MAGIC_SIZE + 4, pid);
+}
+
+static void pack_peer(unsigned char *rec, const struct node *n) {
+    memcpy(rec, PEER_MAGIC, MAGIC_SIZE);
+    put_le16(rec + MAGIC_SIZE, n->node_id);
+    put_le32(rec + MAGIC_SIZE + 2, n->pid);
+    memcpy(rec + MAGIC_SIZE + 6, n->name, NAME_SIZE);
+}
+
+static void park(struct node *node, size_t n);
+
+/* Tell the nodes that asked who has joined, before any frame of it (parked if need be). */
+static void announce(struct node *node) {
+    unsigned char rec[WIRE_PEER_SIZE];
+    pack_peer(rec, node);
+    bool lost = false;
+    for (size_t i = 0; i < receivers.len; i++) {
+        struct node *other = receivers.items[i];
+        if (other == node || !other->peers) continue;
+        switch (send_record(other->fd, rec, sizeof rec)) {
+        case SENT: break;
+        case BLOCKED:
+            memcpy(buf, rec, sizeof rec); /* park copies from buf, as read_node's records */
+            park(other, sizeof rec);
+            break;
+        case FAILED:
+            other->can_write = false;
+            other->pending = false;
+            lost = true;
+            break;
+        }
+    }
+    if (lost) rebuild();
+    for (size_t i = 0; i < congested.len; i++) {
+        struct epoll_event ev = {.events = EPOLLOUT, .data.fd = congested.items[i]->fd};
+        if (epoll_ctl(ep_out, EPOLL_CTL_ADD, ev.data.fd, &ev) < 0) die("epoll_ctl(ADD) of a congested node");
+    }
+}
+
 static void hello(struct node *node, size_t n) {
-    if (n != WIRE_HELLO_SIZE || memcmp(buf, MAGIC, MAGIC_SIZE) != 0 || get_le16(buf + MAGIC_SIZE) != WIRE_VERSION) {
+    if ((n != WIRE_HELLO_SIZE && n != WIRE_HELLO_SIZE + NAME_SIZE) || memcmp(buf, MAGIC, MAGIC_SIZE) != 0 ||
+        get_le16(buf + MAGIC_SIZE) != WIRE_VERSION) {
         drop(node);
         return;
     }
     uint8_t flags = buf[MAGIC_SIZE + 2];
+    if (n > WIRE_HELLO_SIZE) memcpy(node->name, buf + WIRE_HELLO_SIZE, NAME_SIZE);
+    node->claim = (flags & WIRE_HELLO_CLAIM) != 0;
+    unsigned char welcome[WIRE_WELCOME_SIZE];
+    if (node->claim) {
+        for (size_t i = 0; i < order.len; i++) {
+            struct node *o = order.items[i];
+            if (o->joined && o->claim && memcmp(o->name, node->name, NAME_SIZE) == 0) {
+                pack_welcome(welcome, 0, o->pid); /* refused: node id 0, and who holds the name */
+                (void)send_all(node->fd, welcome, sizeof welcome);
+                drop(node);
+                return;
+            }
+        }
+    }
     node->node_id = new_id();
     node->send_only = (flags & WIRE_HELLO_SEND_ONLY) != 0;
     node->echo = (flags & WIRE_HELLO_ECHO_OWN) != 0 && !node->send_only;
-    unsigned char welcome[WIRE_WELCOME_SIZE];
-    memcpy(welcome, MAGIC, MAGIC_SIZE);
-    put_le16(welcome + MAGIC_SIZE, WIRE_VERSION);
-    put_le16(welcome + MAGIC_SIZE + 2, node->node_id);
-    put_le32(welcome + MAGIC_SIZE + 4, (uint32_t)getpid());
-    ssize_t r;
-    do {
-        r = send(node->fd, welcome, sizeof welcome, MSG_NOSIGNAL);
-    } while (r < 0 && errno == EINTR);
-    if (r < 0) { /* any OSError, EAGAIN included (the socket is non-blocking), drops the node */
+    node->peers = (flags & WIRE_HELLO_PEERS) != 0 && !node->send_only;
+    pack_welcome(welcome, node->node_id, (uint32_t)getpid());
+    /* any OSError, EAGAIN included (the socket is non-blocking), drops the node */
+    if (!send_all(node->fd, welcome, sizeof welcome)) {
         drop(node);
         return;
     }
+    if (node->peers) { /* who is here already (itself included) */
+        unsigned char rec[WIRE_PEER_SIZE];
+        for (size_t i = 0; i < order.len; i++) {
+            struct node *o = order.items[i];
+            if (!o->joined && o != node) continue;
+            pack_peer(rec, o);
+            if (!send_all(node->fd, rec, sizeof rec)) {
+                drop(node);
+                return;
+            }
+        }
+    }
     node->joined = true;
     rebuild();
+    announce(node);
 }
 
 /* The node closed its end: forward nothing more, but still read what it sent. */

@@ -15,9 +15,18 @@ It binds a SOCK_SEQPACKET listening socket at the channel path, forks (the
 parent prints ``ready <pid>`` and exits, so the node that spawned it reaps it
 at once and the broker itself is re-parented to init), and then serves:
 
-- a node connects and sends HELLO (magic, version, flags); the broker answers
-  WELCOME (magic, version, node id, broker pid) and from then on forwards it
-  every frame;
+- a node connects and sends HELLO (magic, version, flags), optionally followed
+  by its name (HELLO_NAME); the broker answers WELCOME (magic, version, node
+  id, broker pid) and from then on forwards it every frame. The broker reads
+  the node's pid from the kernel (SO_PEERCRED), so a node cannot lie about it;
+- who sent what: a node that asks (HELLO_PEERS) gets a PEER record (node id,
+  pid, name) for every node present right after its WELCOME, and one for every
+  node that joins later, before any frame of that node. Every frame carries
+  its sender's node id, so receivers know the true sender of each frame;
+- a name can be claimed (HELLO_CLAIM): while a node holding a claim on a name
+  is on the channel, another node claiming the same name is refused (WELCOME
+  with node id 0 and the holder's pid) and dropped. The sim side claims "sim",
+  so a second plant on one channel is refused at start;
 - a record from a node is one or more fixed-size frames (``FRAME`` below); the
   broker stamps each with the bus time and the sender's node id and sends the
   same bytes to every other node (and to the sender last, if it asked for its
@@ -60,6 +69,13 @@ HELLO = struct.Struct("<8sHB")  # magic, version, flags
 WELCOME = struct.Struct("<8sHHI")  # magic, version, node id, broker pid
 HELLO_ECHO_OWN = 0x01
 HELLO_SEND_ONLY = 0x02  # the node never reads: forward nothing to it, so it cannot hold the bus
+HELLO_PEERS = 0x04  # send this node a PEER record for each node on the channel (who sends what)
+HELLO_CLAIM = 0x08  # the name is exclusive: refuse this node if a node holding the claim is present
+HELLO_NAME = struct.Struct("<32s")  # optional tail of HELLO: the node's name, UTF-8, NUL padded
+# PEER_MAGIC, node id, pid (the kernel's, SO_PEERCRED), name. 46 bytes: never a whole number
+# of frames, so a receiver tells it from a frame record by its size.
+PEER = struct.Struct("<8sHI32s")
+PEER_MAGIC = b"DDMRPEER"
 
 # Socket buffers: bigger buffers mean fewer congestion stalls; the kernel caps
 # the request at net.core.wmem_max.
@@ -71,7 +87,8 @@ EXIT_RETRY_SECONDS = 0.02  # with no node left and a joiner holding the lock: lo
 
 
 class _Node:
-    __slots__ = ("sock", "fd", "node_id", "echo", "send_only", "joined", "can_write", "pending")
+    __slots__ = ("sock", "fd", "node_id", "echo", "send_only", "joined", "can_write", "pending", "pid", "name",
+                 "claim", "peers")
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
@@ -82,6 +99,10 @@ class _Node:
         self.joined = False  # HELLO received, WELCOME sent
         self.can_write = True  # False once a send failed with EPIPE: keep reading until EOF
         self.pending: bytes | None = None  # a record that did not fit in its socket buffer
+        self.pid = 0  # from SO_PEERCRED at accept
+        self.name = b""  # HELLO_NAME, NUL padded to its 32 bytes
+        self.claim = False
+        self.peers = False
 
 
 class Broker:
@@ -118,6 +139,10 @@ class Broker:
             except OSError:
                 pass
             node = _Node(sock)
+            try:
+                node.pid = struct.unpack("3i", sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, 12))[0]
+            except OSError:
+                node.pid = 0
             self.nodes[node.fd] = node
             self.ep_in.register(node.fd, select.EPOLLIN)
             accepted += 1
@@ -131,23 +156,63 @@ class Broker:
         return nid
 
     def _hello(self, node: _Node, n: int) -> None:
-        if n != HELLO.size:
+        if n not in (HELLO.size, HELLO.size + HELLO_NAME.size):
             self._drop(node)
             return
         magic, version, flags = HELLO.unpack_from(self.buf)
         if magic != MAGIC or version != VERSION:
             self._drop(node)
             return
+        if n > HELLO.size:
+            node.name = HELLO_NAME.unpack_from(self.buf, HELLO.size)[0]
+        node.claim = bool(flags & HELLO_CLAIM)
+        if node.claim:
+            holder = next((o for o in self.nodes.values() if o.joined and o.claim and o.name == node.name), None)
+            if holder is not None:  # refused: node id 0, and who holds the name
+                try:
+                    node.sock.send(WELCOME.pack(MAGIC, VERSION, 0, holder.pid), socket.MSG_NOSIGNAL)
+                except OSError:
+                    pass
+                self._drop(node)
+                return
         node.node_id = self._new_id()
         node.send_only = bool(flags & HELLO_SEND_ONLY)
         node.echo = bool(flags & HELLO_ECHO_OWN) and not node.send_only
+        node.peers = bool(flags & HELLO_PEERS) and not node.send_only
         try:
             node.sock.send(WELCOME.pack(MAGIC, VERSION, node.node_id, os.getpid()), socket.MSG_NOSIGNAL)
+            if node.peers:  # who is here already (itself included)
+                for other in self.nodes.values():
+                    if other.joined or other is node:
+                        node.sock.send(PEER.pack(PEER_MAGIC, other.node_id, other.pid, other.name),
+                                       socket.MSG_NOSIGNAL)
         except OSError:
             self._drop(node)
             return
         node.joined = True
         self._rebuild()
+        self._announce(node)
+
+    def _announce(self, node: _Node) -> None:
+        """Tell the nodes that asked who has joined, before any frame of it (parked if need be)."""
+        record = PEER.pack(PEER_MAGIC, node.node_id, node.pid, node.name)
+        lost = False
+        for other in self.receivers:
+            if other is node or not other.peers:
+                continue
+            try:
+                other.sock.send(record, socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL)
+            except BlockingIOError:
+                other.pending = record
+                self.congested.append(other)
+            except OSError:
+                other.can_write = False
+                other.pending = None
+                lost = True
+        if lost:
+            self._rebuild()
+        for c in self.congested:
+            self.ep_out.register(c.fd, select.EPOLLOUT)
 
     def _rebuild(self) -> None:
         self.receivers = [n for n in self.nodes.values() if n.joined and n.can_write and not n.send_only]

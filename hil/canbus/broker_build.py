@@ -50,7 +50,8 @@ BROKER_CHOICES = ("auto", "c", "python")
 CFLAGS = ("-O2", "-std=c11", "-Wall", "-Wextra")
 
 # The layouts broker.c packs by hand (see its header): a change in broker.py needs broker.c changed too.
-_LAYOUTS = {"FRAME": "<dHBBI64s", "STAMP": "<dH", "HELLO": "<8sHB", "WELCOME": "<8sHHI"}
+_LAYOUTS = {"FRAME": "<dHBBI64s", "STAMP": "<dH", "HELLO": "<8sHB", "WELCOME": "<8sHHI", "HELLO_NAME": "<32s",
+            "PEER": "<8sHI32s"}
 
 
 class BrokerBuildError(RuntimeError):
@@ -93,6 +94,8 @@ def wire_defines() -> list[str]:
             )
     if len(_wire.MAGIC) != 8:
         raise BrokerBuildError(f"broker.py's MAGIC {_wire.MAGIC!r} is not 8 bytes (HELLO packs '8s')")
+    if len(_wire.PEER_MAGIC) != 8:
+        raise BrokerBuildError(f"broker.py's PEER_MAGIC {_wire.PEER_MAGIC!r} is not 8 bytes (PEER packs '8s')")
     return [
         f"-DWIRE_FRAME_SIZE={_wire.FRAME_SIZE}",
         f"-DWIRE_MAX_FRAMES_PER_RECORD={_wire.MAX_FRAMES_PER_RECORD}",
@@ -103,6 +106,11 @@ def wire_defines() -> list[str]:
         f"-DWIRE_STAMP_SIZE={_wire.STAMP.size}",
         f"-DWIRE_HELLO_ECHO_OWN={_wire.HELLO_ECHO_OWN}",
         f"-DWIRE_HELLO_SEND_ONLY={_wire.HELLO_SEND_ONLY}",
+        f"-DWIRE_HELLO_PEERS={_wire.HELLO_PEERS}",
+        f"-DWIRE_HELLO_CLAIM={_wire.HELLO_CLAIM}",
+        f"-DWIRE_NAME_SIZE={_wire.HELLO_NAME.size}",
+        f"-DWIRE_PEER_SIZE={_wire.PEER.size}",
+        "-DWIRE_PEER_MAGIC_BYTES=" + ",".join(f"0x{b:02x}" for b in _wire.PEER_MAGIC),
         f"-DWIRE_SOCKET_BUFFER={_wire.SOCKET_BUFFER}",
         f"-DWIRE_LISTEN_BACKLOG={_wire.LISTEN_BACKLOG}",
         f"-DWIRE_EXIT_RETRY_MS={round(_wire.EXIT_RETRY_SECONDS * 1000)}",

@@ -63,7 +63,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, NamedTuple, Optional
 
 import can
 from can import CanProtocol, Message
@@ -75,6 +75,8 @@ __all__ = [
     "ChannelPathError",
     "BrokerChoiceError",
     "BrokerLostError",
+    "ChannelBusyError",
+    "NodeInfo",
     "FrameError",
     "default_socket_dir",
     "channel_path",
@@ -116,6 +118,30 @@ class ChannelPathError(can.CanInitializationError):
 
 class BrokerLostError(can.CanOperationError):
     """The broker of the channel vanished: frames in flight may be lost; open the channel again."""
+
+
+class ChannelBusyError(ChannelPathError):
+    """The node claimed a name on the channel that another node holds (e.g. a second sim side)."""
+
+
+class NodeInfo(NamedTuple):
+    """Who sent a frame, as the broker sees it: its node id, its pid (from the kernel), its name."""
+
+    node_id: int
+    pid: int
+    name: str
+
+    def __str__(self) -> str:
+        return f"{self.name or 'node'} (node {self.node_id}, pid {self.pid})"
+
+
+class Frame(Message):
+    """A received frame with its true sender (``sender``: a :class:`NodeInfo`, or None if unknown).
+
+    A plain :class:`can.Message` otherwise: python-can's tools and filters see no difference.
+    """
+
+    __slots__ = ("sender",)
 
 
 class FrameError(can.CanOperationError, ValueError):
@@ -266,6 +292,10 @@ class UnixSocketBus(can.BusABC):
     :param send_only: this node only sends (a player, a traffic generator): the broker forwards
         it nothing, so a node that never reads cannot hold the bus; ``recv`` is an error.
     :param connect_timeout: seconds to wait for a broker to start and welcome this node.
+    :param node_name: this node's name as other nodes see it (``Frame.sender.name``; at most
+        32 bytes of UTF-8). Names are self-declared; the pid beside them is the kernel's.
+    :param claim: the name is exclusive: raise :class:`ChannelBusyError` if a node that
+        claimed the same name is on the channel (the sim side claims "sim").
     Other keyword arguments python-can's tools pass (bitrate, data_bitrate, ...) are accepted
     and ignored: a virtual bus has no bit timing.
     """
@@ -278,6 +308,8 @@ class UnixSocketBus(can.BusABC):
         fd: bool = True,
         connect_timeout: float = 10.0,
         send_only: bool = False,
+        node_name: str = "",
+        claim: bool = False,
         **kwargs: object,
     ) -> None:
         path = channel_path(channel)
@@ -300,6 +332,11 @@ class UnixSocketBus(can.BusABC):
         self._rx_lock = threading.Lock()
         self._rcvtimeo: Optional[float] = None  # the SO_RCVTIMEO now set (None: blocking)
         self._lost: Optional[str] = None
+        self.node_name = str(node_name)
+        self._name_bytes = self.node_name.encode()[: _wire.HELLO_NAME.size]
+        self._claim = bool(claim)
+        #: the nodes on the channel as the broker announced them, by node id
+        self.peers: dict[int, NodeInfo] = {}
         self._sock = _connect(path, connect_timeout)
         try:
             self._node_id, self.broker_pid = self._handshake(connect_timeout)
@@ -316,10 +353,11 @@ class UnixSocketBus(can.BusABC):
 
     def _handshake(self, timeout: float) -> tuple[int, int]:
         flags = (_wire.HELLO_ECHO_OWN if self.receive_own_messages else 0) | (
-            _wire.HELLO_SEND_ONLY if self.send_only else 0)
+            _wire.HELLO_SEND_ONLY if self.send_only else _wire.HELLO_PEERS) | (_wire.HELLO_CLAIM if self._claim else 0)
         self._sock.settimeout(timeout)
         try:
-            self._sock.send(_wire.HELLO.pack(_wire.MAGIC, _wire.VERSION, flags), _NOSIGNAL)
+            self._sock.send(_wire.HELLO.pack(_wire.MAGIC, _wire.VERSION, flags)
+                            + _wire.HELLO_NAME.pack(self._name_bytes), _NOSIGNAL)
             reply = self._sock.recv(_MAX_RECORD)
         except socket.timeout:
             raise ChannelPathError(
@@ -335,6 +373,11 @@ class UnixSocketBus(can.BusABC):
         magic, version, node_id, pid = _wire.WELCOME.unpack(reply)
         if magic != _wire.MAGIC or version != _wire.VERSION:
             raise ChannelPathError(f"{self.path} is not a ddmr_socket v{_wire.VERSION} CAN channel")
+        if node_id == 0:
+            raise ChannelBusyError(
+                f"CAN channel {self.path} already has a {self.node_name!r} node (pid {pid}): "
+                "one per channel; use another channel"
+            )
         return node_id, pid
 
     @property
@@ -470,20 +513,29 @@ class UnixSocketBus(can.BusABC):
             self._rx_queue.extend(self._decode_record(record))
 
     # -- receiving -------------------------------------------------------
+    def _on_peer(self, record: bytes) -> None:
+        magic, node_id, pid, name = _wire.PEER.unpack(record)
+        if magic != _wire.PEER_MAGIC:
+            self._broker_lost(f"the broker sent a {len(record)}-byte record that is no PEER record")
+        self.peers[node_id] = NodeInfo(node_id, pid, name.rstrip(b"\0").decode(errors="replace"))
+
     def _decode(self, record: bytes, offset: int = 0) -> Message:
         ts, origin, flags, length, arb, data = FRAME.unpack_from(record, offset)
         remote = flags & F_REMOTE
         if not _FAST_MESSAGE:
-            return Message(
+            msg = Frame(
                 timestamp=ts, arbitration_id=arb, is_extended_id=bool(flags & F_EXTENDED),
                 is_remote_frame=bool(remote), is_error_frame=bool(flags & F_ERROR), channel=self.channel,
                 dlc=length, data=None if remote else data[:length], is_fd=bool(flags & F_FD),
                 is_rx=origin != self._node_id, bitrate_switch=bool(flags & F_BRS),
                 error_state_indicator=bool(flags & F_ESI),
             )
+            msg.sender = self.peers.get(origin)
+            return msg
         # The same fields Message.__init__(check=False) sets, without its argument handling:
         # this is a third of the receive path's CPU time (guarded by _FAST_MESSAGE below).
-        msg = _new_message(Message)
+        msg = _new_message(Frame)
+        msg.sender = self.peers.get(origin)
         msg.timestamp = ts
         msg.arbitration_id = arb
         msg.is_extended_id = bool(flags & F_EXTENDED)
@@ -500,6 +552,9 @@ class UnixSocketBus(can.BusABC):
 
     def _decode_record(self, record: bytes) -> list[Message]:
         n = len(record)
+        if n == _wire.PEER.size:
+            self._on_peer(record)
+            return []
         if n % FRAME_SIZE:
             self._broker_lost(f"the broker sent a {n}-byte record, not whole frames")
         return [self._decode(record, off) for off in range(0, n, FRAME_SIZE)]
@@ -527,24 +582,28 @@ class UnixSocketBus(can.BusABC):
         try:
             if self._rx_queue:  # a sender drained frames while we waited for the lock
                 return self._rx_queue.popleft(), False
-            try:
-                if timeout is not None and timeout <= 0:
-                    record = self._sock.recv(_MAX_RECORD, _DONTWAIT)
-                else:
-                    # SO_RCVTIMEO makes a blocking recv time out: one system call, not poll + recv.
-                    self._set_rcvtimeo(timeout)
-                    record = self._sock.recv(_MAX_RECORD)
-            except BlockingIOError:
-                return None, False
-            except OSError as e:
-                self._broker_lost(f"receive failed: {e.strerror}")
-            if not record:
-                self._broker_lost("the broker closed the connection")
-            if len(record) == FRAME_SIZE:
-                return self._decode(record), False
-            msgs = self._decode_record(record)
-            self._rx_queue.extend(msgs[1:])
-            return msgs[0], False
+            nonblocking = timeout is not None and timeout <= 0
+            while True:
+                try:
+                    if nonblocking:
+                        record = self._sock.recv(_MAX_RECORD, _DONTWAIT)
+                    else:
+                        # SO_RCVTIMEO makes a blocking recv time out: one system call, not poll + recv.
+                        self._set_rcvtimeo(timeout)
+                        record = self._sock.recv(_MAX_RECORD)
+                except BlockingIOError:
+                    return None, False
+                except OSError as e:
+                    self._broker_lost(f"receive failed: {e.strerror}")
+                if not record:
+                    self._broker_lost("the broker closed the connection")
+                if len(record) == FRAME_SIZE:
+                    return self._decode(record), False
+                msgs = self._decode_record(record)
+                if msgs:
+                    self._rx_queue.extend(msgs[1:])
+                    return msgs[0], False
+                nonblocking = True  # a PEER record: a frame may be right behind it, do not wait again
         finally:
             self._rx_lock.release()
 
