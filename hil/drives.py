@@ -1,10 +1,14 @@
 """Virtual wheel drives: the sim side's end of the torque command frame.
 
-They accept a TorqueCommand only when its CRC is right and its rolling
-counter moved forward (a repeat or an older frame is counted and dropped; a
-skip is counted and the fresh frame applied). They apply the newest valid
-command, and zero the torque when it is older than ``timeout`` seconds of sim
-time or its enable bit is off, flagging why in the next WheelFeedback.
+They accept a TorqueCommand only when its CRC is right and the step it
+answers (its 12-bit ``step`` echo, unwrapped against the newest step the sim
+side sent: :func:`hil.frames.answered_step`) moved forward and is not older
+than ``timeout`` (a repeat, an older or a too old frame is counted and dropped;
+a skip is counted and the fresh frame applied). A command's age is that of the
+Sync it answers, not of its arrival: a command delayed in transit is as old as
+its step. They apply the newest valid command, and zero the torque when it is
+older than ``timeout`` seconds of sim time or its enable bit is off, flagging
+why in the next WheelFeedback.
 Saturation at the torque limit is the plant's actuator (the FMU); the drives
 only flag a command beyond it.
 """
@@ -12,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from hil.frames import Decoded, counter_delta
+from hil.frames import Decoded, answered_step
 
 
 @dataclass
@@ -37,39 +41,43 @@ class DriveStatus:
 
 
 class VirtualDrives:
-    def __init__(self, *, timeout: float, tau_max: float):
+    def __init__(self, *, timeout: float, tau_max: float, period: float, step_modulo: int = 4096):
         self.timeout = timeout
         self.tau_max = tau_max
+        self.period = period
+        self.step_modulo = step_modulo
         self.status = DriveStatus()
-        self._last_counter: int | None = None
+        self._last_step: int | None = None
         self._cmd: tuple[float, float, bool] | None = None
         self._cmd_time = -float("inf")
         self._bad_since_feedback = False
 
-    def on_command(self, frame: Decoded, t: float) -> bool:
-        """Take a decoded TorqueCommand received at sim time t; True if accepted."""
+    def on_command(self, frame: Decoded, t: float, step: int) -> bool:
+        """Take a decoded TorqueCommand received at sim time t, when the newest Sync sent
+        was that of ``step``; True if accepted."""
         st = self.status
         if not frame.crc_ok:
             st.crc_failures += 1
             self._bad_since_feedback = True
             return False
-        c = int(frame.signals["counter"])
-        delta = counter_delta(self._last_counter, c)
-        if delta == 0:
+        answered = answered_step(step, int(frame.signals["step"]), self.step_modulo)
+        last = self._last_step
+        if last is not None and answered == last:
             st.duplicates += 1
             self._bad_since_feedback = True
             return False
-        if delta >= 8:  # behind the newest: a delayed or replayed frame
-            st.stale_frames += 1
+        age = (step - answered) * self.period
+        if (last is not None and answered < last) or age > self.timeout + 1e-12:
+            st.stale_frames += 1  # behind the newest, or older than the timeout: delayed or replayed
             self._bad_since_feedback = True
             return False
-        if delta > 1:
+        if last is not None and answered > last + 1:
             st.counter_gaps += 1
             self._bad_since_feedback = True
-        self._last_counter = c
+        self._last_step = answered
         s = frame.signals
         self._cmd = (float(s["tau_L"]), float(s["tau_R"]), bool(s["enable"]))
-        self._cmd_time = t
+        self._cmd_time = t - age if answered != step else t
         st.accepted += 1
         return True
 

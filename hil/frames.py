@@ -1,15 +1,18 @@
 """The robot's CAN frames, defined once in ``ddmr.dbc`` and coded with cantools.
 
 Every frame is classic CAN, 8 bytes, little endian. Integrity follows AUTOSAR
-E2E profile 1: a 4-bit rolling counter and a CRC-8/SAE-J1850 over the frame id
-(2 bytes, little endian) and data bytes 0..6, carried in byte 7. Values beyond
-a signal's DBC range saturate at the range (cantools would refuse them).
+E2E profile 1: a CRC-8/SAE-J1850 over the frame id (2 bytes, little endian) and
+data bytes 0..6, carried in byte 7, and a sequence number: WheelFeedback's 4-bit
+rolling counter; TorqueCommand's 12-bit ``step``, the step of the Sync it
+answers mod 4096, so that a command delayed by up to 4095 steps is still known
+for what it is (see :func:`answered_step`). Values beyond a signal's DBC range
+saturate at the range (cantools would refuse them).
 
 =============  ======  ===========  ==================================================
 frame          id      sender       signals
 =============  ======  ===========  ==================================================
 Sync           0x080   SIM          step (uint32), sim_time_us (uint32, wraps at 71 min)
-TorqueCommand  0x110   CONTROLLER   tau_L, tau_R (N m, 1e-5), enable, ctrl_fault, counter, crc
+TorqueCommand  0x110   CONTROLLER   tau_L, tau_R (N m, 1e-5, +-10.49), enable, ctrl_fault, step (12 bits), crc
 WheelFeedback  0x120   DRIVES       omega_L, omega_R (rad/s, 1e-4), counter, fault bits, crc
 =============  ======  ===========  ==================================================
 """
@@ -24,7 +27,7 @@ import cantools
 
 DBC_PATH = Path(__file__).with_name("ddmr.dbc")
 SYNC_ID, TORQUE_ID, FEEDBACK_ID = 0x080, 0x110, 0x120
-COUNTER_MODULO = 16
+COUNTER_MODULO = 16  # WheelFeedback's rolling counter
 
 
 
@@ -105,6 +108,8 @@ class FrameCodec:
         self.sync_msg = self.db.get_message_by_frame_id(SYNC_ID)
         self.torque_msg = self.db.get_message_by_frame_id(TORQUE_ID)
         self.feedback_msg = self.db.get_message_by_frame_id(FEEDBACK_ID)
+        #: TorqueCommand's step echo wraps at this (from its DBC length: 4096)
+        self.step_modulo = 1 << self.torque_msg.get_signal_by_name("step").length
         self._limits = {
             m.frame_id: {s.name: (s.minimum, s.maximum) for s in m.signals} for m in self.db.messages
         }
@@ -134,10 +139,11 @@ class FrameCodec:
         data = self._encode(self.sync_msg, {"step": step, "sim_time_us": int(round(t * 1e6)) % (1 << 32)}, False)
         return can.Message(arbitration_id=SYNC_ID, data=data, is_extended_id=False)
 
-    def torque_command(self, tau_L: float, tau_R: float, *, enable: bool, counter: int,
+    def torque_command(self, tau_L: float, tau_R: float, *, enable: bool, step: int,
                        ctrl_fault: bool = False) -> can.Message:
+        """The TorqueCommand answering the Sync of ``step`` (carried mod :attr:`step_modulo`)."""
         data = self._encode(self.torque_msg, {"tau_L": tau_L, "tau_R": tau_R, "enable": int(enable),
-                                              "ctrl_fault": int(ctrl_fault), "counter": counter % COUNTER_MODULO},
+                                              "ctrl_fault": int(ctrl_fault), "step": step % self.step_modulo},
                             True)
         return can.Message(arbitration_id=TORQUE_ID, data=data, is_extended_id=False)
 
@@ -174,6 +180,12 @@ class FrameCodec:
         dec = Decoded(m.name, signals, crc_ok)
         self._last[msg.arbitration_id] = (data, dec)
         return dec
+
+
+def answered_step(newest: int, echo: int, modulo: int) -> int:
+    """The step a TorqueCommand answers: the latest step <= ``newest`` (the newest Sync sent)
+    whose low bits are ``echo``. Exact for any command delayed by less than ``modulo`` steps."""
+    return newest - ((newest - echo) % modulo)
 
 
 def counter_delta(previous: int | None, counter: int) -> int:

@@ -135,12 +135,12 @@ class ControllerNode:
             self._on_state_change("stale inputs: torque disabled" if stale else "inputs fresh again")
         self._was_stale = stale
         if fb is None or ps is None:
-            return self.codec.torque_command(0.0, 0.0, enable=False, counter=step, ctrl_fault=True)
+            return self.codec.torque_command(0.0, 0.0, enable=False, step=step, ctrl_fault=True)
         v, w = wheel_to_body(fb[1], fb[2], self.r, self.d)
         tau_L, tau_R = self.controller.step(t, (ps.x, ps.y, ps.psi), (v, w))
         fault = bool(self.controller.state().get("fault", 0)) or stale
         enable = self.armed and not fault
-        return self.codec.torque_command(tau_L, tau_R, enable=enable, counter=step, ctrl_fault=fault)
+        return self.codec.torque_command(tau_L, tau_R, enable=enable, step=step, ctrl_fault=fault)
 
     def state_record(self) -> dict[str, float]:
         """The controller's internal state after the last step, stamped with its Sync time."""

@@ -39,7 +39,7 @@ import orjson
 
 from hil import package_version
 from hil.faults import FrameInjector, process_actions
-from hil.frames import COUNTER_MODULO, SYNC_ID, TORQUE_ID, FrameCodec, dbc_sha256
+from hil.frames import SYNC_ID, TORQUE_ID, FrameCodec, dbc_sha256
 from hil.node import ControllerNode, Pose, build_controller
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import SimSide, StepOut
@@ -117,8 +117,8 @@ def _record_pose(record: Record, codec, t: float, buf: bytes) -> Pose:
 
 
 def _expected_answers(codec: FrameCodec, frames: list[can.Message]) -> list[int]:
-    """Counters of the TorqueCommands that answer the Syncs among frames (one each)."""
-    return [int(codec.decode(m).signals["step"]) % COUNTER_MODULO for m in frames if m.arbitration_id == SYNC_ID]
+    """Step echoes of the TorqueCommands that answer the Syncs among frames (one each)."""
+    return [int(codec.decode(m).signals["step"]) % codec.step_modulo for m in frames if m.arbitration_id == SYNC_ID]
 
 
 class InProcessTransport:
@@ -279,7 +279,7 @@ class ProcessTransport:
             msg = self.bus.recv(timeout=min(0.5, max(0.0, min(deadline, resend_at) - now)))
             if msg is not None:
                 got.append(msg)
-                if msg.arbitration_id == TORQUE_ID and self.codec.decode(msg).signals["counter"] == expected[0]:
+                if msg.arbitration_id == TORQUE_ID and self.codec.decode(msg).signals["step"] == expected[0]:
                     expected.pop(0)
                     self._answered = True
                     self._drain_telemetry(so.t, states=1)

@@ -56,8 +56,9 @@ class SimSide:
         self.d = float(params.get("L", PARAMETERS["L"].default)) / 2.0
         tau_max = float(params.get("tau_max", PARAMETERS["tau_max"].default))
         self.tau_max = tau_max
-        self.drives = VirtualDrives(timeout=scenario.drive_timeout, tau_max=tau_max)
         self.codec = FrameCodec()
+        self.drives = VirtualDrives(timeout=scenario.drive_timeout, tau_max=tau_max, period=scenario.control_period,
+                                    step_modulo=self.codec.step_modulo)
         self.rng = np.random.default_rng(int(scenario.noise["seed"]))
         self.disturbance_on = bool(scenario.disturbance["on"])
         self._events = list(scenario.events)
@@ -113,7 +114,7 @@ class SimSide:
             if msg.arbitration_id == TORQUE_ID:
                 dec = self.codec.decode(msg)
                 if dec is not None:
-                    self.drives.on_command(dec, t)
+                    self.drives.on_command(dec, t, k)
 
     def advance(self, k: int) -> None:
         t = self.time(k)

@@ -69,8 +69,8 @@ def test_duplicates_and_gaps_are_detected_and_counted(tmp_path):
     sc = scenario(4.0, {"seed": 2, "frames": [{"frames": ["TorqueCommand"], "duplicate": 0.1, "drop": 0.1}]})
     r, log = run(tmp_path, sc)
     assert r.ok, r.error
-    counters = rx_commands(log)["counter"].astype(int)
-    deltas = (counters[1:] - counters[:-1]) % 16
+    counters = rx_commands(log)["step"].astype(int)
+    deltas = counters[1:] - counters[:-1]
     status = log.table("/drive/status")
     assert status["duplicates"][-1] == (deltas == 0).sum() == injected(log, "duplicate", 0x110) > 0
     assert status["counter_gaps"][-1] == (deltas > 1).sum() > 0
@@ -212,7 +212,7 @@ def test_delayed_commands_arrive_late_in_order_and_age_by_the_delay(tmp_path):
     raw = log.table("/can/raw")
     rx = raw["direction"] == "rx"
     t_rx = raw["t"][rx]
-    counters = np.array([int(d[12:14], 16) >> 4 for d in raw["data"][rx]])
+    counters = np.array([(int.from_bytes(bytes.fromhex(d), "little") >> 44) & 0xFFF for d in raw["data"][rx]])
     # frames sent in [0.5, 1.0) reach the drives 3 steps (30 ms) later, none lost
     assert len(counters) == 200
     assert not ((t_rx >= 0.5 - 1e-9) & (t_rx < 0.53 - 1e-9)).any()  # nothing arrives for 3 steps
@@ -226,7 +226,7 @@ def test_delayed_commands_arrive_late_in_order_and_age_by_the_delay(tmp_path):
     row = int(np.flatnonzero(np.isclose(cmds["t"], k / 100))[0])
     cs = log.table("/controller/state")
     assert st["tau_L"][k] == min(max(cmds["tau_L"][row], -5), 5)
-    assert cmds["counter"][row] == (k - 3) % 16
+    assert cmds["step"][row] == k - 3
     assert cs["tau_L"][k - 3] == pytest.approx(st["tau_L"][k], abs=1e-5)
     assert status["timeouts"][-1] == 0  # 30 ms < the 50 ms timeout
 

@@ -4,7 +4,7 @@ import cantools
 import pytest
 from hypothesis import given, strategies as st
 
-from hil.frames import DBC_PATH, FEEDBACK_ID, SYNC_ID, TORQUE_ID, FrameCodec, counter_delta, crc8
+from hil.frames import DBC_PATH, FEEDBACK_ID, SYNC_ID, TORQUE_ID, FrameCodec, answered_step, counter_delta, crc8
 
 codec = FrameCodec()
 
@@ -30,25 +30,25 @@ def test_dbc_is_readable_by_plain_cantools():
     db = cantools.database.load_file(str(DBC_PATH))
     assert {m.frame_id: m.name for m in db.messages} == {SYNC_ID: "Sync", TORQUE_ID: "TorqueCommand",
                                                           FEEDBACK_ID: "WheelFeedback"}
-    msg = codec.torque_command(1.5, -2.25, enable=True, counter=7)
+    msg = codec.torque_command(1.5, -2.25, enable=True, step=7)
     plain = db.decode_message(msg.arbitration_id, msg.data)
     assert plain["tau_L"] == pytest.approx(1.5) and plain["tau_R"] == pytest.approx(-2.25)
-    assert plain["enable"] == 1 and plain["counter"] == 7
+    assert plain["enable"] == 1 and plain["step"] == 7
 
 
-@given(st.floats(-83.0, 83.0), st.floats(-83.0, 83.0), st.booleans(), st.integers(0, 1000))
-def test_torque_roundtrip_within_one_lsb(tau_L, tau_R, enable, counter):
-    dec = codec.decode(codec.torque_command(tau_L, tau_R, enable=enable, counter=counter))
+@given(st.floats(-10.4, 10.4), st.floats(-10.4, 10.4), st.booleans(), st.integers(0, 100_000))
+def test_torque_roundtrip_within_one_lsb(tau_L, tau_R, enable, step):
+    dec = codec.decode(codec.torque_command(tau_L, tau_R, enable=enable, step=step))
     assert dec.name == "TorqueCommand" and dec.crc_ok
     assert abs(dec.signals["tau_L"] - tau_L) <= 0.5e-5 + 1e-12
     assert abs(dec.signals["tau_R"] - tau_R) <= 0.5e-5 + 1e-12
-    assert dec.signals["enable"] == int(enable) and dec.signals["counter"] == counter % 16
+    assert dec.signals["enable"] == int(enable) and dec.signals["step"] == step % 4096
 
 
-@given(st.floats(84.0, 1e9) | st.floats(-1e9, -84.0))
+@given(st.floats(10.5, 1e9) | st.floats(-1e9, -10.5))
 def test_out_of_range_torque_saturates_at_the_dbc_range(tau):
-    dec = codec.decode(codec.torque_command(tau, 0.0, enable=True, counter=0))
-    limit = 83.88607 if tau > 0 else -83.88608
+    dec = codec.decode(codec.torque_command(tau, 0.0, enable=True, step=0))
+    limit = 10.48575 if tau > 0 else -10.48576
     assert dec.signals["tau_L"] == pytest.approx(limit)
 
 
@@ -62,7 +62,7 @@ def test_feedback_roundtrip(oL, oR, counter, timeout, disabled):
 
 @given(st.integers(0, 55), st.integers(0, 7))
 def test_any_single_bit_flip_fails_the_crc(byte_bit, _):
-    msg = codec.torque_command(1.0, 2.0, enable=True, counter=3)
+    msg = codec.torque_command(1.0, 2.0, enable=True, step=3)
     data = bytearray(msg.data)
     data[byte_bit // 8] ^= 1 << (byte_bit % 8)
     msg.data = data
@@ -72,6 +72,14 @@ def test_any_single_bit_flip_fails_the_crc(byte_bit, _):
 def test_sync_carries_step_and_time():
     dec = codec.decode(codec.sync(123456, 1234.56))
     assert dec.signals["step"] == 123456 and dec.signals["sim_time_us"] == 1234560000
+
+
+def test_answered_step_unwraps_the_12_bit_echo():
+    assert codec.step_modulo == 4096  # from the DBC: TorqueCommand.step is 12 bits
+    assert answered_step(5000, 5000 % 4096, 4096) == 5000
+    assert answered_step(5000, 4990 % 4096, 4096) == 4990  # 10 steps late: a 4-bit counter said +6
+    assert answered_step(4100, 4095, 4096) == 4095  # across the wrap
+    assert answered_step(5000, 5001 % 4096, 4096) == 5001 - 4096  # "ahead" is 4095 behind
 
 
 def test_counter_delta():
@@ -109,7 +117,7 @@ def test_the_fast_layout_equals_cantools_bit_for_bit(name, data):
 
 def test_an_extended_frame_with_a_dbc_id_is_another_frame():
     codec = FrameCodec()
-    std = codec.torque_command(1.0, -1.0, enable=True, counter=3)
+    std = codec.torque_command(1.0, -1.0, enable=True, step=3)
     ext = can.Message(arbitration_id=TORQUE_ID, data=std.data, is_extended_id=True)
     assert codec.decode(std) is not None
     assert codec.decode(ext) is None  # 29-bit 0x110 is not the DBC's 11-bit TorqueCommand
@@ -118,12 +126,12 @@ def test_an_extended_frame_with_a_dbc_id_is_another_frame():
 def test_repeated_decodes_follow_the_bytes():
     # decode shares its result between readers of the same bytes; new bytes decode anew
     codec = FrameCodec()
-    a = codec.torque_command(1.0, -1.0, enable=True, counter=3)
-    b = codec.torque_command(-2.0, 0.5, enable=False, counter=4)
+    a = codec.torque_command(1.0, -1.0, enable=True, step=3)
+    b = codec.torque_command(-2.0, 0.5, enable=False, step=4)
     first = codec.decode(a)
     assert codec.decode(can.Message(arbitration_id=TORQUE_ID, data=bytes(a.data), is_extended_id=False)) is first
     got_b = codec.decode(b)
-    assert got_b.signals["counter"] == 4 and got_b.signals["enable"] == 0
+    assert got_b.signals["step"] == 4 and got_b.signals["enable"] == 0
     assert got_b.signals["tau_L"] == pytest.approx(-2.0, abs=1e-3) and got_b.signals["tau_R"] == pytest.approx(0.5, abs=1e-3)
     assert codec.decode(a).signals == first.signals  # back to a's bytes: a's values
     corrupt = bytearray(a.data)

@@ -38,7 +38,7 @@ def test_torque_only_while_armed_and_inputs_fresh():
     n.armed = True
     dec = codec.decode(n.step(sync(1, 10_000), fb(1), Pose(0.01, 2.2, -0.2, 1.5707963)))
     assert dec.signals["enable"] == 1 and dec.crc_ok
-    assert dec.signals["counter"] == 1
+    assert dec.signals["step"] == 1
     assert abs(dec.signals["tau_L"]) + abs(dec.signals["tau_R"]) > 0
 
 
