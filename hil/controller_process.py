@@ -86,7 +86,7 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
     frames_sent = 0
     node = ControllerNode(ctrl, armed=armed, stale_after=scenario.drive_timeout, on_state_change=status)
     codec = FrameCodec()
-    bus = open_bus(bus_spec)
+    bus = open_bus(bus_spec, node_name="controller")  # the name other nodes see (the pid is the kernel's)
     pose_rx = PoseReceiver(pose_url)
     try:
         if gcs_url and gcs_url != "none":

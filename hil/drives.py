@@ -81,6 +81,10 @@ class VirtualDrives:
         st.accepted += 1
         return True
 
+    def stop(self) -> None:
+        """Forget the held command (it is not trusted): zero torque from now on, as on a timeout."""
+        self._cmd = None
+
     def torques(self, t: float) -> tuple[float, float]:
         """Torques to apply at sim time t, with the status updated."""
         st = self.status

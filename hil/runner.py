@@ -38,6 +38,7 @@ import can
 import orjson
 
 from hil import package_version
+from hil.bus_guard import CONFLICTING_COMMAND, FOREIGN_SENDER, FOREIGN_SYNC, BusGuard
 from hil.faults import FrameInjector, process_actions
 from hil.frames import SYNC_ID, TORQUE_ID, FrameCodec, dbc_sha256
 from hil.node import ControllerNode, Pose, build_controller
@@ -54,11 +55,18 @@ FIRST_STEP_RESEND_S = 0.5
 
 
 class RunError(RuntimeError):
-    """A run that could not finish: says what happened and at what sim time."""
+    """A run that could not finish: says what happened and at what sim time.
 
-    def __init__(self, message: str, *, sim_time: float | None = None, reason: str = "error"):
-        self.sim_time, self.reason = sim_time, reason
+    frames: what was received from the bus in the failing step, for the log."""
+
+    def __init__(self, message: str, *, sim_time: float | None = None, reason: str = "error",
+                 frames: list[can.Message] | None = None):
+        self.sim_time, self.reason, self.frames = sim_time, reason, frames or []
         super().__init__(message if sim_time is None else f"{message} (at sim time {sim_time:.3f} s)")
+
+
+# Faults after which the runner steps the plant on with no command before closing the log.
+SAFE_STOP_REASONS = ("controller_died", "controller_hung", FOREIGN_SENDER, CONFLICTING_COMMAND, FOREIGN_SYNC)
 
 
 @dataclass
@@ -84,23 +92,29 @@ class RunResult:
 class _FrameLog:
     """Records each CAN frame raw and DBC-decoded, as its receiver got it."""
 
-    def __init__(self, record: Record | None, codec: FrameCodec):
-        self.record, self.codec = record, codec
+    def __init__(self, record: Record | None, codec: FrameCodec, guard: BusGuard | None = None):
+        self.record, self.codec, self.guard = record, codec, guard
         self.sent = 0
         self.received = 0
 
     def __call__(self, frames: list[can.Message], t: float, sender: str, direction: str) -> None:
+        """sender: who sent them as far as the link knows; a received frame whose true
+        sender the bus tells (the default bus) is logged as ``foreign`` if not that one."""
         if direction == "tx":
             self.sent += len(frames)
         else:
             self.received += len(frames)
         if self.record is None:
             return
+        guard = self.guard if direction == "rx" else None
         for msg in frames:
+            node = getattr(msg, "sender", None)  # the bus's word on who sent it, where it knows
             self.record("/can/raw", t, {
                 "t": t, "wall_time": time.time(), "arbitration_id": msg.arbitration_id,
                 "is_extended": bool(msg.is_extended_id), "is_fd": bool(msg.is_fd), "dlc": msg.dlc,
-                "data": bytes(msg.data).hex(), "sender": sender, "direction": direction})
+                "data": bytes(msg.data).hex(), "sender": guard.label(msg, sender) if guard else sender,
+                "sender_pid": node.pid if node is not None else 0,
+                "sender_node": node.node_id if node is not None else 0, "direction": direction})
             dec = self.codec.decode(msg)
             if dec is not None:
                 self.record(f"/can/{dec.name}", t, {"t": t, **{k: float(v) for k, v in dec.signals.items()},
@@ -189,10 +203,12 @@ class ProcessTransport:
     name = "process"
 
     def __init__(self, scenario: Scenario, record: Record, *, bus: str, gcs: str | None,
-                 scenario_path: Path | None, start_timeout: float = START_TIMEOUT_S, external_pose_url: str | None = None):
+                 scenario_path: Path | None, start_timeout: float = START_TIMEOUT_S, external_pose_url: str | None = None,
+                 guard: BusGuard | None = None):
         from hil.mavlink import PoseCodec
 
         self.sc, self.record = scenario, record
+        self.guard = guard
         self.bus_spec = bus
         self.gcs = gcs
         self.scenario_path = scenario_path
@@ -214,8 +230,11 @@ class ProcessTransport:
         from hil.mavlink import PoseSender
 
         if self.bus is None:
-            self.bus = open_bus(self.bus_spec)
+            # the sim role is exclusive on a channel: a second plant is refused here (ChannelBusyError)
+            self.bus = open_bus(self.bus_spec, node_name="sim", claim=True)
         if self.external_pose_url is not None:
+            if self.guard is not None:
+                self.guard.controller_started(None)
             self.name = f"external controller on {self.bus_spec}"
             self.pose_tx = PoseSender(self.external_pose_url)
             return
@@ -226,6 +245,8 @@ class ProcessTransport:
                "--scenario", str(self.scenario_path), "--bus", self.bus_spec, "--pose", "udpin:127.0.0.1:0",
                "--gcs", self.gcs or "none", "--arm", "--telemetry-fd", str(w)]
         self.proc = subprocess.Popen(cmd, pass_fds=(w,), stdin=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        if self.guard is not None:
+            self.guard.controller_started(self.proc.pid)
         os.close(w)
         self._tele_fd, self._buf = r, b""
         ready = self._read_record(self.start_timeout, waiting_for="start-up")
@@ -279,6 +300,10 @@ class ProcessTransport:
             msg = self.bus.recv(timeout=min(0.5, max(0.0, min(deadline, resend_at) - now)))
             if msg is not None:
                 got.append(msg)
+                fault = self.guard.check(msg, so.step) if self.guard is not None else None
+                if fault is not None:
+                    raise RunError(f"{fault.kind.replace('_', ' ')}: {fault.detail}", sim_time=so.t,
+                                   reason=fault.kind, frames=got)
                 if msg.arbitration_id == TORQUE_ID and self.codec.decode(msg).signals["step"] == expected[0]:
                     expected.pop(0)
                     self._answered = True
@@ -456,15 +481,16 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
                                           "transport": transport_name, "fmu_sha256": sim.plant.fmu_sha256,
                                           "dbc_sha256": dbc_sha256(), "schema_version": "1",
                                           "control_period": repr(scenario.control_period)})
+        guard = frame_log.guard = sim.guard
         if in_process:
             transport = InProcessTransport(scenario, rec)
         elif external_pose_url is not None:
             transport = ProcessTransport(scenario, rec, bus=bus, gcs=None, scenario_path=None,
-                                         external_pose_url=external_pose_url)
+                                         external_pose_url=external_pose_url, guard=guard)
         else:
             spath = (out / "scenario.toml") if out is not None else Path(tempfile.mkstemp(suffix=".toml")[1])
             spath.write_text(scenario.text)
-            transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath)
+            transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath, guard=guard)
         realtime = mode == "realtime" and transport.exchange_realtime is not None
         transport.start()
         steps = scenario.steps
@@ -481,6 +507,7 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
                     transport.fault(action, so.t)
                 t_prev = so.t
                 out_frames = to_controller(k, so.t, [so.feedback, so.sync])
+                guard.sent(out_frames)
 
                 def while_waiting(frames=out_frames, t=so.t) -> None:
                     frame_log(frames, t, "sim", "tx")
@@ -490,6 +517,7 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
                 if realtime:
                     until = wall0 + (k + 1) * scenario.control_period / scenario.speed
                     got = transport.exchange_realtime(so, out_frames, send_pose, until, while_waiting)
+                    got = _guard_realtime(guard, got, so, rec, frame_log)
                 else:
                     got = transport.exchange(so, out_frames, send_pose, while_waiting)
                 got = to_drives(k, so.t, got)
@@ -506,9 +534,11 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
         exit_reason, error = "interrupted", f"interrupted by the user at sim time {k * scenario.control_period:.3f} s"
     except RunError as e:
         exit_reason, error = e.reason, str(e)
-        if sim is not None and e.reason in ("controller_died", "controller_hung"):
+        if sim is not None and e.frames:
+            frame_log(e.frames, sim.time(k), "controller", "rx")  # the offending frames too, never applied
+        if sim is not None and e.reason in SAFE_STOP_REASONS:
             rec("/events", sim.time(k), {"t": sim.time(k), "kind": "fault", "detail": error})
-            k = _safe_stop(sim, k, scenario, rec)
+            k = _safe_stop(sim, k, scenario, rec, zero_now=e.reason not in ("controller_died", "controller_hung"))
     except Exception as e:  # a bus that does not open, a bad setting found late: the log says so, then it goes up
         exit_reason, error = "error", f"{type(e).__name__}: {e}"
         raise
@@ -522,7 +552,7 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
         counts: dict[str, int] = {}
         deferred.flush()
         if recorder is not None:
-            if error and exit_reason not in ("controller_died", "controller_hung"):
+            if error and exit_reason not in SAFE_STOP_REASONS:
                 recorder.write("/events", sim_time, {"t": sim_time, "kind": "fault", "detail": error})
             recorder.write("/run/summary", sim_time, {"real_time_factor": sim_time / wall if wall > 0 else 0.0, "steps": k,
                                            "wall_time_s": wall, "sim_time_s": sim_time, "exit_reason": exit_reason,
@@ -535,6 +565,25 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
 
         write_report([mcap_path], out)
     return result
+
+
+def _guard_realtime(guard: BusGuard, got: list[can.Message], so: StepOut, rec: Record,
+                    frame_log: _FrameLog) -> list[can.Message]:
+    """Real time never stops for a bus fault: count it, record each kind once, and keep
+    the frames that showed it from the drives (they are still logged, as ``foreign``)."""
+    kept, dropped = [], []
+    for msg in got:
+        fault = guard.check(msg, so.step)
+        if fault is None:
+            kept.append(msg)
+            continue
+        dropped.append(msg)
+        if guard.counts[fault.kind] == 1:
+            rec("/events", so.t, {"t": so.t, "kind": "fault", "detail": f"{fault.kind.replace('_', ' ')}: "
+                                  f"{fault.detail} (counted in /drive/status from now on)"})
+    if dropped:
+        frame_log(dropped, so.t, "controller", "rx")
+    return kept
 
 
 class _Deferred:
@@ -560,12 +609,17 @@ class _Deferred:
                 write(topic, t, msg)
 
 
-def _safe_stop(sim: SimSide, k: int, scenario: Scenario, rec: Record) -> int:
-    """Step the plant with no command for SAFE_STOP_S: the drives time out and zero the torque."""
+def _safe_stop(sim: SimSide, k: int, scenario: Scenario, rec: Record, *, zero_now: bool = False) -> int:
+    """Step the plant with no command for SAFE_STOP_S: the drives time out and zero the torque.
+
+    zero_now: the held command is not trusted (another node commanded the wheels): zero at once."""
     n = max(1, round(SAFE_STOP_S / scenario.control_period))
     end = min(scenario.steps, k + n)
+    if zero_now:
+        sim.drives.stop()
     rec("/events", sim.time(k), {"t": sim.time(k), "kind": "safe_stop",
-                                 "detail": f"no controller: drives time out after {scenario.drive_timeout} s"})
+                                 "detail": "commands not trusted: torque zeroed at once" if zero_now else
+                                 f"no controller: drives time out after {scenario.drive_timeout} s"})
     for j in range(k, end):
         sim.outgoing(j)
         sim.incoming(j, [])

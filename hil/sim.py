@@ -22,6 +22,7 @@ import can
 import numpy as np
 
 from controller import make_trajectory
+from hil.bus_guard import BusGuard
 from hil.drives import VirtualDrives
 from hil.frames import TORQUE_ID, FrameCodec
 from hil.node import Pose
@@ -57,6 +58,7 @@ class SimSide:
         tau_max = float(params.get("tau_max", PARAMETERS["tau_max"].default))
         self.tau_max = tau_max
         self.codec = FrameCodec()
+        self.guard = BusGuard(self.codec)  # the bus faults the runner finds, counted in /drive/status
         self.drives = VirtualDrives(timeout=scenario.drive_timeout, tau_max=tau_max, period=scenario.control_period,
                                     step_modulo=self.codec.step_modulo)
         self.rng = np.random.default_rng(int(scenario.noise["seed"]))
@@ -132,5 +134,5 @@ class SimSide:
             "xi_L": xi, "xi_R": xi, **self._scales})
         p, _, _ = self.trajectory.sample(t)
         self.record("/reference", t, {"t": t, "x_ref": float(p[0]), "y_ref": float(p[1])})
-        self.record("/drive/status", t, self.drives.status.as_record(t))
+        self.record("/drive/status", t, {**self.drives.status.as_record(t), **self.guard.count_record()})
         self.plant.step(self.dt, tau_L, tau_R, xi_L=xi, xi_R=xi)

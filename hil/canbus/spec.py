@@ -175,18 +175,22 @@ _PARSERS = {
 }
 
 
-def open_bus(spec: str, *, receive_own_messages: bool = False, send_only: bool = False, **kwargs: Any) -> can.BusABC:
+def open_bus(spec: str, *, receive_own_messages: bool = False, send_only: bool = False, node_name: str = "",
+             claim: bool = False, **kwargs: Any) -> can.BusABC:
     """Open the bus a spec names; ``kwargs`` go to the interface (e.g. ``can_filters``, ``fd``).
 
     send_only: the caller never reads. On the default bus the broker then forwards it nothing,
     so it cannot hold the bus by back-pressure; the other buses ignore it.
+    node_name, claim: on the default bus, the name other nodes see as this node's frames'
+    sender, and whether it is exclusive on the channel (ChannelBusyError if taken); the
+    other buses cannot tell senders apart and ignore both.
     """
     parsed = parse_bus_spec(spec)
     if parsed.scheme == "socket":
         from hil.canbus.unix_socket import UnixSocketBus
 
         return UnixSocketBus(parsed.channel, receive_own_messages=receive_own_messages, send_only=send_only,
-                             **kwargs)
+                             node_name=node_name, claim=claim, **kwargs)
     if parsed.scheme == "udp_multicast" and receive_own_messages:
         raise BusSpecError(f"bus spec {spec!r}: python-can's udp_multicast does not take "
                            "receive_own_messages=True (its multicast loopback delivers own frames anyway, "
