@@ -70,6 +70,12 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
     ctrl = build_controller(scenario.controller_name, scenario.controller_settings, scenario.trajectory,
                             scenario.control_period)
     t_now = 0.0
+    realtime = scenario.mode == "realtime"
+    # Lockstep: the sim side sends the step's pose before its Sync, so the controller steps
+    # only with the pose stamped with the Sync's time, however late it comes; the answer
+    # timeout (after which the sim side gives up anyway) is the one wall-clock bound. Real
+    # time never waits long: a pose not there within pose_wait is stale and the previous is used.
+    wait_for_pose = pose_wait if realtime else scenario.answer_timeout
 
     def status(text: str) -> None:
         telemetry.emit("/events", t_now, {"t": t_now, "kind": "controller", "detail": text})
@@ -120,7 +126,9 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
         def pose_for(t: float) -> Pose | None:
             nonlocal t_now
             t_now = t  # the step's sim time, for the records this step makes
-            return _pose_for(pose_rx, t, pose_wait)
+            if scenario.faults.link_down("pose", t):  # the sim side sends none (fault injection)
+                return _pose_for(pose_rx, t, 0.0)
+            return _pose_for(pose_rx, t, wait_for_pose)
 
         while True:
             msg = bus.recv(timeout=0.2)
@@ -138,7 +146,31 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
             frame = codec.decode(msg) if msg.arbitration_id in (FEEDBACK_ID, SYNC_ID) else None
             if frame is None:
                 continue
+            if frame.name == "Sync" and realtime:
+                # After a stall (the process stopped, the machine busy) Syncs have piled up:
+                # answer only the newest, never the backlog (its answers would all be stale).
+                queued = _queued_frames(bus, codec)
+                if any(f.name == "Sync" for f in queued):
+                    last = max(i for i, f in enumerate(queued) if f.name == "Sync")
+                    skipped = [frame] + [f for f in queued[:last] if f.name == "Sync"]
+                    for f in queued[:last]:
+                        if f.name == "WheelFeedback":
+                            node.on_frame(f, pose_for)  # the newest feedback before the newest Sync wins
+                    frame, rest = queued[last], queued[last + 1:]
+                    steps = [int(f.signals["step"]) for f in skipped]
+                    if max(steps) < int(frame.signals["step"]):  # not just repeats of one step
+                        t_now = node.peek_time(frame)
+                        telemetry.emit("/events", t_now, {
+                            "t": t_now, "kind": "stall",
+                            "detail": f"{len(skipped)} Syncs (steps {min(steps)}..{max(steps)}) were queued: "
+                                      f"answered only the newest, step {int(frame.signals['step'])}"})
+                else:
+                    rest = queued
+            else:
+                rest = []
             cmd = node.on_frame(frame, pose_for)
+            for f in rest:  # what came after the newest Sync: the next step's feedback, at most
+                node.on_frame(f, pose_for)
             if cmd is None:
                 continue
             t = node.t
@@ -175,6 +207,19 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
         pose_rx.close()
         if gcs is not None:
             gcs.close()
+
+
+def _queued_frames(bus, codec: FrameCodec) -> list:
+    """The Sync and WheelFeedback frames already waiting on the bus, decoded, without waiting."""
+    out = []
+    while True:
+        msg = bus.recv(timeout=0)
+        if msg is None:
+            return out
+        if msg.arbitration_id in (FEEDBACK_ID, SYNC_ID):
+            frame = codec.decode(msg)
+            if frame is not None:
+                out.append(frame)
 
 
 def _pose_for(rx, t: float, wait: float) -> Pose | None:

@@ -39,6 +39,7 @@ class NodeHealth:
     pose_age: float = 0.0
     stale: bool = False
     bad_feedback: int = 0
+    backwards_syncs: int = 0  # Syncs older than the newest (a replayed capture, a delayed frame): ignored
     faults: list[str] = field(default_factory=list)
 
 
@@ -67,6 +68,9 @@ class ControllerNode:
         self.t = 0.0
         self._wraps = 0
         self._last_us = 0
+        self._last_step: int | None = None
+        self._period_us = round(float(controller.dt) * 1e6)
+        self._last_answer: tuple[int, int, can.Message] | None = None  # (step, us, command)
 
     @property
     def last_pose(self) -> Pose | None:
@@ -76,19 +80,47 @@ class ControllerNode:
     def reset(self) -> None:
         """Forget the run: controller state, last inputs, clock (live-tuned gains stay)."""
         self.controller.reset()
+        self._last_answer = None
         self._last_fb = self._last_pose = None
         self._was_stale = False
         self.health = NodeHealth()
 
-    def sync_time(self, sync: Decoded) -> float:
-        """Sim time of a Sync (s), unwrapping its 32-bit microsecond counter (71 min)."""
-        if int(sync.signals["step"]) == 0:  # a run starts: its clock starts at zero too
-            self._wraps, self._last_us = 0, 0
-        us = int(sync.signals["sim_time_us"]) + (self._wraps << 32)
-        if us < self._last_us:
-            self._wraps += 1
-            us += 1 << 32
-        self._last_us = us
+    def _unwrap(self, step: int, us32: int) -> tuple[int, int] | None:
+        """(wraps, microseconds) of a Sync, unwrapping its 32-bit microsecond clock (71 min);
+        None for a Sync that goes back in time.
+
+        The clock wraps only where the step counter agrees: a Sync of a later step whose time
+        is earlier is a wrap if the unwrapped time advanced about as many control periods as
+        the step did (within a factor of two); an older Sync (a capture played onto the bus,
+        a delayed frame) is not a wrap but a Sync from the past."""
+        if step == 0 or self._last_step is None:  # a run starts (or we join one): no wraps yet
+            return 0, us32
+        us = us32 + (self._wraps << 32)
+        if step < self._last_step or (step == self._last_step and us != self._last_us):
+            return None
+        if us >= self._last_us:
+            return self._wraps, us
+        wrapped = us + (1 << 32)
+        expect = (step - self._last_step) * self._period_us
+        if step > self._last_step and expect / 2 <= wrapped - self._last_us <= 2 * expect:
+            return self._wraps + 1, wrapped
+        return None
+
+    def peek_time(self, sync: Decoded) -> float:
+        """The sim time a Sync stands for (s), without taking it (NaN if it goes back in time)."""
+        got = self._unwrap(int(sync.signals["step"]), int(sync.signals["sim_time_us"]))
+        return got[1] / 1e6 if got is not None else math.nan
+
+    def sync_time(self, sync: Decoded) -> float | None:
+        """Sim time of a Sync (s), taking it as the newest; None (and counted) if it goes back
+        in time, which moves no clock."""
+        step = int(sync.signals["step"])
+        got = self._unwrap(step, int(sync.signals["sim_time_us"]))
+        if got is None:
+            self.health.backwards_syncs += 1
+            return None
+        self._wraps, us = got
+        self._last_us, self._last_step = us, step
         return us / 1e6
 
     def on_frame(self, frame: Decoded, pose_for: Callable[[float], Pose | None]) -> can.Message | None:
@@ -103,16 +135,28 @@ class ControllerNode:
         if frame.name != "Sync":
             return None
         k = int(frame.signals["step"])
-        t = self.sync_time(frame)
         fb = self._pending_fb
         self._pending_fb = None
+        us = int(frame.signals["sim_time_us"])
+        last = self._last_answer
+        if last is not None and k != 0 and last[0] == k and last[1] % (1 << 32) == us:
+            return last[2]  # the same Sync again: the same answer, the controller does not step twice
+        t = self.sync_time(frame)
+        if t is None:
+            if self._on_state_change:
+                self._on_state_change(f"Sync of step {k} (sim_time_us {us}) is older than step {self._last_step}: "
+                                      f"ignored ({self.health.backwards_syncs} so far)")
+            return None
         if fb is not None and int(fb.signals["counter"]) != k % COUNTER_MODULO:
             fb = None
-        return self.step_at(k, t, fb, pose_for(t))
+        cmd = self.step_at(k, t, fb, pose_for(t))
+        self._last_answer = (k, self._last_us, cmd)
+        return cmd
 
-    def step(self, sync: Decoded, feedback: Decoded | None, pose: Pose | None) -> can.Message:
-        """The TorqueCommand answering the Sync of step k."""
-        return self.step_at(int(sync.signals["step"]), self.sync_time(sync), feedback, pose)
+    def step(self, sync: Decoded, feedback: Decoded | None, pose: Pose | None) -> can.Message | None:
+        """The TorqueCommand answering the Sync of step k (None for a Sync from the past)."""
+        t = self.sync_time(sync)
+        return None if t is None else self.step_at(int(sync.signals["step"]), t, feedback, pose)
 
     def step_at(self, step: int, t: float, feedback: Decoded | None, pose: Pose | None) -> can.Message:
         if step == 0 and self._stepped:  # a Sync counting from 0 again: a new run starts

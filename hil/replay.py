@@ -129,6 +129,8 @@ def check(path: str | Path) -> CheckResult:
         sync = codec.decode(msg)
         k = int(sync.signals["step"])
         t = node.sync_time(sync)
+        if t is None:  # a Sync older than the newest (a delayed frame): the controller ignored it too
+            continue
         us = round(t * 1e6)
         for kind, detail in events.get(step_i, []):
             if kind == "param_set":

@@ -130,9 +130,18 @@ def _record_pose(record: Record, codec, t: float, buf: bytes) -> Pose:
     return Pose(p.t, p.x, p.y, p.psi, p.v, p.w)
 
 
-def _expected_answers(codec: FrameCodec, frames: list[can.Message]) -> list[int]:
-    """Step echoes of the TorqueCommands that answer the Syncs among frames (one each)."""
-    return [int(codec.decode(m).signals["step"]) % codec.step_modulo for m in frames if m.arbitration_id == SYNC_ID]
+def _expected_answers(codec: FrameCodec, frames: list[can.Message], newest: int | None) -> tuple[list[int], int | None]:
+    """Step echoes of the TorqueCommands that answer the Syncs among frames, and the newest
+    step sent. A Sync older than one sent before (a delayed frame) gets no answer: the
+    controller ignores Syncs from the past."""
+    out = []
+    for m in frames:
+        if m.arbitration_id == SYNC_ID:
+            step = int(codec.decode(m).signals["step"])
+            if newest is None or step > newest or step == 0:
+                out.append(step % codec.step_modulo)
+                newest = step
+    return out, newest
 
 
 class InProcessTransport:
@@ -220,6 +229,10 @@ class ProcessTransport:
         self.pose_tx = None
         self._tele_fd: int | None = None
         self._answered = False  # the controller has answered a step of this run
+        self._newest_sent: int | None = None  # the newest step whose Sync went out
+        self._tele_last: dict[str, float] = {}
+        self.telemetry_dropped = 0
+        self.stalls = 0  # stall events the controller reported (real time)
         self._buf = b""
         self.codec = FrameCodec()
         self.pose_codec = PoseCodec()
@@ -283,7 +296,7 @@ class ProcessTransport:
                  while_waiting: Callable[[], None] = lambda: None) -> list[can.Message]:
         self._send(so, frames, send_pose)
         while_waiting()  # the sim side's bookkeeping overlaps the controller's step
-        expected = _expected_answers(self.codec, frames)
+        expected, self._newest_sent = _expected_answers(self.codec, frames, self._newest_sent)
         got: list[can.Message] = []
         first = self.external_pose_url is not None and not self._answered and bool(expected)
         wait = self.start_timeout if first else self.sc.answer_timeout
@@ -381,9 +394,21 @@ class ProcessTransport:
                 if not ready:
                     return
             rec = self._read_record(self.sc.answer_timeout, waiting_for="a step", t=t)
-            self.record(rec["topic"], rec["t"], rec["msg"])
+            self._take(rec)
             if rec["topic"] == "/controller/state":
                 states -= 1
+
+    def _take(self, rec: dict[str, Any]) -> None:
+        """Record one telemetry record of the controller. One stamped before the newest of its
+        topic answered another sim side's Sync (two on one channel): not this run's, dropped."""
+        topic, t = rec["topic"], rec["t"]
+        if t < self._tele_last.get(topic, -math.inf):
+            self.telemetry_dropped += 1
+            return
+        self._tele_last[topic] = t
+        if topic == "/events" and rec["msg"].get("kind") == "stall":
+            self.stalls += 1
+        self.record(topic, t, rec["msg"])
 
     def _stop_process(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
@@ -422,7 +447,7 @@ class ProcessTransport:
                 rec = orjson.loads(line)
             except orjson.JSONDecodeError:  # a line cut by a killed process
                 continue
-            self.record(rec["topic"], rec["t"], rec["msg"])
+            self._take(rec)
 
     def close(self) -> None:
         self._stop_process()
@@ -527,6 +552,9 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
                 if bar is not None and k % 200 == 0:
                     bar(k)
             k = steps
+            stalls = getattr(transport, "stalls", 0)
+            if realtime and (stalls or sum(guard.counts.values())):
+                exit_reason = "completed_with_faults"  # see /events: the run went on, but not cleanly
         finally:
             if bar is not None:
                 bar(k, done=True)
@@ -556,7 +584,9 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
                 recorder.write("/events", sim_time, {"t": sim_time, "kind": "fault", "detail": error})
             recorder.write("/run/summary", sim_time, {"real_time_factor": sim_time / wall if wall > 0 else 0.0, "steps": k,
                                            "wall_time_s": wall, "sim_time_s": sim_time, "exit_reason": exit_reason,
-                                           "frames_sent": frame_log.sent, "frames_received": frame_log.received})
+                                           "frames_sent": frame_log.sent, "frames_received": frame_log.received,
+                                           "stalls": getattr(transport, "stalls", 0),
+                                           **(sim.guard.count_record() if sim is not None else {})})
             counts = recorder.counts()
             recorder.close()
     result = RunResult(out, mcap_path, k, sim_time, wall, exit_reason, error, counts)

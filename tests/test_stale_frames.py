@@ -46,3 +46,146 @@ def test_commands_delayed_ten_steps_are_stale_and_never_applied(tmp_path):
     assert status["timeout"][zero].all()
     after = t > 1.7
     assert (st["tau_L"][after] != 0).all()  # fresh commands are taken again once the delay ends
+
+
+# ---- item 5: an older Sync is not a clock wrap -------------------------------------
+from hil.frames import FrameCodec  # noqa: E402
+from hil.node import ControllerNode, Pose, build_controller  # noqa: E402
+
+codec = FrameCodec()
+
+
+def _node():
+    sc = scenario(1.0)
+    ctrl = build_controller(sc.controller_name, sc.controller_settings, sc.trajectory, sc.control_period)
+    return ControllerNode(ctrl, armed=True, stale_after=0.05)
+
+
+def _sync(k, us):
+    return codec.decode(codec.sync(k, 0.0)) if us is None else codec.decode(
+        __import__("can").Message(arbitration_id=0x080, is_extended_id=False,
+                                  data=k.to_bytes(4, "little") + (us % (1 << 32)).to_bytes(4, "little")))
+
+
+def _fb(k):
+    return codec.decode(codec.wheel_feedback(0.0, 0.0, counter=k))
+
+
+def test_an_older_sync_is_ignored_and_counted_not_taken_as_a_clock_wrap():
+    n = _node()
+    pose = lambda t: Pose(t, 2.2, -0.2, 1.5707963)  # noqa: E731
+    for k in range(0, 101):
+        n.on_frame(_fb(k), pose)
+        assert n.on_frame(_sync(k, k * 10_000), pose) is not None
+    assert n.t == 1.0
+    # a capture played onto the live bus: Syncs of steps 5..9 again
+    for k in range(5, 10):
+        assert n.on_frame(_sync(k, k * 10_000), pose) is None
+    assert n.t == 1.0 and n.health.backwards_syncs == 5  # the clock did not jump 4295 s
+    n.on_frame(_fb(101), pose)
+    cmd = n.on_frame(_sync(101, 1_010_000), pose)
+    assert cmd is not None and n.t == 1.01 and codec.decode(cmd).signals["enable"] == 1
+
+
+def test_a_later_sync_with_an_earlier_time_wraps_only_if_the_steps_agree():
+    n = _node()
+    pose = lambda t: Pose(t, 2.2, -0.2, 1.5707963)  # noqa: E731
+    k0 = (1 << 32) // 10_000  # the 32-bit microsecond clock wraps between steps k0 and k0 + 1
+    n.on_frame(_sync(0, 0), pose)
+    assert n.on_frame(_sync(k0, k0 * 10_000), pose) is not None
+    assert n.on_frame(_sync(k0 + 1, (k0 + 1) * 10_000), pose) is not None
+    assert n.t == (k0 + 1) * 10_000 / 1e6  # a true wrap: one step, one period later
+    # a later step number but a time from long ago: no wrap, a Sync from the past
+    assert n.on_frame(_sync(k0 + 2, 1_000), pose) is None  # before step k0 + 1, not 71 min on
+    assert n.t == (k0 + 1) * 10_000 / 1e6 and n.health.backwards_syncs == 1
+
+
+def test_a_repeated_sync_gets_the_same_answer_without_a_second_step():
+    n = _node()
+    pose = lambda t: Pose(t, 2.2, -0.2, 1.5707963)  # noqa: E731
+    for k in range(3):
+        n.on_frame(_fb(k), pose)
+        first = n.on_frame(_sync(k, k * 10_000), pose)
+    again = n.on_frame(_sync(2, 20_000), pose)
+    assert bytes(again.data) == bytes(first.data) and n.health.backwards_syncs == 0
+
+
+# ---- item 4: after a stall the controller answers only the newest Sync ----------------
+def test_a_stalled_controller_answers_only_the_newest_sync_and_reports_the_stall(tmp_path):
+    import json
+    import os
+    import select
+    import signal
+    import subprocess
+    import sys
+    import time
+    import uuid
+
+    from hil.canbus.spec import open_bus
+    from hil.frames import TORQUE_ID
+    from hil.mavlink import PoseSender
+
+    sc_path = tmp_path / "rt.toml"
+    sc_path.write_text((REPO / "scenarios" / "circle.toml").read_text().replace('mode = "lockstep"', 'mode = "realtime"'))
+    bus_spec = f"socket:stall-{uuid.uuid4().hex[:8]}"
+    sim = open_bus(bus_spec, node_name="sim")
+    r, w = os.pipe()
+    proc = subprocess.Popen([sys.executable, "-m", "hil.controller_process", "--scenario", str(sc_path), "--bus",
+                             bus_spec, "--pose", "udpin:127.0.0.1:0", "--gcs", "none", "--arm",
+                             "--telemetry-fd", str(w)], pass_fds=(w,), stdin=subprocess.DEVNULL)
+    os.close(w)
+    buf = b""
+
+    def records(timeout, first=False):
+        nonlocal buf
+        deadline = time.monotonic() + timeout
+        out = []
+        while time.monotonic() < deadline and not (first and out):
+            ready, _, _ = select.select([r], [], [], 0.05)
+            if ready:
+                chunk = os.read(r, 1 << 16)
+                if not chunk:
+                    break
+                buf += chunk
+                *lines, buf = buf.split(b"\n")
+                out += [json.loads(ln) for ln in lines if ln]
+        return out
+
+    try:
+        ready = records(30, first=True)
+        assert ready and ready[0]["topic"] == "/ready"
+        pose = PoseSender(ready[0]["msg"]["pose_url"].replace("udpin:", "udpout:"))
+        codec = FrameCodec()
+
+        def step(k):
+            t = k / 100
+            pose.send(t, 2.2, -0.2, 1.5707963, 0.0, 0.0)
+            sim.send_many([codec.wheel_feedback(0.0, 0.0, counter=k), codec.sync(k, t)])
+
+        step(0)
+        deadline = time.monotonic() + 10
+        while (m := sim.recv(0.5)) is None or m.arbitration_id != TORQUE_ID:
+            assert time.monotonic() < deadline
+        os.kill(proc.pid, signal.SIGSTOP)
+        while Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "T":
+            time.sleep(0.01)
+        for k in range(1, 51):  # 0.5 s of steps while it is stopped
+            step(k)
+        os.kill(proc.pid, signal.SIGCONT)
+        answers = []
+        deadline = time.monotonic() + 3
+        while time.monotonic() < deadline:
+            m = sim.recv(0.2)
+            if m is not None and m.arbitration_id == TORQUE_ID:
+                answers.append(int(codec.decode(m).signals["step"]))
+        assert answers == [50]  # the backlog's 49 answers would all be stale: never sent
+        tele = records(1.0)
+        stalls = [x for x in tele if x["topic"] == "/events" and x["msg"]["kind"] == "stall"]
+        assert len(stalls) == 1 and "answered only the newest, step 50" in stalls[0]["msg"]["detail"]
+        pose.close()
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+        proc.terminate()
+        proc.wait(10)
+        os.close(r)
+        sim.shutdown()
