@@ -514,7 +514,8 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
                                          external_pose_url=external_pose_url, guard=guard)
         else:
             spath = (out / "scenario.toml") if out is not None else Path(tempfile.mkstemp(suffix=".toml")[1])
-            spath.write_text(scenario.text)
+            # the controller waits for each step's pose in lockstep only: it must know the mode run here
+            spath.write_text(scenario.text if mode == scenario.mode else scenario.with_overrides(mode=mode).text)
             transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath, guard=guard)
         realtime = mode == "realtime" and transport.exchange_realtime is not None
         transport.start()

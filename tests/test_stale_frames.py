@@ -189,3 +189,76 @@ def test_a_stalled_controller_answers_only_the_newest_sync_and_reports_the_stall
         proc.wait(10)
         os.close(r)
         sim.shutdown()
+
+
+# ---- item 6: lockstep steps with the step's own pose, however late it comes -----------
+class _DelayingProxy:
+    """Holds each UDP datagram for `delay` seconds of wall time, then forwards it."""
+
+    def __init__(self, dst_port: int, delay: float):
+        import socket
+        import threading
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.1)
+        self.port = self.sock.getsockname()[1]
+        self.dst, self.delay = ("127.0.0.1", dst_port), delay
+        self.stop = threading.Event()
+        self.forwarded = 0
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        import heapq
+        import socket
+        import time
+
+        held = []
+        while not self.stop.is_set():
+            now = time.monotonic()
+            while held and held[0][0] <= now:
+                _, _, data = heapq.heappop(held)
+                self.sock.sendto(data, self.dst)
+                self.forwarded += 1
+            try:
+                data = self.sock.recv(65536)
+            except socket.timeout:
+                continue
+            heapq.heappush(held, (time.monotonic() + self.delay, self.forwarded + len(held), data))
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(5)
+        self.sock.close()
+
+
+def test_lockstep_with_the_pose_link_delayed_80_ms_is_bit_identical(tmp_path):
+    import subprocess
+    import sys
+    import uuid
+
+    from hil.canbus.remote_hub import free_port
+
+    bus = f"socket:late-{uuid.uuid4().hex[:8]}"
+    sc = scenario(0.3, run={"bus": bus})
+    sc_path = tmp_path / "late.toml"
+    sc_path.write_text(sc.text)
+    ref = run_scenario(sc, out_dir=tmp_path / "ref", in_process=True)
+    assert ref.ok, ref.error
+    pose_port = free_port()
+    ctl = subprocess.Popen([sys.executable, "-m", "hil.cli", "controller", "--scenario", str(sc_path), "--bus", bus,
+                            "--pose", f"udpin:127.0.0.1:{pose_port}", "--gcs", "none", "--arm"],
+                           stdin=subprocess.DEVNULL)
+    proxy = _DelayingProxy(pose_port, 0.08)  # > the 50 ms the controller used to wait
+    try:
+        late = run_scenario(sc, out_dir=tmp_path / "late", external_pose_url=f"udpout:127.0.0.1:{proxy.port}")
+    finally:
+        proxy.close()
+        ctl.terminate()
+        ctl.wait(10)
+    assert late.ok, late.error
+    assert proxy.forwarded >= 30
+    a, b = load_run(ref.mcap_path).table("/plant/state"), load_run(late.mcap_path).table("/plant/state")
+    for name in ("x", "y", "psi", "v", "w", "tau_L", "tau_R"):
+        assert np.array_equal(a[name], b[name]), name
