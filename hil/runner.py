@@ -213,10 +213,11 @@ class ProcessTransport:
 
     def __init__(self, scenario: Scenario, record: Record, *, bus: str, gcs: str | None,
                  scenario_path: Path | None, start_timeout: float = START_TIMEOUT_S, external_pose_url: str | None = None,
-                 guard: BusGuard | None = None):
+                 guard: BusGuard | None = None, record_late: Record | None = None):
         from hil.mavlink import PoseCodec
 
         self.sc, self.record = scenario, record
+        self.record_late = record_late or record  # for the controller's telemetry (see _Deferred.record_late)
         self.guard = guard
         self.bus_spec = bus
         self.gcs = gcs
@@ -230,8 +231,6 @@ class ProcessTransport:
         self._tele_fd: int | None = None
         self._answered = False  # the controller has answered a step of this run
         self._newest_sent: int | None = None  # the newest step whose Sync went out
-        self._tele_last: dict[str, float] = {}
-        self.telemetry_dropped = 0
         self.stalls = 0  # stall events the controller reported (real time)
         self._buf = b""
         self.codec = FrameCodec()
@@ -399,16 +398,13 @@ class ProcessTransport:
                 states -= 1
 
     def _take(self, rec: dict[str, Any]) -> None:
-        """Record one telemetry record of the controller. One stamped before the newest of its
-        topic answered another sim side's Sync (two on one channel): not this run's, dropped."""
+        """Record one telemetry record of the controller. One stamped before what the log holds
+        on its topic (the controller answered another sim side's Sync, or the run stopped at a
+        fault meanwhile) is dropped and counted, not a crash of the recorder."""
         topic, t = rec["topic"], rec["t"]
-        if t < self._tele_last.get(topic, -math.inf):
-            self.telemetry_dropped += 1
-            return
-        self._tele_last[topic] = t
         if topic == "/events" and rec["msg"].get("kind") == "stall":
             self.stalls += 1
-        self.record(topic, t, rec["msg"])
+        self.record_late(topic, t, rec["msg"])
 
     def _stop_process(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
@@ -511,12 +507,14 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
             transport = InProcessTransport(scenario, rec)
         elif external_pose_url is not None:
             transport = ProcessTransport(scenario, rec, bus=bus, gcs=None, scenario_path=None,
-                                         external_pose_url=external_pose_url, guard=guard)
+                                         external_pose_url=external_pose_url, guard=guard,
+                                         record_late=deferred.record_late)
         else:
             spath = (out / "scenario.toml") if out is not None else Path(tempfile.mkstemp(suffix=".toml")[1])
             # the controller waits for each step's pose in lockstep only: it must know the mode run here
             spath.write_text(scenario.text if mode == scenario.mode else scenario.with_overrides(mode=mode).text)
-            transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath, guard=guard)
+            transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath, guard=guard,
+                                         record_late=deferred.record_late)
         realtime = mode == "realtime" and transport.exchange_realtime is not None
         transport.start()
         steps = scenario.steps
@@ -587,6 +585,7 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
                                            "wall_time_s": wall, "sim_time_s": sim_time, "exit_reason": exit_reason,
                                            "frames_sent": frame_log.sent, "frames_received": frame_log.received,
                                            "stalls": getattr(transport, "stalls", 0),
+                                           "telemetry_dropped": deferred.dropped_late,
                                            **(sim.guard.count_record() if sim is not None else {})})
             counts = recorder.counts()
             recorder.close()
@@ -627,16 +626,29 @@ class _Deferred:
 
     def __init__(self, write: Record | None):
         self._write = write
-        self._held: list[tuple[str, float, dict]] = []
+        self._held: list[tuple[str, float, dict, bool]] = []
+        self._last: dict[str, float] = {}
+        self.dropped_late = 0
 
     def record(self, topic: str, t: float, msg: dict) -> None:
         if self._write is not None:
-            self._held.append((topic, t, msg))
+            self._held.append((topic, t, msg, False))
+
+    def record_late(self, topic: str, t: float, msg: dict) -> None:
+        """A record of the controller's, which may come after this process recorded a later
+        time on its topic (the run stopped at a fault meanwhile): then it is dropped, counted."""
+        if self._write is not None:
+            self._held.append((topic, t, msg, True))
 
     def flush(self) -> None:
         if self._held:
             write, held, self._held = self._write, self._held, []
-            for topic, t, msg in held:
+            last = self._last
+            for topic, t, msg, late in held:
+                if late and t < last.get(topic, -math.inf):
+                    self.dropped_late += 1
+                    continue
+                last[topic] = t
                 write(topic, t, msg)
 
 

@@ -154,3 +154,32 @@ def test_a_second_plant_on_a_channel_is_refused_at_start(tmp_path):
     if (tmp_path / "b" / "run.mcap").exists():  # a log, if any, says how it ended
         log = load_run(tmp_path / "b" / "run.mcap")
         assert not log.partial and log.has("/run/summary")
+
+
+def test_a_foreign_sync_during_a_run_is_a_named_fault(tmp_path):
+    bus = f"socket:sync-{uuid.uuid4().hex[:8]}"
+    other = open_bus(bus, node_name="replayer")  # not claiming the sim role: a can.player, say
+    codec = FrameCodec()
+    stop = threading.Event()
+
+    def inject():
+        while not stop.is_set():
+            msg = other.recv(0.05)
+            if msg is not None and msg.arbitration_id == SYNC_ID and codec.decode(msg).signals["step"] == 20:
+                other.send(codec.sync(3, 0.03))  # an old Sync, as from a capture played back
+                return
+
+    th = threading.Thread(target=inject, daemon=True)
+    th.start()
+    try:
+        r = run_scenario(scenario(2.0, bus=bus), out_dir=tmp_path / "run")
+    finally:
+        stop.set()
+        th.join(5)
+        other.shutdown()
+    assert not r.ok and r.exit_reason == "foreign_sync"
+    assert "a Sync frame from replayer (node" in r.error and "another sim side" in r.error
+    log = load_run(r.mcap_path)
+    assert log.table("/run/summary")["foreign_syncs"][-1] == 1
+    raw = log.table("/can/raw")
+    assert ((raw["sender"] == "foreign") & (raw["arbitration_id"] == SYNC_ID)).sum() == 1
