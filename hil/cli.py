@@ -203,6 +203,9 @@ def _plant(args) -> int:
     if not res.ok:
         print(f"ddmr-hil: run failed: {res.error}", file=sys.stderr)
         return EXIT_RUN_FAILED
+    if res.exit_reason != "completed":  # e.g. completed_with_faults: stalls or bus faults, in /events
+        print(f"ddmr-hil: warning: run {res.exit_reason.replace('_', ' ')}: see /events in {res.mcap_path}",
+              file=sys.stderr)
     return 0
 
 
@@ -231,6 +234,9 @@ def _run(args) -> int:
     if not res.ok:
         print(f"ddmr-hil: run failed: {res.error}", file=sys.stderr)
         return EXIT_RUN_FAILED
+    if res.exit_reason != "completed":  # e.g. completed_with_faults: stalls or bus faults, in /events
+        print(f"ddmr-hil: warning: run {res.exit_reason.replace('_', ' ')}: see /events in {res.mcap_path}",
+              file=sys.stderr)
     return 0
 
 

@@ -197,7 +197,7 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
         return 0
     finally:
         # what this process sent, so the runner's log can be checked against it
-        summary: dict[str, Any] = {"frames_sent": frames_sent}
+        summary: dict[str, Any] = {"frames_sent": frames_sent, "backwards_syncs": node.health.backwards_syncs}
         if gcs is not None:
             summary.update({f"gcs_sent_{k}": v for k, v in gcs.messages_sent.items()})
             summary.update({f"gcs_received_{k}": v for k, v in gcs.messages_received.items()})
