@@ -40,6 +40,7 @@ import orjson
 
 from ddmr_errors import RunFailedError
 from hil import package_version
+from hil.bus_guard import CONFLICTING_COMMAND, FOREIGN_SENDER, FOREIGN_SYNC, BusGuard
 from hil.canbus.unix_socket import BrokerLostError
 from hil.faults import FrameInjector, link_changes, process_actions
 from hil.frames import COUNTER_MODULO, SYNC_ID, TORQUE_ID, FrameCodec, dbc_sha256
@@ -59,11 +60,18 @@ FIRST_STEP_RESEND_S = 0.5
 
 
 class RunError(RuntimeError):
-    """A run that could not finish: says what happened and at what sim time."""
+    """A run that could not finish: says what happened and at what sim time.
 
-    def __init__(self, message: str, *, sim_time: float | None = None, reason: str = "error"):
-        self.sim_time, self.reason = sim_time, reason
+    frames: what was received from the bus in the failing step, for the log."""
+
+    def __init__(self, message: str, *, sim_time: float | None = None, reason: str = "error",
+                 frames: list[can.Message] | None = None):
+        self.sim_time, self.reason, self.frames = sim_time, reason, frames or []
         super().__init__(message if sim_time is None else f"{message} (at sim time {sim_time:.3f} s)")
+
+
+# Faults after which the runner steps the plant on with no command before closing the log.
+SAFE_STOP_REASONS = ("controller_died", "controller_hung", FOREIGN_SENDER, CONFLICTING_COMMAND, FOREIGN_SYNC)
 
 
 @dataclass
@@ -90,23 +98,29 @@ class RunResult:
 class _FrameLog:
     """Records each CAN frame raw and DBC-decoded, as its receiver got it."""
 
-    def __init__(self, record: Record | None, codec: FrameCodec):
-        self.record, self.codec = record, codec
+    def __init__(self, record: Record | None, codec: FrameCodec, guard: BusGuard | None = None):
+        self.record, self.codec, self.guard = record, codec, guard
         self.sent = 0
         self.received = 0
 
     def __call__(self, frames: list[can.Message], t: float, sender: str, direction: str) -> None:
+        """sender: who sent them as far as the link knows; a received frame whose true
+        sender the bus tells (the default bus) is logged as ``foreign`` if not that one."""
         if direction == "tx":
             self.sent += len(frames)
         else:
             self.received += len(frames)
         if self.record is None:
             return
+        guard = self.guard if direction == "rx" else None
         for msg in frames:
+            node = getattr(msg, "sender", None)  # the bus's word on who sent it, where it knows
             self.record("/can/raw", t, {
                 "t": t, "wall_time": time.time(), "arbitration_id": msg.arbitration_id,
                 "is_extended": bool(msg.is_extended_id), "is_fd": bool(msg.is_fd), "dlc": msg.dlc,
-                "data": bytes(msg.data).hex(), "sender": sender, "direction": direction})
+                "data": bytes(msg.data).hex(), "sender": guard.label(msg, sender) if guard else sender,
+                "sender_pid": node.pid if node is not None else 0,
+                "sender_node": node.node_id if node is not None else 0, "direction": direction})
             dec = self.codec.decode(msg)
             if dec is not None:
                 self.record(f"/can/{dec.name}", t, {"t": t, **{k: float(v) for k, v in dec.signals.items()},
@@ -122,9 +136,18 @@ def _record_pose(record: Record, codec, t: float, buf: bytes) -> Pose:
     return Pose(p.t, p.x, p.y, p.psi, p.v, p.w)
 
 
-def _expected_answers(codec: FrameCodec, frames: list[can.Message]) -> list[int]:
-    """Counters of the TorqueCommands that answer the Syncs among frames (one each)."""
-    return [int(codec.decode(m).signals["step"]) % COUNTER_MODULO for m in frames if m.arbitration_id == SYNC_ID]
+def _expected_answers(codec: FrameCodec, frames: list[can.Message], newest: int | None) -> tuple[list[int], int | None]:
+    """Step echoes of the TorqueCommands that answer the Syncs among frames, and the newest
+    step sent. A Sync older than one sent before (a delayed frame) gets no answer: the
+    controller ignores Syncs from the past."""
+    out = []
+    for m in frames:
+        if m.arbitration_id == SYNC_ID:
+            step = int(codec.decode(m).signals["step"])
+            if newest is None or step > newest or step == 0:
+                out.append(step % codec.step_modulo)
+                newest = step
+    return out, newest
 
 
 class InProcessTransport:
@@ -195,10 +218,13 @@ class ProcessTransport:
     name = "process"
 
     def __init__(self, scenario: Scenario, record: Record, *, bus: str, gcs: str | None,
-                 scenario_path: Path | None, start_timeout: float = START_TIMEOUT_S, external_pose_url: str | None = None):
+                 scenario_path: Path | None, start_timeout: float = START_TIMEOUT_S, external_pose_url: str | None = None,
+                 guard: BusGuard | None = None, record_late: Record | None = None):
         from hil.mavlink import PoseCodec
 
         self.sc, self.record = scenario, record
+        self.record_late = record_late or record  # for the controller's telemetry (see _Deferred.record_late)
+        self.guard = guard
         self.bus_spec = bus
         self.gcs = gcs
         self.scenario_path = scenario_path
@@ -210,6 +236,8 @@ class ProcessTransport:
         self.pose_tx = None
         self._tele_fd: int | None = None
         self._answered = False  # the controller has answered a step of this run
+        self._newest_sent: int | None = None  # the newest step whose Sync went out
+        self.stalls = 0  # stall events the controller reported (real time)
         self._buf = b""
         self.codec = FrameCodec()
         self.pose_codec = PoseCodec()
@@ -224,9 +252,12 @@ class ProcessTransport:
         if self.bus is None:
             from hil.canbus.socketcan_rx import DropWatch
 
-            self.bus = open_bus(self.bus_spec)
+            # the sim role is exclusive on a channel: a second plant is refused here (ChannelBusyError)
+            self.bus = open_bus(self.bus_spec, node_name="sim", claim=True)
             self._drops = DropWatch(self.bus, "sim")  # frames a SocketCAN receive queue dropped
         if self.external_pose_url is not None:
+            if self.guard is not None:
+                self.guard.controller_started(None)
             self.name = f"external controller on {self.bus_spec}"
             self.pose_tx = PoseSender(self.external_pose_url)
             return
@@ -237,6 +268,8 @@ class ProcessTransport:
                "--scenario", str(self.scenario_path), "--bus", self.bus_spec, "--pose", "udpin:127.0.0.1:0",
                "--gcs", self.gcs or "none", "--arm", "--telemetry-fd", str(w)]
         self.proc = subprocess.Popen(cmd, pass_fds=(w,), stdin=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        if self.guard is not None:
+            self.guard.controller_started(self.proc.pid)
         os.close(w)
         self._tele_fd, self._buf = r, b""
         ready = self._read_record(self.start_timeout, waiting_for="start-up")
@@ -274,7 +307,7 @@ class ProcessTransport:
         self._send(so, frames, send_pose)
         while_waiting()  # the sim side's bookkeeping overlaps the controller's step
         self._check_drops(so.t)
-        expected = _expected_answers(self.codec, frames)
+        expected, self._newest_sent = _expected_answers(self.codec, frames, self._newest_sent)
         got: list[can.Message] = []
         first = self.external_pose_url is not None and not self._answered and bool(expected)
         wait = self.start_timeout if first else self.sc.answer_timeout
@@ -291,7 +324,11 @@ class ProcessTransport:
             msg = self.bus.recv(timeout=min(0.5, max(0.0, min(deadline, resend_at) - now)))
             if msg is not None:
                 got.append(msg)
-                if msg.arbitration_id == TORQUE_ID and self.codec.decode(msg).signals["counter"] == expected[0]:
+                fault = self.guard.check(msg, so.step) if self.guard is not None else None
+                if fault is not None:
+                    raise RunError(f"{fault.kind.replace('_', ' ')}: {fault.detail}", sim_time=so.t,
+                                   reason=fault.kind, frames=got)
+                if msg.arbitration_id == TORQUE_ID and self.codec.decode(msg).signals["step"] == expected[0]:
                     expected.pop(0)
                     self._answered = True
                     self._drain_telemetry(so.t, states=1)
@@ -376,9 +413,18 @@ class ProcessTransport:
                 if not ready:
                     return
             rec = self._read_record(self.sc.answer_timeout, waiting_for="a step", t=t)
-            self.record(rec["topic"], rec["t"], rec["msg"])
+            self._take(rec)
             if rec["topic"] == "/controller/state":
                 states -= 1
+
+    def _take(self, rec: dict[str, Any]) -> None:
+        """Record one telemetry record of the controller. One stamped before what the log holds
+        on its topic (the controller answered another sim side's Sync, or the run stopped at a
+        fault meanwhile) is dropped and counted, not a crash of the recorder."""
+        topic, t = rec["topic"], rec["t"]
+        if topic == "/events" and rec["msg"].get("kind") == "stall":
+            self.stalls += 1
+        self.record_late(topic, t, rec["msg"])
 
     def _stop_process(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
@@ -417,7 +463,7 @@ class ProcessTransport:
                 rec = orjson.loads(line)
             except orjson.JSONDecodeError:  # a line cut by a killed process
                 continue
-            self.record(rec["topic"], rec["t"], rec["msg"])
+            self._take(rec)
 
     def close(self) -> None:
         self._stop_process()
@@ -502,15 +548,19 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                                           "transport": transport_name, "fmu_sha256": sim.plant.fmu_sha256,
                                           "dbc_sha256": dbc_sha256(), "schema_version": "1",
                                           "control_period": repr(scenario.control_period)})
+        guard = frame_log.guard = sim.guard
         if in_process:
             transport = InProcessTransport(scenario, rec)
         elif external_pose_url is not None:
             transport = ProcessTransport(scenario, rec, bus=bus, gcs=None, scenario_path=None,
-                                         external_pose_url=external_pose_url)
+                                         external_pose_url=external_pose_url, guard=guard,
+                                         record_late=deferred.record_late)
         else:
             spath = (out / "scenario.toml") if out is not None else Path(tempfile.mkstemp(suffix=".toml")[1])
-            spath.write_text(scenario.text)
-            transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath)
+            # the controller waits for each step's pose in lockstep only: it must know the mode run here
+            spath.write_text(scenario.text if mode == scenario.mode else scenario.with_overrides(mode=mode).text)
+            transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath, guard=guard,
+                                         record_late=deferred.record_late)
         realtime = mode == "realtime" and transport.exchange_realtime is not None
         with stop.interruptible():  # waiting for the controller to start: a signal ends it at once
             transport.start()
@@ -531,6 +581,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                     rec("/events", so.t, {"t": so.t, "kind": "injected", "detail": f"link {change}"})
                 t_prev = so.t
                 out_frames = to_controller(k, so.t, [so.feedback, so.sync])
+                guard.sent(out_frames)
 
                 def while_waiting(frames=out_frames, t=so.t) -> None:
                     with stop.deferred():  # the log is written whole: a signal waits for it
@@ -544,6 +595,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                         got = transport.exchange_realtime(so, out_frames, send_pose, until, while_waiting)
                     else:
                         got = transport.exchange(so, out_frames, send_pose, while_waiting)
+                if realtime:
+                    got = _guard_realtime(guard, got, so, rec, frame_log)
                 got = to_drives(k, so.t, got)
                 frame_log(got, so.t, "controller", "rx")
                 sim.incoming(k, got)
@@ -551,6 +604,9 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                 if bar is not None and k % 200 == 0:
                     bar(k)
             k = steps
+            stalls = getattr(transport, "stalls", 0)
+            if realtime and (stalls or sum(guard.counts.values())):
+                exit_reason = "completed_with_faults"  # see /events: the run went on, but not cleanly
         finally:
             if bar is not None:
                 bar(k, done=True)
@@ -562,9 +618,11 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         error = f"{e} (at sim time {k * scenario.control_period:.3f} s)"
     except RunError as e:
         exit_reason, error = e.reason, str(e)
-        if sim is not None and e.reason in ("controller_died", "controller_hung"):
+        if sim is not None and e.frames:
+            frame_log(e.frames, sim.time(k), "controller", "rx")  # the offending frames too, never applied
+        if sim is not None and e.reason in SAFE_STOP_REASONS:
             rec("/events", sim.time(k), {"t": sim.time(k), "kind": "fault", "detail": error})
-            k = _safe_stop(sim, k, scenario, rec)
+            k = _safe_stop(sim, k, scenario, rec, zero_now=e.reason not in ("controller_died", "controller_hung"))
     except Exception as e:  # a bus that does not open, a bad setting found late: the log says so, then it goes up
         exit_reason, error = "error", f"{type(e).__name__}: {e}"
         raise
@@ -578,11 +636,14 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         counts: dict[str, int] = {}
         deferred.flush()
         if recorder is not None:
-            if error and exit_reason not in ("controller_died", "controller_hung"):
+            if error and exit_reason not in SAFE_STOP_REASONS:
                 recorder.write("/events", sim_time, {"t": sim_time, "kind": "fault", "detail": error})
             recorder.write("/run/summary", sim_time, {"real_time_factor": sim_time / wall if wall > 0 else 0.0, "steps": k,
                                            "wall_time_s": wall, "sim_time_s": sim_time, "exit_reason": exit_reason,
-                                           "frames_sent": frame_log.sent, "frames_received": frame_log.received})
+                                           "frames_sent": frame_log.sent, "frames_received": frame_log.received,
+                                           "stalls": getattr(transport, "stalls", 0),
+                                           "telemetry_dropped": deferred.dropped_late,
+                                           **(sim.guard.count_record() if sim is not None else {})})
             counts = recorder.counts()
             recorder.close()
         stop.restore()
@@ -653,6 +714,25 @@ class _Stop:
             self.check()
 
 
+def _guard_realtime(guard: BusGuard, got: list[can.Message], so: StepOut, rec: Record,
+                    frame_log: _FrameLog) -> list[can.Message]:
+    """Real time never stops for a bus fault: count it, record each kind once, and keep
+    the frames that showed it from the drives (they are still logged, as ``foreign``)."""
+    kept, dropped = [], []
+    for msg in got:
+        fault = guard.check(msg, so.step)
+        if fault is None:
+            kept.append(msg)
+            continue
+        dropped.append(msg)
+        if guard.counts[fault.kind] == 1:
+            rec("/events", so.t, {"t": so.t, "kind": "fault", "detail": f"{fault.kind.replace('_', ' ')}: "
+                                  f"{fault.detail} (counted in /drive/status from now on)"})
+    if dropped:
+        frame_log(dropped, so.t, "controller", "rx")
+    return kept
+
+
 class _Deferred:
     """Holds the sim side's records until the next wait for the controller, then writes them.
 
@@ -663,25 +743,43 @@ class _Deferred:
 
     def __init__(self, write: Record | None):
         self._write = write
-        self._held: list[tuple[str, float, dict]] = []
+        self._held: list[tuple[str, float, dict, bool]] = []
+        self._last: dict[str, float] = {}
+        self.dropped_late = 0
 
     def record(self, topic: str, t: float, msg: dict) -> None:
         if self._write is not None:
-            self._held.append((topic, t, msg))
+            self._held.append((topic, t, msg, False))
+
+    def record_late(self, topic: str, t: float, msg: dict) -> None:
+        """A record of the controller's, which may come after this process recorded a later
+        time on its topic (the run stopped at a fault meanwhile): then it is dropped, counted."""
+        if self._write is not None:
+            self._held.append((topic, t, msg, True))
 
     def flush(self) -> None:
         if self._held:
             write, held, self._held = self._write, self._held, []
-            for topic, t, msg in held:
+            last = self._last
+            for topic, t, msg, late in held:
+                if late and t < last.get(topic, -math.inf):
+                    self.dropped_late += 1
+                    continue
+                last[topic] = t
                 write(topic, t, msg)
 
 
-def _safe_stop(sim: SimSide, k: int, scenario: Scenario, rec: Record) -> int:
-    """Step the plant with no command for SAFE_STOP_S: the drives time out and zero the torque."""
+def _safe_stop(sim: SimSide, k: int, scenario: Scenario, rec: Record, *, zero_now: bool = False) -> int:
+    """Step the plant with no command for SAFE_STOP_S: the drives time out and zero the torque.
+
+    zero_now: the held command is not trusted (another node commanded the wheels): zero at once."""
     n = max(1, round(SAFE_STOP_S / scenario.control_period))
     end = min(scenario.steps, k + n)
+    if zero_now:
+        sim.drives.stop()
     rec("/events", sim.time(k), {"t": sim.time(k), "kind": "safe_stop",
-                                 "detail": f"no controller: drives time out after {scenario.drive_timeout} s"})
+                                 "detail": "commands not trusted: torque zeroed at once" if zero_now else
+                                 f"no controller: drives time out after {scenario.drive_timeout} s"})
     for j in range(k, end):
         sim.outgoing(j)
         sim.incoming(j, [])

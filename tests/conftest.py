@@ -10,9 +10,11 @@ import os
 
 from hypothesis import settings
 
-settings.register_profile("dev")
-settings.register_profile("ci", derandomize=True, print_blob=True)
-settings.register_profile("deep", max_examples=2000)
+# No per-example deadline: speed is measured by make bench, and a loaded machine must
+# not turn a slow example into a failure.
+settings.register_profile("dev", deadline=None)
+settings.register_profile("ci", derandomize=True, print_blob=True, deadline=None)
+settings.register_profile("deep", max_examples=2000, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "dev"))
 
 
