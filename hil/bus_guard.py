@@ -58,6 +58,7 @@ class BusGuard:
         self.controller_ids = frozenset(m.frame_id for m in dbc.messages if "CONTROLLER" in m.senders)
         self.sim_ids = frozenset(m.frame_id for m in dbc.messages if {"SIM", "DRIVES"} & set(m.senders))
         self.controller_pid: int | None = None
+        self._started_pids: set[int] = set()  # every controller process of this run (restarts)
         self.controller_node: int | None = None
         self._answers: dict[int, bytes] = {}
         self._sent: set[tuple[int, bytes]] = set()
@@ -66,6 +67,8 @@ class BusGuard:
     def controller_started(self, pid: int | None) -> None:
         """A controller process (re)started with this pid (None: started elsewhere, unknown)."""
         self.controller_pid = pid
+        if pid is not None:
+            self._started_pids.add(pid)  # a late frame of the one it replaced is not foreign
         self.controller_node = None
 
     def sent(self, frames: list[can.Message]) -> None:
@@ -78,7 +81,7 @@ class BusGuard:
         if sender is None:
             return True
         if self.controller_pid is not None:
-            return sender.pid == self.controller_pid
+            return sender.pid in self._started_pids
         return self.controller_node is None or sender.node_id == self.controller_node
 
     def label(self, msg: can.Message, default: str) -> str:

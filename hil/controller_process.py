@@ -18,6 +18,7 @@ state each step and every ground-station MAVLink message, and a first line
 """
 from __future__ import annotations
 
+import collections
 import os
 import signal
 import sys
@@ -121,6 +122,7 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
         telemetry.flush()
         next_heartbeat = 0.0
         frames_sent = 0
+        backlog: collections.deque = collections.deque()
         last_heartbeat_wall = -HEARTBEAT_PERIOD
 
         def pose_for(t: float) -> Pose | None:
@@ -131,8 +133,13 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
             return _pose_for(pose_rx, t, wait_for_pose)
 
         while True:
-            msg = bus.recv(timeout=0.2)
-            if msg is None:
+            if backlog:  # frames taken off the bus while looking for a stall, in their order
+                frame = backlog.popleft()
+                msg = None
+            else:
+                msg = bus.recv(timeout=0.2)
+                frame = None
+            if msg is None and frame is None:
                 gcs_up = gcs is not None and not scenario.faults.link_down("gcs", t_now)
                 if gcs_up:
                     gcs.poll()
@@ -143,15 +150,23 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
                     gcs.send_heartbeat()
                     last_heartbeat_wall = time.monotonic()
                 continue
-            frame = codec.decode(msg) if msg.arbitration_id in (FEEDBACK_ID, SYNC_ID) else None
+            if frame is None:
+                frame = codec.decode(msg) if msg.arbitration_id in (FEEDBACK_ID, SYNC_ID) else None
             if frame is None:
                 continue
+            rest = []
             if frame.name == "Sync" and realtime:
                 # After a stall (the process stopped, the machine busy) Syncs have piled up:
-                # answer only the newest, never the backlog (its answers would all be stale).
-                queued = _queued_frames(bus, codec)
-                if any(f.name == "Sync" for f in queued):
-                    last = max(i for i, f in enumerate(queued) if f.name == "Sync")
+                # answer only the newest, never the backlog, whose answers would all be stale
+                # (older than the drive timeout). A shorter lag is answered frame by frame.
+                queued = [*backlog, *_queued_frames(bus, codec)]
+                backlog.clear()
+                last = max((i for i, f in enumerate(queued) if f.name == "Sync"), default=None)
+                span = node.peek_time(queued[last]) - node.peek_time(frame) if last is not None else 0.0
+                if not span > node.stale_after:  # a step or two behind (or a Sync from the past): answer each
+                    backlog.extend(queued)
+                    queued = []
+                elif last is not None:
                     skipped = [frame] + [f for f in queued[:last] if f.name == "Sync"]
                     for f in queued[:last]:
                         if f.name == "WheelFeedback":
@@ -166,8 +181,6 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
                                       f"answered only the newest, step {int(frame.signals['step'])}"})
                 else:
                     rest = queued
-            else:
-                rest = []
             cmd = node.on_frame(frame, pose_for)
             for f in rest:  # what came after the newest Sync: the next step's feedback, at most
                 node.on_frame(f, pose_for)

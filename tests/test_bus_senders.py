@@ -77,9 +77,9 @@ def test_a_claimed_name_is_refused_to_a_second_node_until_it_leaves(chan_dir):
 
 def test_python_can_bus_keeps_working_with_sender_info(chan_dir):
     path = str(chan_dir / "p")
-    with can.Bus(interface="ddmr_socket", channel=path) as a, UnixSocketBus(path) as b:
+    with can.Bus(interface="ddmr_socket", channel=path, senders=True) as a, UnixSocketBus(path) as b:
         b.send(can.Message(arbitration_id=0x7, data=b"x", is_extended_id=False))
         m = a.recv(5)
         assert m.arbitration_id == 0x7 and m.sender.node_id == b.node_id and m.sender.name == ""
         a.send(can.Message(arbitration_id=0x8, data=b"y", is_extended_id=False))
-        assert b.recv(5).sender.node_id == a.node_id
+        assert b.recv(5).sender is None  # b did not ask: frames only, as python-can's tools expect

@@ -155,6 +155,9 @@ def test_a_stalled_controller_answers_only_the_newest_sync_and_reports_the_stall
         ready = records(30, first=True)
         assert ready and ready[0]["topic"] == "/ready"
         pose = PoseSender(ready[0]["msg"]["pose_url"].replace("udpin:", "udpout:"))
+        # joined after the controller: the broker hands each frame to the controller first,
+        # so once the witness has a frame, it is in the controller's socket too
+        witness = open_bus(bus_spec)
         codec = FrameCodec()
 
         def step(k):
@@ -171,6 +174,12 @@ def test_a_stalled_controller_answers_only_the_newest_sync_and_reports_the_stall
             time.sleep(0.01)
         for k in range(1, 51):  # 0.5 s of steps while it is stopped
             step(k)
+        seen = []
+        while (m := witness.recv(5)) is not None:
+            if m.arbitration_id == 0x080 and (seen := [*seen, int(codec.decode(m).signals["step"])])[-1] == 50:
+                break
+        assert seen and seen[-1] == 50
+        witness.shutdown()
         os.kill(proc.pid, signal.SIGCONT)
         answers = []
         deadline = time.monotonic() + 3

@@ -296,6 +296,10 @@ class UnixSocketBus(can.BusABC):
         32 bytes of UTF-8). Names are self-declared; the pid beside them is the kernel's.
     :param claim: the name is exclusive: raise :class:`ChannelBusyError` if a node that
         claimed the same name is on the channel (the sim side claims "sim").
+    :param senders: tell this node who sent each frame (``Frame.sender``; on by default for a
+        named node). Off, the broker sends it nothing but frames, as python-can's tools expect:
+        a node that only sends and closes with unread input would lose its last frames (the
+        kernel resets a Unix socket closed with data unread).
     Other keyword arguments python-can's tools pass (bitrate, data_bitrate, ...) are accepted
     and ignored: a virtual bus has no bit timing.
     """
@@ -310,6 +314,7 @@ class UnixSocketBus(can.BusABC):
         send_only: bool = False,
         node_name: str = "",
         claim: bool = False,
+        senders: Optional[bool] = None,
         **kwargs: object,
     ) -> None:
         path = channel_path(channel)
@@ -335,6 +340,7 @@ class UnixSocketBus(can.BusABC):
         self.node_name = str(node_name)
         self._name_bytes = self.node_name.encode()[: _wire.HELLO_NAME.size]
         self._claim = bool(claim)
+        self._senders = bool(node_name or claim) if senders is None else bool(senders)
         #: the nodes on the channel as the broker announced them, by node id
         self.peers: dict[int, NodeInfo] = {}
         self._sock = _connect(path, connect_timeout)
@@ -353,7 +359,8 @@ class UnixSocketBus(can.BusABC):
 
     def _handshake(self, timeout: float) -> tuple[int, int]:
         flags = (_wire.HELLO_ECHO_OWN if self.receive_own_messages else 0) | (
-            _wire.HELLO_SEND_ONLY if self.send_only else _wire.HELLO_PEERS) | (_wire.HELLO_CLAIM if self._claim else 0)
+            _wire.HELLO_SEND_ONLY if self.send_only else 0) | (_wire.HELLO_CLAIM if self._claim else 0) | (
+            _wire.HELLO_PEERS if self._senders and not self.send_only else 0)
         self._sock.settimeout(timeout)
         try:
             self._sock.send(_wire.HELLO.pack(_wire.MAGIC, _wire.VERSION, flags)
