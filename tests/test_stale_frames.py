@@ -271,3 +271,41 @@ def test_lockstep_with_the_pose_link_delayed_80_ms_is_bit_identical(tmp_path):
     a, b = load_run(ref.mcap_path).table("/plant/state"), load_run(late.mcap_path).table("/plant/state")
     for name in ("x", "y", "psi", "v", "w", "tau_L", "tau_R"):
         assert np.array_equal(a[name], b[name]), name
+
+
+def test_a_real_time_run_with_a_stall_does_not_end_as_plain_completed(tmp_path):
+    import os
+    import signal
+    import threading
+    import time
+
+    sc = scenario(3.0, run={"mode": "realtime"})
+    stopped = threading.Event()
+
+    def stall():  # SIGSTOP the controller process for 0.5 s (50 steps), once it is answering
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            kids = [int(c) for task in os.listdir("/proc/self/task")
+                    for c in open(f"/proc/self/task/{task}/children").read().split()]
+            mcap = tmp_path / "rt" / "run.mcap"
+            if kids and mcap.exists() and mcap.stat().st_size > 50_000:
+                os.kill(kids[0], signal.SIGSTOP)
+                time.sleep(0.5)
+                os.kill(kids[0], signal.SIGCONT)
+                stopped.set()
+                return
+            time.sleep(0.02)
+
+    th = threading.Thread(target=stall, daemon=True)
+    th.start()
+    r = run_scenario(sc, out_dir=tmp_path / "rt")
+    th.join(10)
+    assert stopped.is_set()
+    assert r.ok, r.error
+    assert r.exit_reason == "completed_with_faults"
+    log = load_run(r.mcap_path)
+    ev = log.table("/events")
+    assert "stall" in list(ev["kind"])
+    assert log.table("/run/summary")["stalls"][-1] >= 1
+    status = log.table("/drive/status")
+    assert status["timeouts"][-1] >= 1  # the drives zeroed the torque meanwhile
