@@ -17,7 +17,6 @@ from pathlib import Path
 
 import can
 import numpy as np
-import pytest
 
 from hil.bus_guard import BusGuard
 from hil.canbus.spec import open_bus
