@@ -89,6 +89,9 @@ METRIC_DOCS: list[tuple[str, str, str]] = [
     ("bus.frames_total", "1", "sum of bus.frames_per_id"),
     ("bus.frames_rx_per_id", "1", "the same counting direction rx (frames as received)"),
     ("bus.crc_failures, counter_gaps, duplicates, timeouts", "1", "last value of the running counts in /drive/status"),
+    ("bus.stale_frames, foreign_frames, conflicting_commands, foreign_syncs", "1",
+     "the same: frames too old to apply; frames of the controller's ids from another node, second different "
+     "commands for one step, Sync/WheelFeedback from another sim side (counted in real time; lockstep stops)"),
     ("bus.timeout_fraction", "1", "fraction of /drive/status steps with timeout != 0"),
     ("bus.cmd_age_max", "s", "max /drive/status cmd_age"),
     ("bus.rx_dropped", "1", "CAN frames the kernel dropped at a SocketCAN receiver (full queue), summed over "
@@ -308,6 +311,11 @@ def _fraction(table: Mapping[str, np.ndarray] | None, name: str) -> float | None
     return float(np.mean(np.nan_to_num(col) != 0))
 
 
+# running counts of /drive/status reported as their last value (older logs lack the newer ones: None)
+_STATUS_COUNTS = ("crc_failures", "counter_gaps", "duplicates", "timeouts", "stale_frames", "foreign_frames",
+                  "conflicting_commands", "foreign_syncs")
+
+
 def _bus(run: Run) -> dict[str, Any]:
     bus: dict[str, Any] = {"frames_per_id": {}, "frames_rx_per_id": {}, "frames_total": 0}
     if run.has(CAN_RAW):
@@ -326,13 +334,13 @@ def _bus(run: Run) -> dict[str, Any]:
                 values, counts = np.unique(ids[sel & np.isfinite(ids)].astype(np.int64), return_counts=True)
                 bus[key] = {f"0x{int(v):03X}": int(c) for v, c in zip(values, counts)}
             bus["frames_total"] = int(np.sum(tx))
-    for name in ("crc_failures", "counter_gaps", "duplicates", "timeouts"):
+    for name in _STATUS_COUNTS:
         bus[name] = None
     bus["timeout_fraction"] = None
     bus["cmd_age_max"] = None
     if run.has(DRIVE_STATUS):
         status = run.table(DRIVE_STATUS)
-        for name in ("crc_failures", "counter_gaps", "duplicates", "timeouts"):
+        for name in _STATUS_COUNTS:
             col = _float(status, name)
             if col is not None and col.size:
                 bus[name] = _num(col[-1])

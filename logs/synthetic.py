@@ -107,8 +107,8 @@ def write_synthetic_run(
                                        "is_fd": False, "dlc": 8, "data": "0000000000000000",
                                        "sender": "controller", "direction": "rx"})
                 rec.write("/can/TorqueCommand", t, {"t": t, "tau_L": tau_l, "tau_R": tau_r, "enable": 1,
-                                                    "counter": counter, "crc": 0})
-                counter = (counter + 1) % 16
+                                                    "step": counter, "crc": 0})
+                counter = (counter + 1) % 4096
                 if k and k % 500 == 0:
                     crc_failures += 1
                 rec.write(DRIVE_STATUS, t, {"t": t, "cmd_age": 0.0, "timeout": 0, "enable": 1,
