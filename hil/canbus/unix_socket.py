@@ -125,6 +125,8 @@ class BrokerLostError(RunFailedError, can.CanOperationError):
 
 class BusClosedError(can.CanOperationError):
     """This node was shut down: a closed bus neither sends nor receives; open the channel again."""
+
+
 class ChannelBusyError(ChannelPathError):
     """The node claimed a name on the channel that another node holds (e.g. a second sim side)."""
 
