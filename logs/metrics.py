@@ -40,8 +40,8 @@ from .reader import LogError, Run
 from .topics import (CAN_PREFIX, CAN_RAW, CONTROLLER_STATE, DRIVE_STATUS, EVENTS, LOG_TIME_COLUMN,
                      MAVLINK_PREFIX, PLANT_STATE, REFERENCE, RUN_SUMMARY)
 
-__all__ = ["METRIC_DOCS", "compute_metrics", "position_error", "reference_jumps", "steady_mask",
-           "write_metrics_json"]
+__all__ = ["METRIC_DOCS", "USED_FIELDS", "compute_metrics", "position_error", "reference_jumps", "steady_mask",
+           "used_table", "write_metrics_json"]
 
 METRICS_FORMAT = "ddmr-hil-metrics/1"
 # A reference jump: one step of the reference point longer than both of these.
@@ -106,6 +106,24 @@ def _doc_table() -> str:
 
 
 __doc__ = (__doc__ or "") + "\n" + _doc_table() + "\n"
+
+
+# The fields metrics and reports read, per topic (a trailing "*" is a prefix): a table holds only
+# these, so memory is what the figures and plots use, not every field of every message.
+USED_FIELDS: dict[str, tuple[str, ...]] = {
+    PLANT_STATE: ("t", "x", "y", "v", "w", "tau_L", "tau_R", "wall_time"),
+    CONTROLLER_STATE: ("t", "x_ref", "y_ref", "v_ref", "w_ref", "tau_L", "tau_R", "saturated", "fault",
+                       "KA_hat_*", "KB_hat_*"),
+    REFERENCE: ("t", "x_ref", "y_ref"),
+    EVENTS: ("t", "kind", "detail"),
+    CAN_RAW: ("arbitration_id", "direction"),
+    DRIVE_STATUS: ("crc_failures", "counter_gaps", "duplicates", "timeouts", "timeout", "cmd_age"),
+}
+
+
+def used_table(run: Run, topic: str) -> dict[str, np.ndarray]:
+    """run.table(topic) with only the USED_FIELDS of the topic (all fields for other topics)."""
+    return run.table(topic, USED_FIELDS.get(topic))
 
 
 def _num(x: Any) -> float | None:
@@ -181,10 +199,10 @@ def steady_mask(t: np.ndarray, t0: float, transient_s: float, jumps: list[float]
 
 def _error_and_reference(run: Run) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     run.require(PLANT_STATE)
-    plant = run.table(PLANT_STATE)
+    plant = used_table(run, PLANT_STATE)
     source = None
     for topic in (REFERENCE, CONTROLLER_STATE):
-        if run.has(topic) and {"x_ref", "y_ref"} <= set(run.table(topic)):
+        if run.has(topic) and {"x_ref", "y_ref"} <= set(used_table(run, topic)):
             source = topic
             break
     if source is None:
@@ -193,7 +211,7 @@ def _error_and_reference(run: Run) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     for name in ("x", "y"):
         if name not in plant:
             raise LogError(f"{run.path}: {PLANT_STATE} has no field {name!r}")
-    ref = run.table(source)
+    ref = used_table(run, source)
     t = _time(plant)
     i, j = _match(t, _time(ref))
     x, y = _float(plant, "x")[i], _float(plant, "y")[i]
@@ -238,7 +256,7 @@ def _recovery_time(t: np.ndarray, e: np.ndarray, t_event: float, t_end: float, b
 def _events(run: Run, t: np.ndarray, e: np.ndarray, transient_s: float, band: float) -> list[dict]:
     if not run.has(EVENTS) or t.size == 0:
         return []
-    table = run.table(EVENTS)
+    table = used_table(run, EVENTS)
     te = _time(table)
     kinds = table.get("kind", np.array([None] * te.size, dtype=object))
     details = table.get("detail", np.array([None] * te.size, dtype=object))
@@ -270,7 +288,7 @@ def _velocity_rmse(run: Run, plant: Mapping[str, np.ndarray], steady_at) -> tupl
     steady: dict[str, float | None] = {"v": None, "w": None}
     if not run.has(CONTROLLER_STATE):
         return whole, steady
-    ctrl = run.table(CONTROLLER_STATE)
+    ctrl = used_table(run, CONTROLLER_STATE)
     t = _time(plant)
     i, j = _match(t, _time(ctrl))
     for name in ("v", "w"):
@@ -309,7 +327,7 @@ def _fraction(table: Mapping[str, np.ndarray] | None, name: str) -> float | None
 def _bus(run: Run) -> dict[str, Any]:
     bus: dict[str, Any] = {"frames_per_id": {}, "frames_rx_per_id": {}, "frames_total": 0}
     if run.has(CAN_RAW):
-        raw = run.table(CAN_RAW)
+        raw = used_table(run, CAN_RAW)
         ids = raw.get("arbitration_id")
         if ids is not None and ids.size:
             ids = np.asarray(ids, dtype=np.float64)
@@ -329,7 +347,7 @@ def _bus(run: Run) -> dict[str, Any]:
     bus["timeout_fraction"] = None
     bus["cmd_age_max"] = None
     if run.has(DRIVE_STATUS):
-        status = run.table(DRIVE_STATUS)
+        status = used_table(run, DRIVE_STATUS)
         for name in ("crc_failures", "counter_gaps", "duplicates", "timeouts"):
             col = _float(status, name)
             if col is not None and col.size:
@@ -383,8 +401,8 @@ def compute_metrics(run: Run, *, transient_s: float = 10.0, recovery_band_m: flo
     if not (isinstance(recovery_band_m, (int, float)) and math.isfinite(recovery_band_m) and recovery_band_m > 0):
         raise ValueError(f"recovery_band_m must be a finite number > 0 (m), got {recovery_band_m!r}")
     t, e, x_ref, y_ref = _error_and_reference(run)
-    plant = run.table(PLANT_STATE)
-    ctrl = run.table(CONTROLLER_STATE) if run.has(CONTROLLER_STATE) else None
+    plant = used_table(run, PLANT_STATE)
+    ctrl = used_table(run, CONTROLLER_STATE) if run.has(CONTROLLER_STATE) else None
     t_plant = _time(plant)
     t0 = float(t_plant[0]) if t_plant.size else 0.0
     jumps = reference_jumps(t, x_ref, y_ref)

@@ -10,13 +10,22 @@ mcap.
 
 Messages are decoded lazily, per topic, on the first table() call: metrics
 need a few topics, and /can/raw alone can hold more messages than all the
-others.
+others. The file is not held in memory: load_run() checks every chunk and
+keeps, per topic, the log times and which chunks hold its messages; table()
+reads those chunks again from the file, one at a time, and decodes them in
+batches of BATCH_ROWS messages straight into numpy columns, keeping only the
+fields asked for. So a report's memory is its columns, not the run's JSON.
+(``table(..., batched=False)``, the plain path, decodes a topic whole, as
+before: the same columns, bit for bit; a topic whose rows are irregular in
+a way batches cannot merge exactly falls back to it.)
 """
 from __future__ import annotations
 
 import json
+import os
 import struct
 import heapq
+from array import array
 from collections.abc import Iterable, Iterator
 from io import BytesIO
 from operator import itemgetter
@@ -43,14 +52,41 @@ class LogError(UserError, ValueError):
     """A recording that cannot be read as asked; the message names the file."""
 
 
+BATCH_ROWS = 4096  # messages decoded at once by table(): bounds its transient Python objects
+
+
 class _Topic:
-    __slots__ = ("channel", "schema", "log_ns", "data")
+    __slots__ = ("channel", "schema", "log_ns", "segments")
 
     def __init__(self, channel: Channel, schema: dict | None):
         self.channel = channel
         self.schema = schema
-        self.log_ns: list[int] = []
-        self.data: list[bytes] = []
+        self.log_ns = array("q")  # one int64 per message, in file order
+        # where its messages are, in file order: a chunk's index in Run._chunks, or a message's
+        # own data (a message outside any chunk)
+        self.segments: list[int | bytes] = []
+
+    def __len__(self) -> int:
+        return len(self.log_ns)
+
+
+class _Source:
+    """The file a Run was read from, kept open: chunks are read again from it on demand."""
+
+    def __init__(self, path: Path, fd: int | None, chunks: list[tuple[int, int]]):
+        self.path, self.fd, self.chunks = path, fd, chunks
+
+    def __del__(self) -> None:
+        if self.fd is not None:
+            try:
+                os.close(self.fd)
+            except OSError:
+                pass
+
+    def chunk_records(self, index: int) -> list:
+        offset, length = self.chunks[index]
+        record = _parse_record(os.pread(self.fd, length, offset))
+        return breakup_chunk(record, validate_crc=False)  # its CRC was checked by load_run
 
 
 class Run:
@@ -65,8 +101,9 @@ class Run:
     """
 
     def __init__(self, path: Path, topics: dict[str, _Topic], metadata: dict[str, dict[str, str]],
-                 attachments: dict[str, bytes], partial: bool, profile: str):
+                 attachments: dict[str, bytes], partial: bool, profile: str, source: _Source | None = None):
         self.path = path
+        self._source = source
         self._topics = topics
         self.topics: list[str] = list(topics)
         self.metadata = metadata
@@ -75,7 +112,7 @@ class Run:
         self.profile = profile
         version = metadata.get(META_RUN, {}).get("schema_version")
         self.schema_version: int | None = int(version) if version is not None and version.isdigit() else None
-        self._tables: dict[str, dict[str, np.ndarray]] = {}
+        self._tables: dict[tuple, dict[str, np.ndarray]] = {}
 
     def __repr__(self) -> str:
         state = "partial" if self.partial else "complete"
@@ -87,7 +124,7 @@ class Run:
 
     def counts(self) -> dict[str, int]:
         """Messages per topic."""
-        return {name: len(t.data) for name, t in self._topics.items()}
+        return {name: len(t) for name, t in self._topics.items()}
 
     def schema(self, topic: str) -> dict | None:
         """The channel's jsonschema as a dict (None for a schemaless channel)."""
@@ -110,16 +147,44 @@ class Run:
             self.require(topic)
             raise  # unreachable: require raised
 
-    def messages(self, topic: str) -> list[dict[str, Any]]:
-        """The topic's messages decoded, in log-time order (non-finite numbers are None)."""
-        t = self._get(topic)
+    def _data(self, t: _Topic) -> Iterator[bytes]:
+        """The topic's message data in file order, read from the file chunk by chunk."""
+        cid = t.channel.id
+        for seg in t.segments:
+            if isinstance(seg, bytes):
+                yield seg
+                continue
+            for item in self._source.chunk_records(seg):
+                if isinstance(item, Message) and item.channel_id == cid:
+                    yield item.data
+
+    def _decode(self, topic: str, t: _Topic, batch: list[bytes]) -> list:
+        try:
+            return json.loads(b"[" + b",".join(batch) + b"]")
+        except ValueError as exc:
+            raise LogError(f"{self.path}: topic {topic}: a message is not valid JSON ({exc})") from None
+
+    def _check_json(self, topic: str, t: _Topic) -> None:
         if t.channel.message_encoding != "json":
             raise LogError(f"{self.path}: topic {topic} is encoded as {t.channel.message_encoding!r}; "
                            "only JSON channels are read")
-        try:
-            rows = json.loads(b"[" + b",".join(t.data) + b"]")
-        except ValueError as exc:
-            raise LogError(f"{self.path}: topic {topic}: a message is not valid JSON ({exc})") from None
+
+    def _batches(self, topic: str, t: _Topic) -> Iterator[list]:
+        """The topic's rows decoded, BATCH_ROWS at a time, in file order."""
+        batch: list[bytes] = []
+        for data in self._data(t):
+            batch.append(data)
+            if len(batch) >= BATCH_ROWS:
+                yield self._decode(topic, t, batch)
+                batch = []
+        if batch:
+            yield self._decode(topic, t, batch)
+
+    def messages(self, topic: str) -> list[dict[str, Any]]:
+        """The topic's messages decoded, in log-time order (non-finite numbers are None)."""
+        t = self._get(topic)
+        self._check_json(topic, t)
+        rows = [row for batch in self._batches(topic, t) for row in batch]
         order = _log_time_order(t.log_ns)
         return rows if order is None else [rows[i] for i in order]
 
@@ -140,18 +205,86 @@ class Run:
         for ns, _, _, name, row in heapq.merge(*streams):
             yield name, ns / 1e9, row
 
-    def table(self, topic: str) -> dict[str, np.ndarray]:
+    def table(self, topic: str, fields: Iterable[str] | None = None, *, batched: bool = True
+              ) -> dict[str, np.ndarray]:
         """One array per field, rows in log-time order, plus "log_time" (s).
 
         Numbers are float64 (a missing field or a null is NaN); integers are
         int64 and booleans bool when no row lacks them (float64 with NaN
-        otherwise); strings are object arrays (None where missing). The
-        returned dict is cached: copy an array before changing it.
+        otherwise); strings are object arrays (None where missing). fields:
+        only these (those the topic has; "log_time" always; "KA_*" a prefix), to keep memory
+        to what is used. batched=False decodes the topic whole (the plain
+        path: the same columns). The returned dict is cached: copy an array
+        before changing it.
         """
-        cached = self._tables.get(topic)
+        want = None if fields is None else tuple(dict.fromkeys(fields))
+        key = (topic, want)
+        cached = self._tables.get(key) or self._tables.get((topic, None))
         if cached is not None:
-            return cached
+            return cached if want is None else {n: c for n, c in cached.items()
+                                                if _wanted(n, want) or n == LOG_TIME_COLUMN}
         t = self._get(topic)
+        self._check_json(topic, t)
+        columns = self._table_batched(topic, t, want) if batched else None
+        if columns is None:
+            columns = self._table_whole(topic, t)
+            if want is not None:
+                columns = {n: c for n, c in columns.items() if _wanted(n, want) or n == LOG_TIME_COLUMN}
+        self._tables[key] = columns
+        return columns
+
+    def _table_batched(self, topic: str, t: _Topic, want: tuple | None) -> dict[str, np.ndarray] | None:
+        """table() one batch at a time; None when the batches cannot be merged into exactly the whole
+        topic's columns (a field whose type differs between batches, a non-object message, ...)."""
+        declared = _declared_types(t.schema)
+        names = list(declared)
+        seen = set(names)
+        parts: dict[str, list[np.ndarray]] = {}
+        lengths: list[int] = []
+        interned: dict[str, str] = {}
+        for rows in self._batches(topic, t):
+            if not all(map(dict.__instancecheck__, rows)):
+                return None  # the plain path names the problem
+            for shape in dict.fromkeys(map(tuple, rows)):
+                for name in shape:
+                    if name not in seen:
+                        seen.add(name)
+                        names.append(name)
+            keep = [n for n in names if _wanted(n, want)]
+            for name, values in zip(keep, _transpose(rows, keep)):
+                col = _column(values, declared.get(name))
+                if col.dtype == object:  # one object per distinct string, not one per row
+                    col[:] = [interned.setdefault(v, v) if isinstance(v, str) else v for v in values]
+                parts.setdefault(name, [None] * len(lengths)).append(col)
+            for name, got in parts.items():
+                if len(got) < len(lengths) + 1:
+                    got.append(None)  # not in this batch's fields (kept names only)
+            lengths.append(len(rows))
+        columns: dict[str, np.ndarray] = {}
+        for name in names:
+            if not _wanted(name, want):
+                continue
+            got = parts.get(name, [None] * len(lengths))
+            arrays = [g if g is not None else _column([None] * n, declared.get(name)) for g, n in zip(got, lengths)]
+            if not arrays:
+                columns[name] = _column([], declared.get(name))
+                continue
+            if len({a.dtype for a in arrays}) != 1:
+                return None  # e.g. an integer field with a null in one batch: float64 for the whole topic
+            columns[name] = arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
+        return self._finish(t, columns)
+
+    def _finish(self, t: _Topic, columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        log_ns = np.frombuffer(t.log_ns, dtype=np.int64) if len(t.log_ns) else np.zeros(0, dtype=np.int64)
+        order = _log_time_order(log_ns)
+        if order is not None:
+            log_ns = log_ns[order]
+            columns = {n: c[order] for n, c in columns.items()}
+        if LOG_TIME_COLUMN not in columns:
+            columns[LOG_TIME_COLUMN] = log_ns / 1e9
+        return columns
+
+    def _table_whole(self, topic: str, t: _Topic) -> dict[str, np.ndarray]:
         rows = self.messages(topic)
         declared = _declared_types(t.schema)
         names = list(declared)
@@ -166,17 +299,20 @@ class Run:
         columns: dict[str, np.ndarray] = {}
         for name, values in zip(names, _transpose(rows, names)):
             columns[name] = _column(values, declared.get(name))
-        log_ns = np.asarray(t.log_ns, dtype=np.int64)
-        order = _log_time_order(t.log_ns)
-        if order is not None:
-            log_ns = log_ns[order]
+        log_ns = np.frombuffer(t.log_ns, dtype=np.int64) if len(t.log_ns) else np.zeros(0, dtype=np.int64)
+        if _log_time_order(log_ns) is not None:
+            log_ns = log_ns[_log_time_order(log_ns)]
         if LOG_TIME_COLUMN not in columns:
             columns[LOG_TIME_COLUMN] = log_ns / 1e9
-        self._tables[topic] = columns
         return columns
 
 
-def _log_time_order(log_ns: list[int]) -> np.ndarray | None:
+def _wanted(name: str, want: tuple | None) -> bool:
+    """Whether table(fields=want) keeps the field ``name`` (a trailing "*" in want is a prefix)."""
+    return want is None or name in want or any(w.endswith("*") and name.startswith(w[:-1]) for w in want)
+
+
+def _log_time_order(log_ns) -> np.ndarray | None:
     """None when already in order (the Recorder's files always are), else a stable order."""
     times = np.asarray(log_ns, dtype=np.int64)
     if times.size < 2 or bool(np.all(times[1:] >= times[:-1])):
@@ -234,20 +370,34 @@ def _column(values: list[Any], declared: str | None) -> np.ndarray:
     return column
 
 
-def _scan_complete_records(data: bytes) -> tuple[int, bool]:
-    """End offset of the last complete record, and whether a footer was reached."""
+def _scan_records(fd: int, size: int) -> tuple[list[tuple[int, int, int]], bool]:
+    """(opcode, offset, length) of every complete top-level record, and whether a footer was reached."""
+    records = []
     pos = len(_MAGIC)
-    size = len(data)
     while pos + _RECORD_PREFIX <= size:
-        opcode = data[pos]
-        (length,) = struct.unpack_from("<Q", data, pos + 1)
+        head = os.pread(fd, _RECORD_PREFIX, pos)
+        if len(head) < _RECORD_PREFIX:
+            break
+        opcode = head[0]
+        (length,) = struct.unpack_from("<Q", head, 1)
         end = pos + _RECORD_PREFIX + length
         if end > size:
             break
+        records.append((opcode, pos, end - pos))
         pos = end
         if opcode == Opcode.FOOTER:
-            return pos, True
-    return pos, False
+            return records, True
+    return records, False
+
+
+def _parse_record(raw: bytes):
+    """One MCAP record from its bytes (opcode, length, body), with mcap's own parser."""
+    return next(iter(StreamReader(BytesIO(raw), skip_magic=True, emit_chunks=True).records))
+
+
+# top-level records load_run reads; the others (message indexes, the summary's indexes, ...) are skipped
+_READ_OPCODES = {Opcode.HEADER, Opcode.FOOTER, Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK,
+                 Opcode.METADATA, Opcode.ATTACHMENT}
 
 
 def load_run(path: str | Path, *, check_version: bool = True) -> Run:
@@ -260,31 +410,40 @@ def load_run(path: str | Path, *, check_version: bool = True) -> Run:
     """
     path = Path(path)
     try:
-        data = path.read_bytes()
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+        try:
+            if not os.path.isfile(path) and os.path.isdir(path):
+                raise IsADirectoryError
+            size = os.fstat(fd).st_size
+            data = os.pread(fd, len(_MAGIC), 0)
+        except BaseException:
+            os.close(fd)
+            raise
     except FileNotFoundError:
         raise LogError(f"{path}: no such recording") from None
     except IsADirectoryError:
         raise LogError(f"{path}: is a directory, not an MCAP recording") from None
     except OSError as exc:
         raise LogError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    if len(data) == 0:
+    source = _Source(path, fd, [])  # closes fd when the Run (or this call) lets go of it
+    if size == 0:
         raise LogError(f"{path}: empty file, not an MCAP recording")
     if len(data) < len(_MAGIC) or not data.startswith(_MAGIC):
         if _MAGIC.startswith(data):
             raise LogError(f"{path}: truncated inside the MCAP magic ({len(data)} bytes): nothing to read")
         raise LogError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)")
 
-    end, complete = _scan_complete_records(data)
-    topics, metadata, attachments, profile, saw_header = _parse(path, data, end, complete)
+    records, complete = _scan_records(fd, size)
+    topics, metadata, attachments, profile, saw_header = _parse(path, source, records, complete)
     partial = not complete
     if not saw_header:
         raise LogError(f"{path}: truncated before the MCAP header: nothing to read")
-    if partial and not any(t.data for t in topics.values()):
+    if partial and not any(len(t) for t in topics.values()):
         raise LogError(
             f"{path}: truncated beyond use: no footer and no complete chunk of messages "
-            f"({len(data)} bytes; the recording was killed before its first chunk was written)"
+            f"({size} bytes; the recording was killed before its first chunk was written)"
         )
-    run = Run(path, topics, metadata, attachments, partial, profile)
+    run = Run(path, topics, metadata, attachments, partial, profile, source)
     if check_version:
         _check_version(run)
     return run
@@ -312,7 +471,7 @@ def _check_version(run: Run) -> None:
         )
 
 
-def _parse(path: Path, data: bytes, end: int, complete: bool):
+def _parse(path: Path, source: _Source, records: list[tuple[int, int, int]], complete: bool):
     schemas: dict[int, dict | None] = {}
     channels: dict[int, _Topic] = {}
     topics: dict[str, _Topic] = {}
@@ -344,16 +503,23 @@ def _parse(path: Path, data: bytes, end: int, complete: bool):
         else:
             topics[record.topic] = entry
 
-    def add_message(record: Message) -> None:
+    def add_message(record: Message, segment: int | None) -> None:
         entry = channels.get(record.channel_id)
         if entry is None:
             raise LogError(f"{path}: a message on channel {record.channel_id} comes before that channel's record")
         entry.log_ns.append(record.log_time)
-        entry.data.append(record.data)
+        if segment is None:
+            entry.segments.append(bytes(record.data))
+        elif not entry.segments or entry.segments[-1] != segment:
+            entry.segments.append(segment)
 
-    reader = StreamReader(BytesIO(data[:end]), emit_chunks=True)
+    def records_of_file():
+        for opcode, offset, length in records:
+            if opcode in _READ_OPCODES:
+                yield offset, length, _parse_record(os.pread(source.fd, length, offset))
+
     try:
-        for record in reader.records:
+        for offset, length, record in records_of_file():
             if isinstance(record, Chunk):
                 try:
                     inner = breakup_chunk(record, validate_crc=True)
@@ -361,15 +527,17 @@ def _parse(path: Path, data: bytes, end: int, complete: bool):
                     if not complete:
                         break  # a torn last chunk of a killed recording: stop at the previous one
                     raise LogError(f"{path}: corrupt chunk ({type(exc).__name__}: {exc})") from None
+                segment = len(source.chunks)
+                source.chunks.append((offset, length))
                 for item in inner:
                     if isinstance(item, Message):
-                        add_message(item)
+                        add_message(item, segment)
                     elif isinstance(item, Schema):
                         add_schema(item)
                     elif isinstance(item, Channel):
                         add_channel(item)
             elif isinstance(record, Message):
-                add_message(record)
+                add_message(record, None)
             elif isinstance(record, Schema):
                 if record.id not in schemas:
                     add_schema(record)

@@ -24,7 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from .metrics import METRIC_DOCS, _float, _time, compute_metrics, metric_value, position_error, write_metrics_json
+from .metrics import (METRIC_DOCS, _float, _time, compute_metrics, metric_value, position_error, used_table,
+                      write_metrics_json)
 from .reader import Run, load_run
 from .topics import CONTROLLER_STATE, EVENTS, META_RUN, META_SCENARIO, PLANT_STATE, REFERENCE
 
@@ -118,13 +119,13 @@ class _RunData:
 
     def __init__(self, run: Run, label: str):
         self.run, self.label = run, label
-        self.plant = run.table(PLANT_STATE)
-        self.ctrl = run.table(CONTROLLER_STATE) if run.has(CONTROLLER_STATE) else None
+        self.plant = used_table(run, PLANT_STATE)
+        self.ctrl = used_table(run, CONTROLLER_STATE) if run.has(CONTROLLER_STATE) else None
         self.t_plant = _time(self.plant)
         self.t_err, self.err = position_error(run)
         self.events: list[tuple[float, str]] = []
         if run.has(EVENTS):
-            ev = run.table(EVENTS)
+            ev = used_table(run, EVENTS)
             kinds = ev.get("kind", np.array([""] * len(ev["log_time"]), dtype=object))
             self.events = [(float(t), str(k)) for t, k in zip(_time(ev), kinds)]
         self.t_ctrl = _time(self.ctrl) if self.ctrl is not None else None
@@ -132,7 +133,7 @@ class _RunData:
     def ref_xy(self) -> tuple[np.ndarray, np.ndarray] | None:
         for topic in (REFERENCE, CONTROLLER_STATE):
             if self.run.has(topic):
-                table = self.run.table(topic)
+                table = used_table(self.run, topic)
                 if "x_ref" in table and "y_ref" in table:
                     return _float(table, "x_ref"), _float(table, "y_ref")
         return None
