@@ -36,7 +36,7 @@ import numpy as np
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_stream
 
 from ddmr_errors import UserError
 
@@ -46,6 +46,7 @@ __all__ = ["LogError", "Run", "load_run"]
 
 _MAGIC = b"\x89MCAP0\r\n"
 _RECORD_PREFIX = 9  # opcode (1) + length (8)
+_U64, _U16 = struct.Struct("<Q"), struct.Struct("<H")
 
 
 class LogError(UserError, ValueError):
@@ -83,10 +84,21 @@ class _Source:
             except OSError:
                 pass
 
-    def chunk_records(self, index: int) -> list:
+    def chunk_data(self, index: int, channel_id: int) -> Iterator[bytes]:
+        """The data of the chunk's messages on one channel, in order (the other records skipped unparsed)."""
         offset, length = self.chunks[index]
-        record = _parse_record(os.pread(self.fd, length, offset))
-        return breakup_chunk(record, validate_crc=False)  # its CRC was checked by load_run
+        chunk = _parse_record(os.pread(self.fd, length, offset))
+        stream, size = get_chunk_data_stream(chunk, validate_crc=False)  # its CRC was checked by load_run
+        buf = stream.read(size)
+        pos = 0
+        while pos + _RECORD_PREFIX <= size:
+            opcode = buf[pos]
+            (n,) = _U64.unpack_from(buf, pos + 1)
+            body = pos + _RECORD_PREFIX
+            # a message: channel id (u16), sequence (u32), log and publish time (u64 each), then its data
+            if opcode == Opcode.MESSAGE and _U16.unpack_from(buf, body)[0] == channel_id:
+                yield buf[body + 22:body + n]
+            pos = body + n
 
 
 class Run:
@@ -153,10 +165,8 @@ class Run:
         for seg in t.segments:
             if isinstance(seg, bytes):
                 yield seg
-                continue
-            for item in self._source.chunk_records(seg):
-                if isinstance(item, Message) and item.channel_id == cid:
-                    yield item.data
+            else:
+                yield from self._source.chunk_data(seg, cid)
 
     def _decode(self, topic: str, t: _Topic, batch: list[bytes]) -> list:
         try:
