@@ -236,7 +236,7 @@ def test_a_signal_ends_a_run_promptly_while_the_fmu_computes_and_the_log_is_clos
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and (not (out / "run.mcap").exists()
-                                               or (out / "run.mcap").stat().st_size < 200_000):
+                                               or (out / "run.mcap").stat().st_size < 50_000):
             time.sleep(0.1)
         assert p.poll() is None, p.communicate()
         t_sig = time.monotonic()
