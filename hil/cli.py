@@ -243,7 +243,7 @@ def _run(args) -> int:
     print(f"{res.steps} steps, {res.sim_time:.2f} s of sim time in {res.wall_time:.2f} s "
           f"({res.real_time_factor:.1f}x real time)")
     print(f"log: {res.mcap_path}")
-    if report:
+    if report and (out / "report.html").is_file():
         print(f"report: {out / 'report.html'}")
     if res.exit_reason == "interrupted":
         return _interrupted(res)

@@ -559,9 +559,16 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         stop.restore()
     result = RunResult(out, mcap_path, k, sim_time, wall, exit_reason, error, counts, signum=stop.signum)
     if report and mcap_path is not None:
+        from logs.reader import LogError
         from logs.report import write_report
 
-        write_report([mcap_path], out)
+        try:
+            write_report([mcap_path], out)
+        except LogError as e:
+            if result.ok:
+                raise
+            # a run that failed before its first step has nothing to plot: the failure is the news
+            result.error = f"{result.error}; no report: {e}"
     return result
 
 

@@ -95,7 +95,11 @@ def test_a_killed_broker_fails_the_run_with_its_report_and_no_stale_socket(attem
                          stderr=subprocess.PIPE, text=True)
     try:
         broker, sock = _broker_of(p.pid)
-        time.sleep(1.0 + 0.5 * attempt)
+        deadline = time.monotonic() + 60  # the run is stepping: its log has chunks of steps in it
+        while time.monotonic() < deadline and (not (out / "run.mcap").exists()
+                                               or (out / "run.mcap").stat().st_size < 20_000):
+            time.sleep(0.05)
+        time.sleep(0.3 * attempt)
         os.kill(broker, signal.SIGKILL)
         _, err = p.communicate(timeout=120)
     finally:
@@ -108,6 +112,22 @@ def test_a_killed_broker_fails_the_run_with_its_report_and_no_stale_socket(attem
     run = load_run(out / "run.mcap")
     assert not run.partial and run.table("/run/summary")["exit_reason"][-1] in ("bus_lost", "controller_died")
     assert not os.path.exists(sock), "the killed broker's socket file was left behind"
+
+
+def test_a_run_that_fails_before_its_first_step_exits_1_saying_there_is_no_report(tmp_path, monkeypatch):
+    import hil.runner as runner
+    from hil.canbus.unix_socket import BrokerLostError
+    from hil.scenario import load_scenario
+
+    def exchange(self, *a, **kw):
+        raise BrokerLostError("the broker of CAN channel /x/ch vanished (test)")
+
+    monkeypatch.setattr(runner.ProcessTransport, "exchange", exchange)
+    sc = load_scenario(REPO / "scenarios" / "circle.toml").with_overrides(duration=1.0)
+    res = runner.run_scenario(sc, out_dir=tmp_path / "o", gcs=None, report=True)
+    assert not res.ok and res.exit_reason == "bus_lost"
+    assert "/x/ch vanished" in res.error and "no report" in res.error and "\n" not in res.error
+    assert load_run(res.mcap_path).table("/run/summary")["exit_reason"][-1] == "bus_lost"
 
 
 def test_a_bus_lost_inside_the_runner_is_a_failed_run_with_its_report(tmp_path, monkeypatch):
