@@ -30,11 +30,13 @@ run: setup
 test: setup
 	$(PY) -m pytest -q
 
-# the SocketCAN tests (-m socketcan) on vcan0 in a throwaway Linux VM (.ci/vcan-vm: QEMU,
-# Debian's kernel), where a skip fails; skipped with a line saying why without qemu and root
+# the SocketCAN tests (marked socketcan, in these files) on vcan0 in a throwaway Linux VM
+# (.ci/vcan-vm: QEMU, Debian's kernel), where a skip fails; without qemu and root to install
+# it, skipped with a line saying why. Only these files are collected: Python is slow there.
+SOCKETCAN_TESTS := tests/test_canbus_socketcan.py tests/test_canbus_spec.py
 test-vcan: setup
 	.ci/vcan-vm --skip-if-unavailable --timeout 1200 -e DDMR_REQUIRE_SOCKETCAN=1 -- \
-	  $(PY) -m pytest -q -m socketcan -p no:cacheprovider
+	  $(PY) -m pytest -q -m socketcan -p no:cacheprovider $(SOCKETCAN_TESTS)
 
 bench: setup
 	$(PY) -m bench --json bench.json

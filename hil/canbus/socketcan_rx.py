@@ -76,12 +76,17 @@ class DropCountingSocketcanBus(SocketcanBus):
     seen; :func:`rx_dropped` refreshes it. ``rcvbuf``: the buffer the kernel gave, bytes.
     """
 
-    def __init__(self, channel: str = "", *, rcvbuf: int = DEFAULT_RCVBUF, **kwargs: Any) -> None:
+    def __init__(self, channel: str = "", *, rcvbuf: int | None = DEFAULT_RCVBUF, **kwargs: Any) -> None:
         super().__init__(channel=channel, **kwargs)
         self.rx_dropped = 0
-        self.rcvbuf = set_receive_buffer(self.socket, rcvbuf)
-        self.socket.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
         self._reader = _OverflowReader(self)
+        try:
+            self.rcvbuf = (set_receive_buffer(self.socket, rcvbuf) if rcvbuf is not None  # None: the kernel's default
+                           else self.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+            self.socket.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+        except OSError:
+            self.shutdown()
+            raise
 
     def _saw_counter(self, total: int) -> None:
         if total > self.rx_dropped:  # cumulative; a frame queued before a later drop carries the older count
