@@ -26,7 +26,7 @@ import pytest  # noqa: E402
 def pytest_runtest_makereport(item, call):
     outcome = yield
     report = outcome.get_result()
-    if (report.skipped and os.environ.get("DDMR_REQUIRE_SOCKETCAN") == "1"
+    if (report.skipped and not hasattr(report, "wasxfail") and os.environ.get("DDMR_REQUIRE_SOCKETCAN") == "1"
             and item.get_closest_marker("socketcan") is not None):
         reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
         report.outcome = "failed"
