@@ -359,6 +359,10 @@ def rests_on(control_period: float = 0.01) -> list[str]:
         f"(hil/ddmr.dbc): v and w as the controller sees them move in steps of r {om:g} / 2 = {r * om / 2:.3g} m/s "
         f"and r {om:g} / L = {r * om / track:.3g} rad/s (r = {r:g} m, L = {track:g} m).",
         "Pose: MAVLink ODOMETRY carries positions as float32 (about 2.4e-7 m resolution at 2 m from the origin).",
+        "Sensitivity of the chattering loop: a perturbation of D^alpha of 1e-10 (gl-soe against gl-full, equal to "
+        "that level for the first 12.8 s of 6.3) grew to 1e-5 m by 6.3's friction change and left 1.05 against "
+        "1.08 mm RMSE after it: figures are reproducible bit for bit, but a difference of a few percent between "
+        "two operators or fits in a study with events is this sensitivity, not accuracy.",
     ]
 
 
