@@ -255,6 +255,9 @@ def _plant(args) -> int:
     if not res.ok:
         print(f"ddmr-hil: run failed: {res.error}", file=sys.stderr)
         return EXIT_RUN_FAILED
+    if res.exit_reason != "completed":  # e.g. completed_with_faults: stalls or bus faults, in /events
+        print(f"ddmr-hil: warning: run {res.exit_reason.replace('_', ' ')}: see /events in {res.mcap_path}",
+              file=sys.stderr)
     return 0
 
 
@@ -278,13 +281,16 @@ def _run(args) -> int:
     print(f"{res.steps} steps, {res.sim_time:.2f} s of sim time in {res.wall_time:.2f} s "
           f"({res.real_time_factor:.1f}x real time)")
     print(f"log: {res.mcap_path}")
-    if report:
+    if report and (out / "report.html").is_file():
         print(f"report: {out / 'report.html'}")
     if res.exit_reason == "interrupted":
         return _interrupted(res)
     if not res.ok:
         print(f"ddmr-hil: run failed: {res.error}", file=sys.stderr)
         return EXIT_RUN_FAILED
+    if res.exit_reason != "completed":  # e.g. completed_with_faults: stalls or bus faults, in /events
+        print(f"ddmr-hil: warning: run {res.exit_reason.replace('_', ' ')}: see /events in {res.mcap_path}",
+              file=sys.stderr)
     return 0
 
 

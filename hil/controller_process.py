@@ -18,6 +18,7 @@ state each step and every ground-station MAVLink message, and a first line
 """
 from __future__ import annotations
 
+import collections
 import os
 import signal
 import sys
@@ -71,6 +72,12 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
     ctrl = build_controller(scenario.controller_name, scenario.controller_settings, scenario.trajectory,
                             scenario.control_period)
     t_now = 0.0
+    realtime = scenario.mode == "realtime"
+    # Lockstep: the sim side sends the step's pose before its Sync, so the controller steps
+    # only with the pose stamped with the Sync's time, however late it comes; the answer
+    # timeout (after which the sim side gives up anyway) is the one wall-clock bound. Real
+    # time never waits long: a pose not there within pose_wait is stale and the previous is used.
+    wait_for_pose = pose_wait if realtime else scenario.answer_timeout
 
     def status(text: str) -> None:
         telemetry.emit("/events", t_now, {"t": t_now, "kind": "controller", "detail": text})
@@ -87,7 +94,7 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
     frames_sent = 0
     node = ControllerNode(ctrl, armed=armed, stale_after=scenario.drive_timeout, on_state_change=status)
     codec = FrameCodec()
-    bus = open_bus(bus_spec)
+    bus = open_bus(bus_spec, node_name="controller")  # the name other nodes see (the pid is the kernel's)
     drops = DropWatch(bus, "controller")  # frames a SocketCAN receive queue dropped: logged as events
 
     def check_drops() -> None:
@@ -124,16 +131,24 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
         telemetry.flush()
         next_heartbeat = 0.0
         frames_sent = 0
+        backlog: collections.deque = collections.deque()
         last_heartbeat_wall = -HEARTBEAT_PERIOD
 
         def pose_for(t: float) -> Pose | None:
             nonlocal t_now
             t_now = t  # the step's sim time, for the records this step makes
-            return _pose_for(pose_rx, t, pose_wait)
+            if scenario.faults.link_down("pose", t):  # the sim side sends none (fault injection)
+                return _pose_for(pose_rx, t, 0.0)
+            return _pose_for(pose_rx, t, wait_for_pose)
 
         while True:
-            msg = bus.recv(timeout=0.2)
-            if msg is None:
+            if backlog:  # frames taken off the bus while looking for a stall, in their order
+                frame = backlog.popleft()
+                msg = None
+            else:
+                msg = bus.recv(timeout=0.2)
+                frame = None
+            if msg is None and frame is None:
                 gcs_up = gcs is not None and not scenario.faults.link_down("gcs", t_now)
                 if gcs_up:
                     gcs.poll()
@@ -144,10 +159,40 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
                     gcs.send_heartbeat()
                     last_heartbeat_wall = time.monotonic()
                 continue
-            frame = codec.decode(msg) if msg.arbitration_id in (FEEDBACK_ID, SYNC_ID) else None
+            if frame is None:
+                frame = codec.decode(msg) if msg.arbitration_id in (FEEDBACK_ID, SYNC_ID) else None
             if frame is None:
                 continue
+            rest = []
+            if frame.name == "Sync" and realtime:
+                # After a stall (the process stopped, the machine busy) Syncs have piled up:
+                # answer only the newest, never the backlog, whose answers would all be stale
+                # (older than the drive timeout). A shorter lag is answered frame by frame.
+                queued = [*backlog, *_queued_frames(bus, codec)]
+                backlog.clear()
+                last = max((i for i, f in enumerate(queued) if f.name == "Sync"), default=None)
+                span = node.peek_time(queued[last]) - node.peek_time(frame) if last is not None else 0.0
+                if not span > node.stale_after:  # a step or two behind (or a Sync from the past): answer each
+                    backlog.extend(queued)
+                    queued = []
+                elif last is not None:
+                    skipped = [frame] + [f for f in queued[:last] if f.name == "Sync"]
+                    for f in queued[:last]:
+                        if f.name == "WheelFeedback":
+                            node.on_frame(f, pose_for)  # the newest feedback before the newest Sync wins
+                    frame, rest = queued[last], queued[last + 1:]
+                    steps = [int(f.signals["step"]) for f in skipped]
+                    if max(steps) < int(frame.signals["step"]):  # not just repeats of one step
+                        t_now = node.peek_time(frame)
+                        telemetry.emit("/events", t_now, {
+                            "t": t_now, "kind": "stall",
+                            "detail": f"{len(skipped)} Syncs (steps {min(steps)}..{max(steps)}) were queued: "
+                                      f"answered only the newest, step {int(frame.signals['step'])}"})
+                else:
+                    rest = queued
             cmd = node.on_frame(frame, pose_for)
+            for f in rest:  # what came after the newest Sync: the next step's feedback, at most
+                node.on_frame(f, pose_for)
             if cmd is None:
                 continue
             t = node.t
@@ -176,7 +221,8 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
     finally:
         # what this process sent, so the runner's log can be checked against it
         check_drops()
-        summary: dict[str, Any] = {"frames_sent": frames_sent, "rx_dropped": drops.seen}
+        summary: dict[str, Any] = {"frames_sent": frames_sent, "rx_dropped": drops.seen,
+                                   "backwards_syncs": node.health.backwards_syncs}
         if gcs is not None:
             summary.update({f"gcs_sent_{k}": v for k, v in gcs.messages_sent.items()})
             summary.update({f"gcs_received_{k}": v for k, v in gcs.messages_received.items()})
@@ -186,6 +232,19 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
         pose_rx.close()
         if gcs is not None:
             gcs.close()
+
+
+def _queued_frames(bus, codec: FrameCodec) -> list:
+    """The Sync and WheelFeedback frames already waiting on the bus, decoded, without waiting."""
+    out = []
+    while True:
+        msg = bus.recv(timeout=0)
+        if msg is None:
+            return out
+        if msg.arbitration_id in (FEEDBACK_ID, SYNC_ID):
+            frame = codec.decode(msg)
+            if frame is not None:
+                out.append(frame)
 
 
 def _pose_for(rx, t: float, wait: float) -> Pose | None:
