@@ -157,7 +157,7 @@ def check_key(where: str, key: str, value: Any, err) -> tuple[str, str]:
     return parts[0], parts[1]
 
 
-def _quantity(key: str, spec: Any, err) -> Quantity:
+def parse_quantity(key: str, spec: Any, err) -> Quantity:
     where = f"vary.{key}"
     check_key(where, key, spec, err)
     if not isinstance(spec, Mapping):
@@ -250,7 +250,7 @@ def parse_sweep(data: Mapping[str, Any], *, path: str = "<sweep>") -> SweepSpec:
     if len(set(controllers)) != len(controllers):
         raise err("sweep.controllers", controllers, "lists a controller twice")
 
-    quantities = tuple(_quantity(k, v, err) for k, v in
+    quantities = tuple(parse_quantity(k, v, err) for k, v in
                        flatten(data.get("vary", {}), "", lambda t: "dist" in t))
     if not quantities:
         raise err("vary", data.get("vary", {}), "nothing varied: give at least one section.key = { dist = ... }")

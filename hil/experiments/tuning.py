@@ -71,7 +71,7 @@ from hil.scenario import ScenarioError, read_toml
 
 from .pool import Pool, make_pool
 from .progress import Progress
-from .spec import Quantity, _quantity, check_key, flatten, number
+from .spec import Quantity, check_key, flatten, number, parse_quantity
 from .table import METRIC_COLUMNS
 
 FORMAT = "ddmr-hil-tune/1"
@@ -295,7 +295,7 @@ def parse_tune(data: Mapping[str, Any], *, path: str = "<tune>") -> TuneSpec:
         if weights[k] < 0:
             raise err(f"objective.weights.{k}", w, "must be >= 0 (a weight rewards nothing)")
 
-    quantities = tuple(_quantity(k, v, err) for k, v in flatten(data.get("vary", {}), "", lambda t: "dist" in t))
+    quantities = tuple(parse_quantity(k, v, err) for k, v in flatten(data.get("vary", {}), "", lambda t: "dist" in t))
     for q in quantities:
         if not q.is_random:
             raise err(f"vary.{q.key}", q.dist, "a tuning draws its robots per trial: uniform, normal or integers "
