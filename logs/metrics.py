@@ -54,6 +54,8 @@ METRIC_DOCS: list[tuple[str, str, str]] = [
     ("position_max_m", "m", "max e_k over the whole run"),
     ("position_mean_m", "m", "mean e_k over the whole run"),
     ("position_final_m", "m", "e at the last recorded step"),
+    ("fractional_operator", "", "the D^alpha implementation the run's controller used (controller.fractional: "
+                                "gl-soe, gl-full, gl-short, oustaloup), from the log's metadata; None without one"),
     ("reference_jumps", "s", "sim times at which the reference point jumps (see the steady-state convention)"),
     ("position_rmse_ss_m", "m", "sqrt(mean(e_k^2)) in the steady state: t - t0 >= transient_s, and "
                                 "t - t_jump >= min(transient_s, half the time to the next jump) after each "
