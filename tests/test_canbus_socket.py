@@ -120,6 +120,22 @@ def test_frame_reaches_every_other_node_not_the_sender(chan_dir):
         assert b.recv(0) is None and c.recv(0) is None  # exactly once
 
 
+def test_a_node_that_leaves_with_unread_input_loses_none_of_what_it_sent(chan_dir):
+    # The kernel resets a Unix socket closed with unread input; the broker then lost the
+    # records of that node it had not read yet (0 of 200 arrived). shutdown() half-closes
+    # and drains until the broker has taken everything.
+    path = str(chan_dir / "c")
+    with UnixSocketBus(path) as listener:
+        leaver = UnixSocketBus(path)
+        for _ in range(50):  # input the leaver never reads
+            listener.send(msg(0x100, b"x"))
+        for i in range(200):
+            leaver.send(msg(0x200, i.to_bytes(2, "little")))
+        leaver.shutdown()
+        got = list(iter(lambda: listener.recv(2.0), None))
+    assert [int.from_bytes(m.data, "little") for m in got] == list(range(200))
+
+
 def test_own_messages_echoed_in_bus_order_when_asked(chan_dir):
     path = str(chan_dir / "c")
     with UnixSocketBus(path, receive_own_messages=True) as a, UnixSocketBus(path) as b:

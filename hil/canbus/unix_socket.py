@@ -104,6 +104,7 @@ F_ESI = 0x20
 
 _SUN_PATH_MAX = 107  # sockaddr_un.sun_path is 108 bytes including the NUL
 _DONTWAIT = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
+LEAVE_TIMEOUT_S = 2.0  # how long shutdown() waits for the broker to take what this node sent
 _NOSIGNAL = socket.MSG_NOSIGNAL
 _ZERO64 = bytes(64)
 
@@ -667,12 +668,41 @@ class UnixSocketBus(can.BusABC):
         broker_lost = bool(self._lost)
         self._lost = f"CAN channel {self.path} is closed: this bus was shut down; open the channel again"
         self._rx_queue.clear()
+        if not broker_lost:
+            self._leave_cleanly()
         try:
             self._sock.close()
         except OSError:
             pass
         if broker_lost:  # its broker was killed: leave no stale socket file behind
             _remove_if_stale(self.path)
+
+    def _leave_cleanly(self, timeout: float = LEAVE_TIMEOUT_S) -> None:
+        """Half-close, then read (and drop) what the broker still sends until it closes its end.
+
+        A Unix socket closed with unread input is reset by the kernel, and the broker then
+        loses the records this node sent but it had not read yet: the last frames of a node
+        that sends and leaves (a player) while others talk. After shutdown(SHUT_WR) the
+        broker reads everything we sent, then our end-of-file, and closes: only then is
+        nothing of ours in flight. Bounded, so a wedged broker cannot hold a shutdown.
+        """
+        try:
+            self._sock.shutdown(socket.SHUT_WR)
+        except OSError:
+            return
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            try:
+                ready, _, _ = select.select([self._sock], [], [], left)
+                if ready and not self._sock.recv(_MAX_RECORD, _DONTWAIT):
+                    return  # the broker closed its end: it has read all we sent
+            except BlockingIOError:
+                continue
+            except OSError:
+                return
 
     @staticmethod
     def _detect_available_configs() -> list[dict[str, Any]]:
