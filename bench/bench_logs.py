@@ -1,7 +1,14 @@
 """Recording and reading back: the Recorder's cost per message against its parts.
 
-The message is the shape of /plant/state or /controller/state: 20 float
-fields. Baselines measured in the same run: json encoding alone, and json +
+Per message: the shape of /plant/state or /controller/state, 20 float
+fields, encoded alone as JSON (stdlib json and orjson), as protobuf
+(logs.protorow, the Recorder's default) and as a fixed struct row (no field
+names, no schema tools: the floor), then through the Recorder in each
+encoding. Per control step: one step's records of a real full-stack run (the
+dozen messages the runner writes: plant and controller state, reference,
+three CAN frames raw and decoded, the ODOMETRY pose, the drive status),
+through the Recorder in each encoding: us per step and MB per minute of run
+at 100 Hz. Baselines measured in the same run: json encoding alone, and json +
 mcap's Writer.add_message without the Recorder (its per-field type check,
 time checks and chunk bookkeeping are the difference). The read-back rate is
 load_run() plus table() of the topic: parse, CRC check, JSON decode, numpy
@@ -13,6 +20,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import struct
 import statistics
 import tempfile
 import time
@@ -21,6 +29,7 @@ from pathlib import Path
 from mcap.writer import CompressionType, Writer
 
 from logs.metrics import compute_metrics
+from logs.protorow import RowCodec
 from logs.reader import load_run
 from logs.recorder import Recorder
 from logs.report import write_report
@@ -41,6 +50,61 @@ def _timed(fn) -> float:
     return time.perf_counter() - t0
 
 
+def _one_step_of_a_real_run(tmp: Path) -> list[tuple[str, float, dict, float | None]]:
+    """The records of one control step of a short recorded full-stack (in-process) run, as the runner writes them."""
+    from bench._common import ROOT, scenario_variant
+    from hil.runner import run_scenario
+
+    sc = scenario_variant(ROOT / "scenarios" / "circle.toml", duration=1.0)
+    res = run_scenario(sc, out_dir=tmp / "step_source", in_process=True)
+    run = load_run(res.mcap_path)
+    t_step = 0.5
+    out = []
+    for topic, t, msg in run.iter_messages():
+        if abs(t - t_step) < 1e-9 and topic != "/events":
+            out.append((topic, t, msg, None))  # the runner writes wall_time as a field
+    return out
+
+
+def _step_figures(tmp: Path) -> list[dict]:
+    records = _one_step_of_a_real_run(tmp)
+    steps = 3000
+    dt = 0.01
+
+    def recorder(encoding: str):
+        def go():
+            with Recorder(tmp / f"steps_{encoding}.mcap", encoding=encoding) as rec:
+                write = rec.write
+                for k in range(steps):
+                    t = k * dt
+                    for topic, _, msg, wall in records:
+                        if wall is None:
+                            write(topic, t, msg)
+                        else:
+                            write(topic, t, msg, wall_time=wall)
+        return go
+
+    work = {"json": recorder("json"), "protobuf": recorder("protobuf")}
+    samples: dict[str, list[float]] = {name: [] for name in work}
+    for _ in range(REPEATS):
+        for name, fn in work.items():
+            samples[name].append(_timed(fn))
+    minutes = steps * dt / 60.0
+    figs = []
+    for name in work:
+        t = statistics.median(samples[name])
+        size = (tmp / f"steps_{name}.mcap").stat().st_size
+        figs += [
+            {"name": f"logs.step.{name}.us_per_step", "value": t / steps * 1e6, "unit": "us",
+             "what": f"Recorder.write of one full-stack step's {len(records)} records ({name}, zstd)",
+             **({"baseline": "logs.step.json.us_per_step"} if name != "json" else {})},
+            {"name": f"logs.step.{name}.mb_per_min", "value": size / 1e6 / minutes, "unit": "MB/min",
+             "what": f"file size per minute of run at 100 Hz ({name}, zstd, 64 KiB chunks)",
+             **({"baseline": "logs.step.json.mb_per_min"} if name != "json" else {})},
+        ]
+    return figs
+
+
 def run() -> list[dict]:
     tmp = Path(tempfile.mkdtemp(prefix="bench_logs_"))
     encode = json.JSONEncoder(separators=(",", ":"), allow_nan=False, check_circular=False).encode
@@ -48,6 +112,24 @@ def run() -> list[dict]:
     def json_only():
         for _ in range(MESSAGES):
             encode(MESSAGE).encode()
+
+    from orjson import dumps as orjson_dumps
+
+    def orjson_only():
+        for _ in range(MESSAGES):
+            orjson_dumps(MESSAGE)
+
+    codec = RowCodec("bench.Row", {name: float for name in MESSAGE})
+
+    def protobuf_only():
+        for _ in range(MESSAGES):
+            codec.encode(MESSAGE)
+
+    row = struct.Struct(f"<{len(MESSAGE)}d")
+
+    def struct_only():
+        for _ in range(MESSAGES):
+            row.pack(*MESSAGE.values())
 
     def mcap_raw():
         with open(tmp / "raw.mcap", "wb") as f:
@@ -58,22 +140,29 @@ def run() -> list[dict]:
                 w.add_message(cid, k * 10_000_000, encode(MESSAGE).encode(), k * 10_000_000)
             w.finish()
 
-    def recorder(compression: str):
+    def recorder(compression: str, encoding: str = "protobuf"):
         def go():
-            with Recorder(tmp / f"rec_{compression}.mcap", compression=compression) as rec:
+            with Recorder(tmp / f"rec_{compression}_{encoding}.mcap", compression=compression,
+                          encoding=encoding) as rec:
                 for k in range(MESSAGES):
                     rec.write("/plant/state", k * 0.01, MESSAGE)
         return go
 
     # Interleaved rounds: the machine is shared, so load drifts; each kind
     # of work gets a sample in every round and the figure is the median.
-    work = {"json": json_only, "raw": mcap_raw, "rec": recorder("zstd"), "rec_none": recorder("none"),
-            "read": lambda: load_run(tmp / "rec_zstd.mcap").table("/plant/state")}
+    work = {"json": json_only, "orjson": orjson_only, "protobuf": protobuf_only, "struct": struct_only,
+            "raw": mcap_raw, "rec": recorder("zstd"), "rec_json": recorder("zstd", "json"),
+            "rec_none": recorder("none"),
+            "read": lambda: load_run(tmp / "rec_zstd_protobuf.mcap").table("/plant/state"),
+            "read_json": lambda: load_run(tmp / "rec_zstd_json.mcap").table("/plant/state")}
     samples: dict[str, list[float]] = {name: [] for name in work}
     for _ in range(REPEATS):
         for name, fn in work.items():
             samples[name].append(_timed(fn))
-    t_json, t_raw, t_rec, t_rec_none, t_read = (statistics.median(samples[n]) for n in work)
+    (t_json, t_orjson, t_pb, t_struct, t_raw, t_rec, t_rec_json, t_rec_none, t_read,
+     t_read_json) = (statistics.median(samples[n]) for n in work)
+    sizes = {"json": len(orjson_dumps(MESSAGE)), "protobuf": len(codec.encode(MESSAGE)), "struct": row.size}
+    step_figs = _step_figures(tmp)
 
     long_run = write_synthetic_run(tmp / "long.mcap", duration_s=120.0, dt=0.01,
                                    events=[(50.0, "param_change", '{"mass": 1.5}')])
@@ -86,20 +175,34 @@ def run() -> list[dict]:
     return [
         {"name": "logs.json_encode.us_per_msg", "value": us(t_json), "unit": "us",
          "what": "json encode of a 20-float message, alone (baseline)"},
+        {"name": "logs.orjson_encode.us_per_msg", "value": us(t_orjson), "unit": "us",
+         "what": f"orjson encode of that message ({sizes['json']} B)", "baseline": "logs.json_encode.us_per_msg"},
+        {"name": "logs.protobuf_encode.us_per_msg", "value": us(t_pb), "unit": "us",
+         "what": f"protobuf encode of that message (logs.protorow, upb; {sizes['protobuf']} B)",
+         "baseline": "logs.orjson_encode.us_per_msg"},
+        {"name": "logs.struct_encode.us_per_msg", "value": us(t_struct), "unit": "us",
+         "what": f"struct.pack of its 20 values, no names (the floor; {sizes['struct']} B)",
+         "baseline": "logs.orjson_encode.us_per_msg"},
         {"name": "logs.mcap_writer.us_per_msg", "value": us(t_raw), "unit": "us",
-         "what": "json + mcap Writer.add_message, zstd chunks, no Recorder (baseline)",
+         "what": "json + mcap's public Writer.add_message, zstd chunks, no Recorder (baseline)",
          "baseline": "logs.json_encode.us_per_msg"},
         {"name": "logs.recorder.us_per_msg", "value": us(t_rec), "unit": "us",
-         "what": "Recorder.write of a 20-float message, zstd, 64 KiB chunks flushed to disk",
+         "what": "Recorder.write of a 20-float message, protobuf, zstd, 64 KiB chunks flushed to disk",
          "baseline": "logs.mcap_writer.us_per_msg"},
+        {"name": "logs.recorder_json.us_per_msg", "value": us(t_rec_json), "unit": "us",
+         "what": "Recorder.write of that message with encoding='json' (the earlier format)",
+         "baseline": "logs.recorder.us_per_msg"},
         {"name": "logs.recorder.msgs_per_s", "value": MESSAGES / t_rec, "unit": "msg/s",
-         "what": "Recorder.write throughput, 20-float JSON messages, zstd"},
+         "what": "Recorder.write throughput, 20-float protobuf messages, zstd"},
         {"name": "logs.recorder_uncompressed.us_per_msg", "value": us(t_rec_none), "unit": "us",
          "what": "Recorder.write with compression='none'", "baseline": "logs.recorder.us_per_msg"},
         {"name": "logs.read_back.msgs_per_s", "value": MESSAGES / t_read, "unit": "msg/s",
-         "what": "load_run + table() of 20-float messages (CRC, JSON decode, numpy columns)"},
+         "what": "load_run + table() of 20-float protobuf messages (CRC, decode, numpy columns)"},
         {"name": "logs.read_back.us_per_msg", "value": us(t_read), "unit": "us",
-         "what": "read-back cost per 20-float message", "baseline": "logs.recorder.us_per_msg"},
+         "what": "read-back cost per 20-float protobuf message", "baseline": "logs.recorder.us_per_msg"},
+        {"name": "logs.read_back_json.us_per_msg", "value": us(t_read_json), "unit": "us",
+         "what": "read-back cost per 20-float JSON message", "baseline": "logs.read_back.us_per_msg"},
+        *step_figs,
         {"name": "logs.metrics_120s_run.s", "value": t_metrics, "unit": "s",
          "what": f"load_run + compute_metrics of a 120 s, 100 Hz run ({total_messages} messages, all topics)"},
         {"name": "logs.report_120s_run.s", "value": t_report, "unit": "s",

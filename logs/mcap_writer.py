@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import struct
 import zlib
-from collections import defaultdict
 from typing import BinaryIO
 
 from mcap.data_stream import RecordBuilder
@@ -69,9 +68,8 @@ class ChunkedWriter:
         self._chunk_indexes: list[ChunkIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
-        self._channel_counts: dict[int, int] = defaultdict(int)
-        self._message_count = 0
-        self._start_ns = 0
+        self._channel_counts: dict[int, int] = {}  # of finished chunks; first seen first, as mcap's
+        self._start_ns: int | None = None  # of finished chunks
         self._end_ns = 0
         self._attachments = 0
         self._metadata = 0
@@ -80,11 +78,9 @@ class ChunkedWriter:
 
     def _new_chunk(self) -> None:
         self._parts: list[bytes] = []  # the open chunk's records, in order
-        self._size = 0  # their total length: the next record's offset in the chunk
+        # bytes of the chunk's records so far (before compression): the next record's offset in it
+        self.pending_bytes = 0
         self._index: dict[int, list[int]] = {}  # channel id -> [log time, offset, log time, offset, ...]
-        self._chunk_messages = 0
-        self._chunk_start = 0
-        self._chunk_end = 0
 
     # -- records outside the hot path ---------------------------------------
     def _write_records(self, *records) -> int:
@@ -101,7 +97,7 @@ class ChunkedWriter:
         record.write(builder)
         data = builder.end()
         self._parts.append(data)
-        self._size += len(data)
+        self.pending_bytes += len(data)
 
     def start(self, profile: str = "", library: str = "") -> None:
         self._stream.write(MAGIC)
@@ -123,40 +119,34 @@ class ChunkedWriter:
 
     # -- the hot path -----------------------------------------------------------
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
-        if self._message_count == 0 or log_time < self._start_ns:
-            self._start_ns = log_time
-        if log_time > self._end_ns:
-            self._end_ns = log_time
-        self._channel_counts[channel_id] += 1
-        self._message_count += 1
-        if self._chunk_messages == 0 or log_time < self._chunk_start:
-            self._chunk_start = log_time
-        if log_time > self._chunk_end:
-            self._chunk_end = log_time
-        self._chunk_messages += 1
+        # Only the message index is kept per message: times and counts of a chunk
+        # (and so of the file) are taken from it when the chunk is finished.
         index = self._index.get(channel_id)
         if index is None:
             index = self._index[channel_id] = []
-        index += (log_time, self._size)
+        index += (log_time, self.pending_bytes)
         head = _MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_LENGTH_BASE + len(data), channel_id, sequence,
                                   log_time, publish_time)
         self._parts += (head, data)
-        self._size += _MESSAGE_HEAD.size + len(data)
-
-    @property
-    def pending_bytes(self) -> int:
-        """Bytes of records in the chunk in progress (before compression)."""
-        return self._size
+        self.pending_bytes += _MESSAGE_HEAD.size + len(data)
 
     # -- chunks -------------------------------------------------------------------
     def _finish_chunk(self) -> None:
-        if self._chunk_messages == 0:
+        if not self._index:
             return  # mcap's Writer keeps schemas and channels of an empty chunk for the next one
         self._chunks += 1
+        start_ns = min(min(flat[0::2]) for flat in self._index.values())
+        end_ns = max(max(flat[0::2]) for flat in self._index.values())
+        counts = self._channel_counts
+        for channel_id, flat in self._index.items():
+            counts[channel_id] = counts.get(channel_id, 0) + len(flat) // 2
+        if self._start_ns is None or start_ns < self._start_ns:
+            self._start_ns = start_ns
+        self._end_ns = max(self._end_ns, end_ns)
         raw = b"".join(self._parts)
         packed = raw if self._compress is None else self._compress(raw)
-        chunk = Chunk(compression=self._compression, data=packed, message_start_time=self._chunk_start,
-                      message_end_time=self._chunk_end, uncompressed_crc=zlib.crc32(raw),
+        chunk = Chunk(compression=self._compression, data=packed, message_start_time=start_ns,
+                      message_end_time=end_ns, uncompressed_crc=zlib.crc32(raw),
                       uncompressed_size=len(raw))
         start = self._stream.tell()
         length = self._write_records(chunk)
@@ -169,7 +159,7 @@ class ChunkedWriter:
             out += struct.pack(f"<BQHI{n}Q", Opcode.MESSAGE_INDEX, 6 + 8 * n, channel_id, 8 * n, *flat)
         self._stream.write(out)
         self._chunk_indexes.append(ChunkIndex(
-            message_start_time=self._chunk_start, message_end_time=self._chunk_end, chunk_start_offset=start,
+            message_start_time=start_ns, message_end_time=end_ns, chunk_start_offset=start,
             chunk_length=length, message_index_offsets=offsets, message_index_length=len(out),
             compression=self._compression, compressed_size=len(packed), uncompressed_size=len(raw)))
         self._new_chunk()
@@ -206,8 +196,8 @@ class ChunkedWriter:
         statistics = Statistics(
             attachment_count=self._attachments, channel_count=len(self._channels),
             channel_message_counts=self._channel_counts, chunk_count=self._chunks,
-            message_count=self._message_count, metadata_count=self._metadata,
-            message_start_time=self._start_ns, message_end_time=self._end_ns, schema_count=len(self._schemas))
+            message_count=sum(self._channel_counts.values()), metadata_count=self._metadata,
+            message_start_time=self._start_ns or 0, message_end_time=self._end_ns, schema_count=len(self._schemas))
         groups = [(Opcode.SCHEMA, list(self._schemas.values())), (Opcode.CHANNEL, list(self._channels.values())),
                   (Opcode.STATISTICS, [statistics]), (Opcode.CHUNK_INDEX, self._chunk_indexes),
                   (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),

@@ -18,6 +18,11 @@ fields asked for. So a report's memory is its columns, not the run's JSON.
 (``table(..., batched=False)``, the plain path, decodes a topic whole, as
 before: the same columns, bit for bit; a topic whose rows are irregular in
 a way batches cannot merge exactly falls back to it.)
+
+Two message encodings are read into the same dicts: protobuf (the
+Recorder's, one flat message of scalars per record, logs.protorow; other
+protobuf messages, such as Foxglove's, as nested dicts) and JSON with a
+jsonschema (files of earlier versions, or ``Recorder(encoding="json")``).
 """
 from __future__ import annotations
 
@@ -40,6 +45,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_strea
 
 from ddmr_errors import UserError
 
+from .protorow import RowCodec, runtime_class
 from .topics import LOG_TIME_COLUMN, META_RUN, SCHEMA_VERSION
 
 __all__ = ["LogError", "Run", "load_run"]
@@ -56,12 +62,50 @@ class LogError(UserError, ValueError):
 BATCH_ROWS = 4096  # messages decoded at once by table(): bounds its transient Python objects
 
 
-class _Topic:
-    __slots__ = ("channel", "schema", "log_ns", "segments")
+class _Schema:
+    """A schema record as the reader uses it: a jsonschema dict (for protobuf rows, the
+    one their fields make) and, for protobuf, the decoder of one message's bytes."""
+    __slots__ = ("json", "decode")
 
-    def __init__(self, channel: Channel, schema: dict | None):
+    def __init__(self, json_schema: dict | None, decode=None):
+        self.json = json_schema
+        self.decode = decode
+
+
+def _read_schema(record: Schema) -> _Schema:
+    if record.encoding == "jsonschema" and record.data:
+        try:
+            return _Schema(json.loads(record.data))
+        except ValueError:
+            return _Schema(None)
+    if record.encoding == "protobuf":
+        try:
+            codec = RowCodec.from_schema(record.name, record.data)
+            return _Schema(codec.json_schema(), codec.decode)
+        except ValueError:  # not one flat message of scalars (e.g. a Foxglove schema): nested dicts
+            pass
+        except Exception:  # a schema the protobuf runtime does not accept
+            return _Schema(None)
+        try:
+            cls = runtime_class(record.data, record.name)
+        except Exception:
+            return _Schema(None)
+        from google.protobuf.json_format import MessageToDict
+
+        def decode(data: bytes, _cls=cls) -> dict:
+            return MessageToDict(_cls.FromString(data), preserving_proto_field_name=True)
+
+        return _Schema(None, decode)
+    return _Schema(None)
+
+
+class _Topic:
+    __slots__ = ("channel", "schema", "decode", "log_ns", "segments")
+
+    def __init__(self, channel: Channel, schema: _Schema | None):
         self.channel = channel
-        self.schema = schema
+        self.schema = schema.json if schema is not None else None
+        self.decode = schema.decode if schema is not None else None  # protobuf: bytes -> dict
         self.log_ns = array("q")  # one int64 per message, in file order
         # where its messages are, in file order: a chunk's index in Run._chunks, or a message's
         # own data (a message outside any chunk)
@@ -139,7 +183,8 @@ class Run:
         return {name: len(t) for name, t in self._topics.items()}
 
     def schema(self, topic: str) -> dict | None:
-        """The channel's jsonschema as a dict (None for a schemaless channel)."""
+        """The channel's jsonschema as a dict (None for a schemaless channel); for a
+        protobuf channel of scalars, the jsonschema of its fields."""
         return self._get(topic).schema
 
     def require(self, *topics: str) -> None:
@@ -169,15 +214,25 @@ class Run:
                 yield from self._source.chunk_data(seg, cid)
 
     def _decode(self, topic: str, t: _Topic, batch: list[bytes]) -> list:
+        if t.decode is not None:  # protobuf
+            try:
+                return list(map(t.decode, batch))
+            except Exception as exc:  # DecodeError, a torn string
+                raise LogError(f"{self.path}: topic {topic}: a message does not decode with its protobuf "
+                               f"schema ({type(exc).__name__}: {exc})") from None
         try:
             return json.loads(b"[" + b",".join(batch) + b"]")
         except ValueError as exc:
             raise LogError(f"{self.path}: topic {topic}: a message is not valid JSON ({exc})") from None
 
     def _check_json(self, topic: str, t: _Topic) -> None:
-        if t.channel.message_encoding != "json":
-            raise LogError(f"{self.path}: topic {topic} is encoded as {t.channel.message_encoding!r}; "
-                           "only JSON channels are read")
+        """The topic is one this reader decodes: JSON, or protobuf with a schema it can use."""
+        encoding = t.channel.message_encoding
+        if encoding == "json" or (encoding == "protobuf" and t.decode is not None):
+            return
+        raise LogError(f"{self.path}: topic {topic} is encoded as {encoding!r}"
+                       f"{' without a schema this reader can use' if encoding == 'protobuf' else ''}; "
+                       "only JSON and protobuf channels are read")
 
     def _batches(self, topic: str, t: _Topic) -> Iterator[list]:
         """The topic's rows decoded, BATCH_ROWS at a time, in file order."""
@@ -482,7 +537,7 @@ def _check_version(run: Run) -> None:
 
 
 def _parse(path: Path, source: _Source, records: list[tuple[int, int, int]], complete: bool):
-    schemas: dict[int, dict | None] = {}
+    schemas: dict[int, _Schema] = {}
     channels: dict[int, _Topic] = {}
     topics: dict[str, _Topic] = {}
     metadata: dict[str, dict[str, str]] = {}
@@ -491,13 +546,7 @@ def _parse(path: Path, source: _Source, records: list[tuple[int, int, int]], com
     saw_header = False
 
     def add_schema(record: Schema) -> None:
-        if record.encoding == "jsonschema" and record.data:
-            try:
-                schemas[record.id] = json.loads(record.data)
-            except ValueError:
-                schemas[record.id] = None
-        else:
-            schemas[record.id] = None
+        schemas[record.id] = _read_schema(record)
 
     def add_channel(record: Channel) -> None:
         if record.id in channels:

@@ -1,29 +1,36 @@
-"""Record one run into one MCAP file: JSON messages, a jsonschema per channel.
+"""Record one run into one MCAP file: a protobuf message per record, a schema per channel.
 
 Why it is shaped this way:
-- JSON with one flat object of scalars per message and a jsonschema per
-  channel: Foxglove plots every numeric field without a plugin.
+- One flat message of scalars per record and a schema per channel, derived
+  from the channel's first message (or declared with register()): Foxglove
+  plots every numeric field without a plugin, and the ``mcap`` reader with
+  ``mcap-protobuf-support`` decodes it. Protobuf (logs.protorow) rather than
+  JSON: 2-3x less CPU to encode and 2-2.5x fewer bytes a message (see
+  logs/README.md for the measured figures). ``encoding="json"`` writes the
+  JSON + jsonschema files of earlier versions, which the reader still reads.
 - Log time is sim time (ns), so two runs of one scenario line up and a
   replay is paced by sim time; publish time is wall time when the caller
   gives it (and sim time otherwise, so a lockstep log stays deterministic).
 - Crash safety: messages go into small chunks (``chunk_size`` bytes of
-  message data); each chunk, when complete, is written and the file object
+  records); each chunk, when complete, is written and the file object
   flushed, so after a SIGKILL the file holds every complete chunk and the
   reader (logs.reader.load_run) streams it up to the last one. close() writes
   the summary and footer; it also runs at interpreter exit (an exception or
   KeyboardInterrupt that ends the program still closes the file). A SIGKILL
   or a power cut loses at most the chunk in progress.
-- write() is the hot path (several topics per control step): one dict
-  lookup per field to check the type against the channel's schema, one
-  json encode, one mcap add_message.
+- write() is the hot path (a dozen records a control step): one C-level pass
+  to check the value types against the channel's schema, one encode, one
+  append to the chunk (logs.mcap_writer: mcap's file format, checked byte for
+  byte against mcap's own Writer, at one struct.pack a message instead of
+  mcap's 4-5 us).
 """
 from __future__ import annotations
 
 import json
 import math
-import struct
 import time
 import weakref
+from operator import is_
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -32,73 +39,16 @@ from orjson import OPT_SERIALIZE_NUMPY as _ORJSON_OPTS
 from orjson import dumps as _orjson_dumps
 
 import numpy as np
-from mcap.records import MessageIndex
-from mcap.opcode import Opcode
-from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+from mcap.writer import LIBRARY_IDENTIFIER
 
+from .mcap_writer import ChunkedWriter
+from .protorow import RowCodec, message_name, valid_field_names
 from .topics import META_RUN, PROFILE, SCHEMA_VERSION
 
-__all__ = ["Recorder", "schema_for_message"]
+__all__ = ["Recorder", "schema_for_message", "ENCODINGS"]
 
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
-# Bytes a Message record adds around its data: used to size chunks without asking the
-# mcap writer for its private buffer size. The record length counts what follows opcode
-# and length.
-_MESSAGE_RECORD_OVERHEAD = _MESSAGE_HEAD.size
-_MESSAGE_LENGTH_BASE = _MESSAGE_HEAD.size - struct.calcsize("<BQ")
-
-
-class _MessageAppender:
-    """Appends Message records to the mcap Writer's open chunk: the bytes, the
-    chunk's message index and the writer's statistics that ``Writer.add_message``
-    produces (a test compares whole files), in one struct.pack instead of a
-    dataclass and six small writes: ~1 us instead of ~4 us a message, the
-    recorder's largest cost at a dozen messages a control step.
-
-    It reaches into the writer's private state (mcap 1.x), so it is only used
-    when that state is there and looks as expected; ``Recorder`` falls back to
-    the public ``Writer.add_message`` otherwise. The chunk size limit of the
-    writer is not checked here: the Recorder cuts chunks itself.
-    """
-
-    def __init__(self, writer: Writer):
-        self._stats = writer._Writer__statistics  # type: ignore[attr-defined]
-        self._chunk = writer._Writer__chunk_builder  # type: ignore[attr-defined]
-        if self._chunk is None or not hasattr(self._chunk.record_writer, "_buffer"):
-            raise AttributeError("the mcap writer has no chunk builder of the expected shape")
-
-    def __call__(self, channel_id: int, log_ns: int, data: bytes, publish_ns: int, sequence: int) -> None:
-        st = self._stats
-        if st.message_count == 0 or log_ns < st.message_start_time:
-            st.message_start_time = log_ns
-        if log_ns > st.message_end_time:
-            st.message_end_time = log_ns
-        st.channel_message_counts[channel_id] += 1
-        st.message_count += 1
-        cb = self._chunk
-        if cb.num_messages == 0 or log_ns < cb.message_start_time:
-            cb.message_start_time = log_ns
-        if log_ns > cb.message_end_time:
-            cb.message_end_time = log_ns
-        index = cb.message_indices.get(channel_id)
-        if index is None:
-            index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
-        buf = cb.record_writer._buffer  # a new BytesIO after each chunk: fetched every time
-        index.records.append((log_ns, buf.tell()))
-        cb.num_messages += 1
-        buf.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_LENGTH_BASE + len(data), channel_id, sequence, log_ns, publish_ns))
-        buf.write(data)
-
-
-def _message_adder(writer: Writer):
-    """The fastest correct way to add a message to ``writer``."""
-    try:
-        return _MessageAppender(writer)
-    except AttributeError:
-        return writer.add_message
-
+_COMPRESSION = ("zstd", "lz4", "none")
+ENCODINGS = ("protobuf", "json")
 
 _JSON_TYPE_OF = {bool: "boolean", int: "integer", float: "number", str: "string"}
 _PY_TYPE_OF = {"boolean": bool, "integer": int, "number": float, "string": str}
@@ -169,9 +119,19 @@ def _check_metadata(name: str, data: Mapping[str, str]) -> dict[str, str]:
 
 
 class _Channel:
-    __slots__ = ("id", "topic", "types", "closed_fields", "last_ns", "seq", "has_wall_time")
+    __slots__ = ("id", "topic", "types", "closed_fields", "last_ns", "seq", "has_wall_time", "codec", "float_names",
+                 "make", "pack", "numeric", "nfields",
+                 "fixed_values")
 
-    def __init__(self, channel_id: int, topic: str, types: dict[str, Any], closed_fields: bool):
+    def __init__(self, channel_id: int, topic: str, types: dict[str, Any], closed_fields: bool,
+                 codec: RowCodec | None = None):
+        self.codec = codec  # None: a JSON channel
+        self.float_names = codec.float_names if codec is not None else ()
+        self.make = codec.message_class if codec is not None else None  # the protobuf runtime's class
+        self.pack = codec.pack if codec is not None else None  # the same bytes by struct, for a full row
+        self.nfields = len(types)
+        self.fixed_values = codec.fixed_values if codec is not None else None
+        self.numeric = str not in types.values()  # then sum(values) screens for NaN and infinities
         self.id = channel_id
         self.topic = topic
         self.types = types  # field name -> bool/int/float/str or _ANY
@@ -184,7 +144,7 @@ class _Channel:
 class _Sink:
     """The open file and its mcap writer; closed once, by close() or at exit."""
 
-    def __init__(self, stream: BinaryIO, writer: Writer):
+    def __init__(self, stream: BinaryIO, writer: ChunkedWriter):
         self.stream = stream
         self.writer = writer
         self.closed = False
@@ -212,8 +172,12 @@ class Recorder:
       {"scenario.toml": text, "settings.json": text}.
     chunk_size: bytes of message data per chunk; a chunk is written and the
       file flushed when it is complete, so this bounds what a crash loses.
-    compression: "zstd" (default; about 16x smaller for these messages),
-      "lz4" or "none".
+    compression: "zstd" (default), "lz4" or "none".
+    encoding: "protobuf" (default: one proto2 message of scalar fields per
+      channel, see logs.protorow) or "json" (a jsonschema per channel: the
+      format of earlier versions, still read by logs.reader). A channel
+      whose schema is not scalars with identifier names (a registered
+      jsonschema with other types) is JSON either way.
     profile: the MCAP header's profile string.
 
     Not thread-safe: call it from one thread (the runner's loop).
@@ -227,19 +191,22 @@ class Recorder:
         attachments: Mapping[str, bytes | str] = {},
         chunk_size: int = 64 * 1024,
         compression: str = "zstd",
+        encoding: str = "protobuf",
         profile: str = PROFILE,
     ):
         if not isinstance(chunk_size, int) or chunk_size < 1:
             raise ValueError(f"chunk_size must be a positive int (bytes), got {chunk_size!r}")
         if compression not in _COMPRESSION:
             raise ValueError(f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}")
+        if encoding not in ENCODINGS:
+            raise ValueError(f"encoding must be one of {list(ENCODINGS)}, got {encoding!r}")
+        self.encoding = encoding
         checked = {name: _check_metadata(name, data) for name, data in metadata.items()}
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         stream = open(self.path, "wb")
-        # The mcap writer would cut chunks itself at its chunk_size; we cut
-        # them (and flush the file) ourselves, so its own limit is never hit.
-        writer = Writer(stream, chunk_size=1 << 62, compression=_COMPRESSION[compression])
+        # Chunks are cut here, at chunk_size bytes of records, and the file flushed.
+        writer = ChunkedWriter(stream, compression=compression)
         self._sink = _Sink(stream, writer)
         self._finalizer = weakref.finalize(self, self._sink.close)
         self._writer = writer
@@ -247,17 +214,12 @@ class Recorder:
         self._chunk_size = chunk_size
         self._channels: dict[str, _Channel] = {}
         self._registered: dict[str, dict] = {}
-        self._counts: dict[str, int] = {}
-        self._pending_bytes = 0
-        self._written = 0
         self._durable = 0
-        self._last_ns = 0
         self._nonfinite: dict[str, int] = {}
         self._encode = json.JSONEncoder(
             separators=(",", ":"), allow_nan=False, check_circular=False, default=_encode_default
         ).encode
         writer.start(profile=profile, library=f"ddmr-hil logs.recorder; {LIBRARY_IDENTIFIER}")
-        self._add_message = _message_adder(writer)
         checked.setdefault(META_RUN, {})
         for name, data in checked.items():
             self.add_metadata(name, data)
@@ -318,14 +280,21 @@ class Recorder:
             kind = prop.get("type") if isinstance(prop, Mapping) else None
             types[name] = _PY_TYPE_OF.get(kind, _ANY) if isinstance(kind, str) else _ANY
         closed_fields = schema.get("additionalProperties", True) is False
-        schema_id = self._writer.register_schema(
-            name=topic.strip("/") or topic, encoding="jsonschema",
-            data=json.dumps(schema, separators=(",", ":")).encode(),
-        )
-        channel_id = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=schema_id)
-        channel = _Channel(channel_id, topic, types, closed_fields)
+        codec = None
+        if self.encoding == "protobuf" and types and _ANY not in types.values() and valid_field_names(types):
+            codec = RowCodec(message_name(topic), types)
+            closed_fields = True  # a protobuf message holds its declared fields only
+            schema_id = self._writer.register_schema(name=codec.full_name, encoding="protobuf",
+                                                     data=codec.schema_data)
+            channel_id = self._writer.register_channel(topic=topic, message_encoding="protobuf", schema_id=schema_id)
+        else:
+            schema_id = self._writer.register_schema(
+                name=topic.strip("/") or topic, encoding="jsonschema",
+                data=json.dumps(schema, separators=(",", ":")).encode(),
+            )
+            channel_id = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=schema_id)
+        channel = _Channel(channel_id, topic, types, closed_fields, codec)
         self._channels[topic] = channel
-        self._counts[topic] = 0
         return channel
 
     def _check_field(self, channel: _Channel, name: str, value: Any) -> None:
@@ -374,9 +343,12 @@ class Recorder:
         elif self._sink.closed:
             self._check_open()
         types = channel.types
-        for name, value in message.items():
-            if type(value) is not types.get(name):
-                self._check_field(channel, name, value)
+        # every value of exactly its declared type (one C-level pass), else check each
+        exact = all(map(is_, map(type, message.values()), map(types.get, message)))
+        if not exact:
+            for name, value in message.items():
+                if type(value) is not types.get(name):
+                    self._check_field(channel, name, value)
         try:
             log_ns = round(sim_time * 1e9)
         except (TypeError, ValueError, OverflowError):
@@ -389,27 +361,36 @@ class Recorder:
         if wall_time is not None:
             if not channel.has_wall_time:
                 raise ValueError(f"topic {topic!r}: wall_time given but the channel's first message had none")
-            message = {**message, "wall_time": wall_time}
+            message = {**message, "wall_time": wall_time}  # the argument wins over a field of that name
             publish_ns = round(wall_time * 1e9)
+            exact = exact and type(wall_time) is float
         else:
             publish_ns = log_ns
-        # orjson: ~1 us a message against ~15 us for json (the recorder's hot path);
-        # it writes a non-finite float as null, which is then counted here
-        try:
-            data = _orjson_dumps(message, option=_ORJSON_OPTS)
-        except TypeError:
-            data = self._encode(message).encode()
-        if b"null" in data:
-            self._count_nonfinite(topic, message)
-        self._add_message(channel.id, log_ns, data, publish_ns, channel.seq)
+        make = channel.make
+        if make is not None:
+            if exact and len(message) == channel.nfields:
+                data = channel.pack(message)  # every field, of its exact type: one struct.pack
+                # the sum of the numbers is finite if and only if each float is
+                if channel.float_names and not math.isfinite(
+                        sum(message.values()) if channel.numeric else sum(channel.fixed_values(message))):
+                    self._count_nonfinite(topic, message)
+            else:  # fields left out, numpy scalars: the protobuf runtime (a valid message all the same)
+                data = make(**message).SerializeToString()
+                self._count_nonfinite(topic, message)
+        else:
+            # orjson: ~1 us a message against ~15 us for json; it writes a
+            # non-finite float as null, which is then counted here
+            try:
+                data = _orjson_dumps(message, option=_ORJSON_OPTS)
+            except TypeError:
+                data = self._encode(message).encode()
+            if b"null" in data:
+                self._count_nonfinite(topic, message)
+        writer = self._writer
+        writer.add_message(channel.id, log_ns, data, publish_ns, channel.seq)
         channel.seq += 1
         channel.last_ns = log_ns
-        self._counts[topic] += 1
-        self._written += 1
-        if log_ns > self._last_ns:
-            self._last_ns = log_ns
-        self._pending_bytes += len(data) + _MESSAGE_RECORD_OVERHEAD
-        if self._pending_bytes >= self._chunk_size:
+        if writer.pending_bytes >= self._chunk_size:
             self.flush()
 
     def _count_nonfinite(self, topic: str, message: Mapping[str, Any]) -> None:
@@ -422,8 +403,7 @@ class Recorder:
         written so far survives a kill of this process from here on."""
         self._check_open()
         self._writer.flush()
-        self._pending_bytes = 0
-        self._durable = self._written
+        self._durable = sum(c.seq for c in self._channels.values())
 
     # -- metadata, attachments, counts -----------------------------------------
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
@@ -445,13 +425,13 @@ class Recorder:
             data = data.encode()
         if not isinstance(data, (bytes, bytearray, memoryview)):
             raise ValueError(f"attachment {name!r} must be bytes or str, got {type(data).__name__}")
-        self._writer.add_attachment(create_time=time.time_ns(), log_time=self._last_ns, name=name,
+        self._writer.add_attachment(create_time=time.time_ns(), log_time=max((c.last_ns for c in self._channels.values()), default=0), name=name,
                                     media_type=media_type, data=bytes(data))
         self._stream.flush()
 
     def counts(self) -> dict[str, int]:
         """Messages written per topic so far."""
-        return dict(self._counts)
+        return {topic: c.seq for topic, c in self._channels.items()}
 
     @property
     def durable_count(self) -> int:

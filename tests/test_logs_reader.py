@@ -115,7 +115,7 @@ def test_another_schema_version_is_a_log_error(tmp_path, meta, words):
 
 def test_a_corrupt_chunk_in_a_complete_file_is_a_log_error(tmp_path):
     path = tmp_path / "r.mcap"
-    with Recorder(path, chunk_size=1 << 20, compression="none") as rec:
+    with Recorder(path, chunk_size=1 << 20, compression="none", encoding="json") as rec:  # bytes to find
         for k in range(200):
             rec.write("/x", k * 0.01, {"k": k, "name": "abcdefgh"})
     data = bytearray(path.read_bytes())
@@ -144,3 +144,32 @@ def test_iter_messages_merges_topics_in_log_time_order(tmp_path):
     assert [m["k"] for _, _, m in only_b] == list(range(0, 30, 3))
     with pytest.raises(LogError, match="/c"):
         list(run.iter_messages(["/c"]))
+
+
+def test_a_log_in_the_earlier_json_format_reads_as_the_protobuf_one(tmp_path):
+    # tests/data/json_run_v0.1.mcap: logs.synthetic.write_synthetic_run(duration_s=2.0,
+    # error=lambda t: 0.01 + 0.001 * math.sin(t), events=[(1.0, "param_change", '{"mass": 1.5}')])
+    # written by the Recorder of the JSON era (JSON messages, a jsonschema per channel).
+    import math
+    from pathlib import Path
+
+    from mcap.reader import make_reader
+
+    from logs.synthetic import write_synthetic_run
+
+    old = Path(__file__).parent / "data" / "json_run_v0.1.mcap"
+    new = write_synthetic_run(tmp_path / "new.mcap", duration_s=2.0, error=lambda t: 0.01 + 0.001 * math.sin(t),
+                              events=[(1.0, "param_change", '{"mass": 1.5}')])
+    with open(old, "rb") as f:
+        assert {c.message_encoding for c in make_reader(f).get_summary().channels.values()} == {"json"}
+    with open(new, "rb") as f:
+        assert {c.message_encoding for c in make_reader(f).get_summary().channels.values()} == {"protobuf"}
+    a, b = load_run(old), load_run(new)
+    assert a.topics == b.topics and a.counts() == b.counts() and a.metadata == b.metadata
+    for topic in a.topics:
+        assert a.messages(topic) == b.messages(topic), topic
+        ta, tb = a.table(topic), b.table(topic)
+        assert list(ta) == list(tb), topic
+        for name in ta:
+            assert ta[name].dtype == tb[name].dtype and ta[name].tolist() == tb[name].tolist(), (topic, name)
+    assert [r for r in a.iter_messages()] == [r for r in b.iter_messages()]

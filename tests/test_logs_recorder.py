@@ -13,25 +13,43 @@ import pytest
 from mcap.reader import make_reader
 
 from logs.reader import load_run
-from logs.recorder import Recorder
+from logs.recorder import ENCODINGS, Recorder
 from logs.topics import SCHEMA_VERSION
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _read_independently(path: Path):
-    """Every message through mcap's reader (not ours): (topic, schema dict, log_time, publish_time, obj)."""
+    """Every message through mcap's reader and decoders (not ours): (topic, schema dict, log_time,
+    publish_time, obj). A protobuf channel's schema dict is the jsonschema of its descriptor's fields."""
+    from google.protobuf.descriptor import FieldDescriptor as FD
+    from mcap_protobuf.decoder import DecoderFactory
+
+    json_type = {FD.TYPE_DOUBLE: "number", FD.TYPE_SFIXED64: "integer", FD.TYPE_BOOL: "boolean",
+                 FD.TYPE_STRING: "string"}
+    rows = []
+    factory = DecoderFactory()
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        rows = [(c.topic, json.loads(s.data), m.log_time, m.publish_time, json.loads(m.data))
-                for s, c, m in reader.iter_messages(log_time_order=False)]
+        for s, c, m in reader.iter_messages(log_time_order=False):
+            if c.message_encoding == "json":
+                assert s.encoding == "jsonschema"
+                rows.append((c.topic, json.loads(s.data), m.log_time, m.publish_time, json.loads(m.data)))
+            else:
+                assert c.message_encoding == s.encoding == "protobuf"
+                obj = factory.decoder_for(c.message_encoding, s)(m.data)
+                schema = {"type": "object", "properties": {
+                    fd.name: {"type": json_type[fd.type]} for fd in obj.DESCRIPTOR.fields}}
+                rows.append((c.topic, schema, m.log_time, m.publish_time,
+                             {fd.name: v for fd, v in obj.ListFields()}))
     return summary, rows
 
 
-def _write_mixed(path: Path, steps: int = 700) -> dict[str, int]:
+def _write_mixed(path: Path, steps: int = 700, encoding: str = "protobuf") -> dict[str, int]:
     expected: dict[str, int] = {}
-    with Recorder(path, chunk_size=4096, metadata={"scenario": {"toml": "x = 1\n", "path": "s.toml"}},
+    with Recorder(path, chunk_size=4096, encoding=encoding,
+                  metadata={"scenario": {"toml": "x = 1\n", "path": "s.toml"}},
                   attachments={"scenario.toml": "x = 1\n", "settings.json": b'{"a": 1}'}) as rec:
         for k in range(steps):
             t = k * 0.01
@@ -47,9 +65,10 @@ def _write_mixed(path: Path, steps: int = 700) -> dict[str, int]:
     return expected
 
 
-def test_counts_match_what_mcap_reader_sees(tmp_path):
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_counts_match_what_mcap_reader_sees(tmp_path, encoding):
     path = tmp_path / "run.mcap"
-    expected = _write_mixed(path)
+    expected = _write_mixed(path, encoding=encoding)
     summary, rows = _read_independently(path)
     seen: dict[str, int] = {}
     for topic, *_ in rows:
@@ -61,9 +80,10 @@ def test_counts_match_what_mcap_reader_sees(tmp_path):
     assert len(summary.chunk_indexes) > 3  # small chunks, as asked
 
 
-def test_every_message_validates_against_its_valid_jsonschema(tmp_path):
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_every_message_validates_against_its_valid_jsonschema(tmp_path, encoding):
     path = tmp_path / "run.mcap"
-    _write_mixed(path, steps=200)
+    _write_mixed(path, steps=200, encoding=encoding)
     _, rows = _read_independently(path)
     checked = set()
     for topic, schema, _, _, obj in rows:
@@ -81,9 +101,10 @@ def test_every_message_validates_against_its_valid_jsonschema(tmp_path):
     assert schema["properties"]["wall_time"] == {"type": "number"}
 
 
-def test_log_time_is_sim_time_and_publish_time_is_wall_time(tmp_path):
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_log_time_is_sim_time_and_publish_time_is_wall_time(tmp_path, encoding):
     path = tmp_path / "run.mcap"
-    _write_mixed(path, steps=50)
+    _write_mixed(path, steps=50, encoding=encoding)
     _, rows = _read_independently(path)
     for topic, _, log_time, publish_time, obj in rows:
         assert log_time == round(obj["t"] * 1e9)
@@ -114,22 +135,29 @@ def test_metadata_attachments_and_schema_version(tmp_path):
     assert run.attachments["notes.bin"] == b"\x00\x01"
 
 
-def test_nonfinite_is_null_in_json_and_nan_when_read(tmp_path):
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_nonfinite_is_null_in_json_and_nan_when_read(tmp_path, encoding):
     path = tmp_path / "run.mcap"
-    with Recorder(path) as rec:
+    with Recorder(path, encoding=encoding) as rec:
         rec.write("/x", 0.0, {"a": 1.5, "b": 2})
         rec.write("/x", 0.1, {"a": float("nan"), "b": 3})
         rec.write("/x", 0.2, {"a": float("inf"), "b": 4})
         assert rec.nonfinite_counts() == {"/x": 2}
     _, rows = _read_independently(path)
-    assert [r[4]["a"] for r in rows] == [1.5, None, None]
+    a = [r[4]["a"] for r in rows]
+    if encoding == "json":
+        assert a == [1.5, None, None]
+    else:  # protobuf holds IEEE doubles as they are
+        assert a[0] == 1.5 and math.isnan(a[1]) and a[2] == math.inf
+    assert [m["a"] for m in load_run(path).messages("/x")] == [1.5, None, None]  # the reader's dicts: as JSON
     a = load_run(path).table("/x")["a"]
     assert a[0] == 1.5 and np.isnan(a[1]) and np.isnan(a[2])
 
 
-def test_numpy_scalars_are_written_as_json_scalars(tmp_path):
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_numpy_scalars_are_written_as_json_scalars(tmp_path, encoding):
     path = tmp_path / "run.mcap"
-    with Recorder(path) as rec:
+    with Recorder(path, encoding=encoding) as rec:
         rec.write("/x", 0.0, {"f": np.float64(0.25), "i": np.int64(7), "b": np.bool_(True), "g": np.float32(0.5)})
         rec.write("/x", 0.1, {"f": 1, "i": np.int32(8), "b": False, "g": 2.0})  # int in a number field is fine
     _, rows = _read_independently(path)
@@ -146,8 +174,9 @@ def test_numpy_scalars_are_written_as_json_scalars(tmp_path):
     ({"a": 1.0}, {"a": 1.0, "extra": 2.0}, ["'extra'", "not in the channel's schema"]),
     ({"a": 1.0}, {"a": None}, ["'a'", "None"]),
 ])
-def test_a_value_that_breaks_the_channel_schema_is_a_clear_error(tmp_path, first, later, words):
-    with Recorder(tmp_path / "run.mcap") as rec:
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_a_value_that_breaks_the_channel_schema_is_a_clear_error(tmp_path, first, later, words, encoding):
+    with Recorder(tmp_path / "run.mcap", encoding=encoding) as rec:
         rec.write("/x", 0.0, first)
         with pytest.raises(ValueError) as info:
             rec.write("/x", 0.1, later)
@@ -157,11 +186,13 @@ def test_a_value_that_breaks_the_channel_schema_is_a_clear_error(tmp_path, first
         assert rec.counts() == {"/x": 1}
 
 
-def test_fields_may_be_left_out(tmp_path):
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_fields_may_be_left_out(tmp_path, encoding):
     path = tmp_path / "run.mcap"
-    with Recorder(path) as rec:
+    with Recorder(path, encoding=encoding) as rec:
         rec.write("/x", 0.0, {"a": 1.0, "b": 2.0})
         rec.write("/x", 0.1, {"a": 3.0})
+    assert load_run(path).messages("/x") == [{"a": 1.0, "b": 2.0}, {"a": 3.0}]
     table = load_run(path).table("/x")
     assert table["a"].tolist() == [1.0, 3.0]
     assert table["b"][0] == 2.0 and np.isnan(table["b"][1])
@@ -191,11 +222,12 @@ def test_bad_first_message_time_and_closed_recorder(tmp_path):
         Recorder(tmp_path / "c.mcap", compression="gzip")
 
 
-def test_register_declares_the_schema(tmp_path):
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_register_declares_the_schema(tmp_path, encoding):
     path = tmp_path / "run.mcap"
     schema = {"type": "object", "properties": {"a": {"type": "number"}, "n": {"type": "integer"}},
               "additionalProperties": False}
-    with Recorder(path) as rec:
+    with Recorder(path, encoding=encoding) as rec:
         rec.register("/x", schema)
         rec.write("/x", 0.0, {"a": 0, "n": 1})  # 0 is a number: the declared type rules
         rec.write("/x", 0.1, {"a": 0.5})
@@ -206,7 +238,10 @@ def test_register_declares_the_schema(tmp_path):
         with pytest.raises(ValueError, match="invalid jsonschema"):
             rec.register("/y", {"type": "object", "properties": {"a": {"type": 3}}})
     _, rows = _read_independently(path)
-    assert rows[0][1] == schema
+    if encoding == "json":
+        assert rows[0][1] == schema
+    else:
+        assert rows[0][1]["properties"] == schema["properties"]
     for _, s, _, _, obj in rows:
         jsonschema.validate(obj, s)
 
@@ -227,18 +262,19 @@ def test_an_uncaught_exception_still_closes_the_file(tmp_path):
     assert run.table("/x")["k"].tolist() == list(range(100))
 
 
-def test_fast_message_path_writes_the_same_file_as_mcaps_add_message(tmp_path, monkeypatch):
-    # The recorder appends Message records itself (one pack instead of mcap's
-    # record builder); the file must be byte for byte what mcap's public
-    # Writer.add_message makes: records, chunk indexes, message indexes, statistics.
-    import logs.recorder as recorder_module
+def test_a_registered_schema_with_other_types_stays_json(tmp_path):
+    path = tmp_path / "run.mcap"
+    with Recorder(path) as rec:
+        rec.register("/x", {"type": "object", "properties": {"a": {"type": "number"}, "v": {"type": "array"}}})
+        rec.write("/x", 0.0, {"a": 1.0, "v": [1, 2]})
+        rec.write("/y", 0.0, {"a b": 1.0})  # not a protobuf field name
+    run = load_run(path)
+    assert run.messages("/x") == [{"a": 1.0, "v": [1, 2]}] and run.messages("/y") == [{"a b": 1.0}]
+    with open(path, "rb") as f:
+        encodings = {c.topic: c.message_encoding for c in make_reader(f).get_summary().channels.values()}
+    assert encodings == {"/x": "json", "/y": "json"}
 
-    monkeypatch.setattr(recorder_module.time, "time_ns", lambda: 1_700_000_000_000_000_000)  # attachment stamps
-    with Recorder(tmp_path / "probe.mcap") as probe:
-        assert isinstance(probe._add_message, recorder_module._MessageAppender)  # the fast path is in use
-    fast = _write_mixed(tmp_path / "fast.mcap")
-    monkeypatch.setattr(recorder_module, "_message_adder", lambda writer: writer.add_message)
-    public = _write_mixed(tmp_path / "public.mcap")
-    assert fast == public
-    a, b = (tmp_path / "fast.mcap").read_bytes(), (tmp_path / "public.mcap").read_bytes()
-    assert len(a) == len(b) and a == b
+
+def test_bad_encoding_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="encoding"):
+        Recorder(tmp_path / "a.mcap", encoding="cbor")

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 from mcap.writer import Writer
 
 from hil.replay import check, play, resimulate
@@ -54,13 +55,18 @@ def rewrite(src: Path, dst: Path, topic: str, index: int, field: str, delta: flo
             schema_ids[sid] = w.register_schema(s.name, s.encoding, s.data)
         for cid, c in summary.channels.items():
             channel_ids[cid] = w.register_channel(c.topic, c.message_encoding, schema_ids[c.schema_id], c.metadata)
-        for _, channel, msg in reader.iter_messages(log_time_order=False):
+        for schema, channel, msg in reader.iter_messages(log_time_order=False):
             data = msg.data
             if channel.topic == topic:
                 if seen == index:
-                    d = json.loads(data)
-                    d[field] += delta
-                    data = json.dumps(d).encode()
+                    if channel.message_encoding == "json":
+                        d = json.loads(data)
+                        d[field] += delta
+                        data = json.dumps(d).encode()
+                    else:  # protobuf, through mcap's own decoder
+                        d = DecoderFactory().decoder_for("protobuf", schema)(data)
+                        setattr(d, field, getattr(d, field) + delta)
+                        data = d.SerializeToString()
                 seen += 1
             w.add_message(channel_ids[channel.id], msg.log_time, data, msg.publish_time, msg.sequence)
         for a in reader.iter_attachments():
