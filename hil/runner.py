@@ -508,6 +508,7 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
 def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process: bool, gcs: str | None, record: bool,
                   progress: bool, report: bool, mode: str | None, external_pose_url: str | None) -> RunResult:
     from logs.recorder import Recorder
+    from logs.scene import FoxgloveTopics
 
     mode = mode or scenario.mode
     out = Path(out_dir) if out_dir is not None else None
@@ -523,7 +524,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                     "duration": scenario.duration, "drive_timeout": scenario.drive_timeout}
         recorder = Recorder(mcap_path, attachments={"scenario.toml": scenario.text,
                                                     "settings.json": json.dumps(settings, indent=2)})
-    deferred = _Deferred(recorder.write if recorder is not None else None)
+    deferred = _Deferred(FoxgloveTopics(recorder) if recorder is not None else None)  # + Foxglove's 3D topics
     rec: Record = deferred.record
 
     sim = None

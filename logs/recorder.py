@@ -393,6 +393,31 @@ class Recorder:
         if writer.pending_bytes >= self._chunk_size:
             self.flush()
 
+    def write_encoded(self, topic: str, sim_time: float, data: bytes, *, schema_name: str, schema_data: bytes,
+                      schema_encoding: str = "protobuf", message_encoding: str = "protobuf") -> None:
+        """Record one message already encoded (e.g. a Foxglove well-known schema from
+        foxglove-sdk) on a channel of its own schema; the channel opens on the first call.
+        Log time and publish time are the sim time, not decreasing per topic."""
+        channel = self._channels.get(topic)
+        if channel is None:
+            self._check_open()
+            schema_id = self._writer.register_schema(name=schema_name, encoding=schema_encoding, data=schema_data)
+            channel_id = self._writer.register_channel(topic=topic, message_encoding=message_encoding,
+                                                       schema_id=schema_id)
+            channel = self._channels[topic] = _Channel(channel_id, topic, {}, True)
+        elif self._sink.closed:
+            self._check_open()
+        log_ns = round(sim_time * 1e9)
+        if log_ns < channel.last_ns:
+            raise ValueError(f"topic {topic!r}: sim_time {sim_time!r} s is before the previous message's "
+                             f"{channel.last_ns / 1e9!r} s (log time is sim time and must not decrease)")
+        writer = self._writer
+        writer.add_message(channel.id, log_ns, data, log_ns, channel.seq)
+        channel.seq += 1
+        channel.last_ns = log_ns
+        if writer.pending_bytes >= self._chunk_size:
+            self.flush()
+
     def _count_nonfinite(self, topic: str, message: Mapping[str, Any]) -> None:
         for value in message.values():
             if isinstance(value, (float, np.floating)) and not math.isfinite(value):

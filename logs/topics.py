@@ -22,6 +22,15 @@ EVENTS = "/events"
 RUN_SUMMARY = "/run/summary"
 BUS_DROPS = "/bus/drops"  # t, node, dropped, total: frames a SocketCAN receive queue dropped
 
+# Foxglove's well-known schemas (foxglove-sdk), derived from /plant/state and
+# /reference by logs.scene.FoxgloveTopics, for Foxglove's 3D panel.
+FOXGLOVE_TF = "/tf"  # foxglove.FrameTransform world -> base_link, each control step
+FOXGLOVE_ROBOT_POSE = "/pose/robot"  # foxglove.PoseInFrame in world, each control step
+FOXGLOVE_REFERENCE_POSE = "/pose/reference"  # foxglove.PoseInFrame in world, each control step
+FOXGLOVE_SCENE = "/scene"  # foxglove.SceneUpdate: the robot body and the paths, once a second of sim time
+WORLD_FRAME = "world"
+ROBOT_FRAME = "base_link"
+
 # Metadata record names and the keys the runner fills in.
 META_RUN = "run"  # version, controller, bus, mode, fmu_sha256, dbc_sha256, schema_version
 META_SCENARIO = "scenario"  # toml, path

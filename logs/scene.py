@@ -1,0 +1,153 @@
+"""Foxglove's well-known schemas in the run log: the robot's pose and the paths in 3D.
+
+``FoxgloveTopics`` sits between the runner and ``Recorder.write``: every
+record goes on to the recorder unchanged, and from the plant's ground truth
+(/plant/state: x, y, psi) and the reference (/reference: x_ref, y_ref) it
+also records, with the messages and schemas of ``foxglove-sdk``
+(``foxglove.messages``, protobuf):
+
+- /tf: ``foxglove.FrameTransform`` world -> base_link, each control step;
+- /pose/robot and /pose/reference: ``foxglove.PoseInFrame`` in world, each
+  control step (the reference's heading is the direction from its previous
+  point: /reference carries no heading);
+- /scene: ``foxglove.SceneUpdate``, once a second of sim time: the robot
+  body (a box and a heading arrow in base_link, frame-locked, so it follows
+  /tf) and the two paths (world, line strips of the points since the last
+  update, a new entity each time, so the whole path stays drawn).
+
+All are stamped with the sim time (log time and the messages' timestamps),
+like every other topic. Foxglove's 3D panel then shows the robot on its path
+with no settings; logs/foxglove_layout.json arranges it with the plots.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from .topics import (FOXGLOVE_REFERENCE_POSE, FOXGLOVE_ROBOT_POSE, FOXGLOVE_SCENE, FOXGLOVE_TF, PLANT_STATE,
+                     REFERENCE, ROBOT_FRAME, WORLD_FRAME)
+
+__all__ = ["FoxgloveTopics", "SCHEMAS"]
+
+
+def _messages():
+    import foxglove.messages as fm  # foxglove-sdk; imported when a run records its Foxglove topics
+
+    return fm
+
+
+def schema_of(cls) -> tuple[str, str, bytes]:
+    """(name, encoding, FileDescriptorSet bytes) of a foxglove-sdk message class."""
+    s = cls.get_schema()
+    return s.name, s.encoding, bytes(s.data)
+
+
+SCHEMAS = {FOXGLOVE_TF: "FrameTransform", FOXGLOVE_ROBOT_POSE: "PoseInFrame",
+           FOXGLOVE_REFERENCE_POSE: "PoseInFrame", FOXGLOVE_SCENE: "SceneUpdate"}
+
+
+class FoxgloveTopics:
+    """A record function (topic, sim time, message) that also writes the Foxglove topics.
+
+    recorder: a logs.recorder.Recorder (its write and write_encoded are used).
+    body: the robot's box (length, width, height) in m, drawn in base_link.
+    scene_period_s: sim time between /scene updates.
+    also: more sinks of the Foxglove messages, called as also(topic, sim_time, data, schema)
+      with schema (name, encoding, bytes): e.g. a live Foxglove server.
+    """
+
+    def __init__(self, recorder, *, body: tuple[float, float, float] = (0.30, 0.25, 0.12),
+                 scene_period_s: float = 1.0, also: list[Callable[[str, float, bytes, tuple], None]] | None = None):
+        self.fm = _messages()
+        self.recorder = recorder
+        self.write = recorder.write
+        self.body = body
+        self.scene_period_s = scene_period_s
+        self.also = list(also or [])
+        fm = self.fm
+        self._schemas = {topic: schema_of(getattr(fm, name)) for topic, name in SCHEMAS.items()}
+        self._next_scene = 0.0
+        self._segment = 0
+        self._robot_path: list[tuple[float, float]] = []
+        self._ref_path: list[tuple[float, float]] = []
+        self._last_ref: tuple[float, float] | None = None
+        self._ref_psi = 0.0
+
+    def __call__(self, topic: str, t: float, msg: Mapping[str, Any]) -> None:
+        self.write(topic, t, msg)
+        if topic == PLANT_STATE:
+            self._plant(t, msg)
+        elif topic == REFERENCE:
+            self._reference(t, msg)
+
+    # -- encoding -------------------------------------------------------------------
+    def _emit(self, topic: str, t: float, data: bytes) -> None:
+        name, encoding, schema = self._schemas[topic]
+        self.recorder.write_encoded(topic, t, data, schema_name=name, schema_data=schema, schema_encoding=encoding)
+        for sink in self.also:
+            sink(topic, t, data, self._schemas[topic])
+
+    def _stamp(self, t: float):
+        ns = round(t * 1e9)
+        return self.fm.Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
+
+    def _pose(self, x: float, y: float, psi: float):
+        fm = self.fm
+        return fm.Pose(position=fm.Vector3(x=x, y=y, z=0.0),
+                       orientation=fm.Quaternion(x=0.0, y=0.0, z=math.sin(psi / 2), w=math.cos(psi / 2)))
+
+    def _plant(self, t: float, msg: Mapping[str, Any]) -> None:
+        x, y, psi = msg.get("x"), msg.get("y"), msg.get("psi")
+        if x is None or y is None or psi is None:
+            return
+        fm = self.fm
+        stamp = self._stamp(t)
+        half = psi / 2
+        self._emit(FOXGLOVE_TF, t, fm.FrameTransform(
+            timestamp=stamp, parent_frame_id=WORLD_FRAME, child_frame_id=ROBOT_FRAME,
+            translation=fm.Vector3(x=x, y=y, z=0.0),
+            rotation=fm.Quaternion(x=0.0, y=0.0, z=math.sin(half), w=math.cos(half))).encode())
+        self._emit(FOXGLOVE_ROBOT_POSE, t, fm.PoseInFrame(timestamp=stamp, frame_id=WORLD_FRAME,
+                                                          pose=self._pose(x, y, psi)).encode())
+        self._robot_path.append((x, y))
+        if t >= self._next_scene - 1e-9:
+            self._scene(t)
+            self._next_scene = t + self.scene_period_s
+
+    def _reference(self, t: float, msg: Mapping[str, Any]) -> None:
+        x, y = msg.get("x_ref"), msg.get("y_ref")
+        if x is None or y is None:
+            return
+        if self._last_ref is not None and (x, y) != self._last_ref:
+            self._ref_psi = math.atan2(y - self._last_ref[1], x - self._last_ref[0])
+        self._last_ref = (x, y)
+        self._emit(FOXGLOVE_REFERENCE_POSE, t, self.fm.PoseInFrame(
+            timestamp=self._stamp(t), frame_id=WORLD_FRAME, pose=self._pose(x, y, self._ref_psi)).encode())
+        self._ref_path.append((x, y))
+
+    def _scene(self, t: float) -> None:
+        fm = self.fm
+        stamp = self._stamp(t)
+        length, width, height = self.body
+        entities = [fm.SceneEntity(
+            timestamp=stamp, frame_id=ROBOT_FRAME, id="robot", frame_locked=True,
+            cubes=[fm.CubePrimitive(pose=fm.Pose(position=fm.Vector3(x=0.0, y=0.0, z=height / 2),
+                                                 orientation=fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
+                                    size=fm.Vector3(x=length, y=width, z=height),
+                                    color=fm.Color(r=0.2, g=0.45, b=0.9, a=0.9))],
+            arrows=[fm.ArrowPrimitive(pose=fm.Pose(position=fm.Vector3(x=0.0, y=0.0, z=height),
+                                                   orientation=fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
+                                      shaft_length=length * 0.6, shaft_diameter=0.02, head_length=0.08,
+                                      head_diameter=0.06, color=fm.Color(r=1.0, g=0.8, b=0.1, a=1.0))])]
+        for name, path, color in (("robot", self._robot_path, fm.Color(r=0.2, g=0.45, b=0.9, a=1.0)),
+                                  ("reference", self._ref_path, fm.Color(r=0.9, g=0.3, b=0.2, a=1.0))):
+            if len(path) >= 2:
+                entities.append(fm.SceneEntity(
+                    timestamp=stamp, frame_id=WORLD_FRAME, id=f"path/{name}/{self._segment}",
+                    lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, thickness=0.02,
+                                            scale_invariant=False, color=color,
+                                            points=[fm.Point3(x=px, y=py, z=0.0) for px, py in path])]))
+            del path[:-1]  # the next segment starts where this one ends
+        self._segment += 1
+        self._emit(FOXGLOVE_SCENE, t, fm.SceneUpdate(entities=entities).encode())

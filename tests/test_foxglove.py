@@ -1,0 +1,94 @@
+"""Foxglove's well-known schemas in a run's log: what the mcap reader and protobuf decoder see
+equals the plant's ground truth and the reference."""
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from hil.runner import run_scenario
+from hil.scenario import parse_scenario
+from logs.reader import load_run
+from logs.topics import FOXGLOVE_REFERENCE_POSE, FOXGLOVE_ROBOT_POSE, FOXGLOVE_SCENE, FOXGLOVE_TF
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    data = tomllib.loads((REPO / "scenarios" / "circle.toml").read_text())
+    data["run"]["duration"] = 2.5
+    sc = parse_scenario(data, path="circle-short.toml")
+    r = run_scenario(sc, out_dir=tmp_path_factory.mktemp("foxglove"), in_process=True)
+    assert r.ok, r.error
+    return r.mcap_path
+
+
+def _decoded(path: Path) -> dict[str, list]:
+    """(log_time, decoded protobuf message, schema name) per Foxglove topic, through mcap's own reader."""
+    out: dict[str, list] = {}
+    with open(path, "rb") as f:
+        for schema, channel, message, obj in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                topics=[FOXGLOVE_TF, FOXGLOVE_ROBOT_POSE, FOXGLOVE_REFERENCE_POSE, FOXGLOVE_SCENE]):
+            out.setdefault(channel.topic, []).append((message.log_time, obj, schema.name))
+    return out
+
+
+def _ns(stamp) -> int:
+    return stamp.seconds * 1_000_000_000 + stamp.nanos
+
+
+def test_frame_transform_and_poses_equal_the_ground_truth(recorded):
+    run = load_run(recorded)
+    plant = run.messages("/plant/state")
+    ref = run.messages("/reference")
+    fox = _decoded(recorded)
+    tf, pose, ref_pose = fox[FOXGLOVE_TF], fox[FOXGLOVE_ROBOT_POSE], fox[FOXGLOVE_REFERENCE_POSE]
+    assert {s for *_, s in tf} == {"foxglove.FrameTransform"}
+    assert {s for *_, s in pose} == {s for *_, s in ref_pose} == {"foxglove.PoseInFrame"}
+    assert len(tf) == len(pose) == len(plant) and len(ref_pose) == len(ref) and len(plant) > 200
+    for (log_ns, t, _), (_, p, _), row in zip(tf, pose, plant):
+        assert log_ns == _ns(t.timestamp) == _ns(p.timestamp) == round(row["t"] * 1e9)
+        assert (t.parent_frame_id, t.child_frame_id, p.frame_id) == ("world", "base_link", "world")
+        assert (t.translation.x, t.translation.y, t.translation.z) == (row["x"], row["y"], 0.0)
+        assert (p.pose.position.x, p.pose.position.y) == (row["x"], row["y"])
+        for q in (t.rotation, p.pose.orientation):
+            assert (q.x, q.y) == (0.0, 0.0)
+            assert math.atan2(2 * q.w * q.z, 1 - 2 * q.z * q.z) == pytest.approx(
+                math.atan2(math.sin(row["psi"]), math.cos(row["psi"])), abs=1e-12)
+    for (log_ns, p, _), row in zip(ref_pose, ref):
+        assert log_ns == _ns(p.timestamp) == round(row["t"] * 1e9)
+        assert (p.pose.position.x, p.pose.position.y) == (row["x_ref"], row["y_ref"])
+
+
+def test_scene_has_the_robot_body_and_both_paths(recorded):
+    run = load_run(recorded)
+    plant = run.messages("/plant/state")
+    scene = _decoded(recorded)[FOXGLOVE_SCENE]
+    assert {s for *_, s in scene} == {"foxglove.SceneUpdate"}
+    assert len(scene) == 3  # t = 0, 1, 2 s
+    robot_points = []
+    for _, update, _ in scene:
+        ids = [e.id for e in update.entities]
+        assert ids[0] == "robot"
+        body = update.entities[0]
+        assert body.frame_id == "base_link" and body.frame_locked and len(body.cubes) == 1
+        for e in update.entities[1:]:
+            assert e.frame_id == "world" and len(e.lines) == 1
+            if e.id.startswith("path/robot/"):
+                pts = [(p.x, p.y) for p in e.lines[0].points]
+                robot_points += pts if not robot_points else pts[1:]  # segments share their joint
+    assert robot_points == [(r["x"], r["y"]) for r in plant][:len(robot_points)]
+    assert len(robot_points) > 150
+
+
+def test_our_reader_reads_the_foxglove_topics_as_nested_dicts(recorded):
+    run = load_run(recorded)
+    first = run.messages(FOXGLOVE_TF)[0]
+    assert first["parent_frame_id"] == "world" and first["child_frame_id"] == "base_link"
+    assert "translation" in first and json.dumps(first)
