@@ -92,3 +92,36 @@ def test_our_reader_reads_the_foxglove_topics_as_nested_dicts(recorded):
     first = run.messages(FOXGLOVE_TF)[0]
     assert first["parent_frame_id"] == "world" and first["child_frame_id"] == "base_link"
     assert "translation" in first and json.dumps(first)
+
+
+def test_the_shipped_layout_is_the_built_one_and_names_topics_a_run_has(recorded):
+    from logs.foxglove_layout import LAYOUT_PATH, layout_json
+
+    text = LAYOUT_PATH.read_text()
+    assert text == layout_json(), "regenerate: python -m logs.foxglove_layout > logs/foxglove_layout.json"
+    layout = json.loads(text)
+    panels, paths = [], []
+
+    def walk(node):
+        if isinstance(node, dict):
+            if node.get("type") == "panel":
+                panels.append(node["panelType"])
+                config = node["config"]
+                paths.extend(p["value"] for p in config.get("paths", []))
+                if "topicPath" in config:
+                    paths.append(config["topicPath"])
+                paths.extend(config.get("topics", {}))
+            for value in node.values():
+                walk(value)
+        elif isinstance(node, list):
+            for value in node:
+                walk(value)
+
+    walk(layout["content"])
+    assert "ThreeDee" in panels and panels.count("Plot") >= 2 and "RawMessages" in panels
+    run = load_run(recorded)
+    for path in paths:
+        topic, _, field = path.partition(".")
+        assert run.has(topic), path
+        if field:
+            assert field in run.table(topic), path
