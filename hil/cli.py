@@ -45,6 +45,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--gcs", default=GCS_DEFAULT, help=f"ground-station MAVLink link of the controller "
                      f"(default {GCS_DEFAULT}, where QGroundControl and MAVProxy listen), or none")
     run.add_argument("--no-report", action="store_true", help="do not write report.html next to the log")
+    run.add_argument("--foxglove", nargs="?", const="", type=_foxglove_address, metavar="[HOST:]PORT", help="serve the run live to "
+                     "Foxglove (WebSocket, the log's topics) on 127.0.0.1:8765, or the given port / host:port")
 
     ctl = sub.add_parser("controller", help="the controller process alone (for a real robot or another sim)",
                          description="Answer every Sync on the bus with a TorqueCommand; MAVLink ground rover toward ground stations.")
@@ -261,6 +263,28 @@ def _plant(args) -> int:
     return 0
 
 
+def _foxglove_address(spec: str) -> str:
+    from hil.foxglove_live import parse_address
+
+    try:
+        parse_address(spec)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return spec
+
+
+def _foxglove_live(spec: str | None):
+    """The live Foxglove server --foxglove asks for (None without it); its address on stderr."""
+    if spec is None:
+        return None
+    from hil.foxglove_live import FoxgloveLive, parse_address
+
+    host, port = parse_address(spec)
+    live = FoxgloveLive(host, port)
+    print(f"foxglove: live on {live.url()} (Foxglove: Open connection -> Foxglove WebSocket)", file=sys.stderr)
+    return live
+
+
 def _run(args) -> int:
     from hil.runner import run_scenario
     from hil.scenario import load_scenario
@@ -277,7 +301,18 @@ def _run(args) -> int:
     print(f"running {sc.path}: {sc.controller_name} on "
           f"{'the controller called in-process' if in_process else sc.bus}, {sc.duration:g} s at "
           f"{1 / sc.control_period:g} Hz, {sc.mode}", file=sys.stderr)
-    res = run_scenario(sc, out_dir=out, in_process=in_process, gcs=gcs, progress=True, report=report)
+    try:
+        live = _foxglove_live(getattr(args, "foxglove", None))
+    except (OSError, RuntimeError) as e:  # the port is taken, the host is not this machine's
+        print(f"ddmr-hil: error: --foxglove: cannot serve on {args.foxglove or 'the default port'}: {e}",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        res = run_scenario(sc, out_dir=out, in_process=in_process, gcs=gcs, progress=True, report=report,
+                           sinks=[live] if live is not None else [])
+    finally:
+        if live is not None:
+            live.close()
     print(f"{res.steps} steps, {res.sim_time:.2f} s of sim time in {res.wall_time:.2f} s "
           f"({res.real_time_factor:.1f}x real time)")
     print(f"log: {res.mcap_path}")

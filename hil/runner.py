@@ -33,7 +33,7 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import can
 import orjson
@@ -488,8 +488,11 @@ def _fractional_operator(scenario: Scenario) -> str:
 
 def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_process: bool = False,
                  gcs: str | None = None, record: bool = True, progress: bool = False,
-                 report: bool = False, mode: str | None = None, external_pose_url: str | None = None) -> RunResult:
+                 report: bool = False, mode: str | None = None, external_pose_url: str | None = None,
+                 sinks: Sequence[Any] = ()) -> RunResult:
     """Run one scenario; writes out_dir/run.mcap (and report.html with report=True).
+
+    sinks: live copies of the log (logs.recorder.Recorder's sinks, e.g. hil.foxglove_live.FoxgloveLive).
 
     external_pose_url: drive a controller started elsewhere (``ddmr-hil plant``) on the
     scenario's bus instead of spawning one; the pose is sent to that MAVLink URL.
@@ -523,7 +526,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                     "noise": scenario.noise, "disturbance": scenario.disturbance, "control_period": scenario.control_period,
                     "duration": scenario.duration, "drive_timeout": scenario.drive_timeout}
         recorder = Recorder(mcap_path, attachments={"scenario.toml": scenario.text,
-                                                    "settings.json": json.dumps(settings, indent=2)})
+                                                    "settings.json": json.dumps(settings, indent=2)}, sinks=sinks)
     deferred = _Deferred(FoxgloveTopics(recorder) if recorder is not None else None)  # + Foxglove's 3D topics
     rec: Record = deferred.record
 

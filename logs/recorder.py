@@ -31,7 +31,7 @@ import math
 import time
 import weakref
 from operator import is_
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -121,7 +121,7 @@ def _check_metadata(name: str, data: Mapping[str, str]) -> dict[str, str]:
 class _Channel:
     __slots__ = ("id", "topic", "types", "closed_fields", "last_ns", "seq", "has_wall_time", "codec", "float_names",
                  "make", "pack", "numeric", "nfields",
-                 "fixed_values")
+                 "fixed_values", "live")
 
     def __init__(self, channel_id: int, topic: str, types: dict[str, Any], closed_fields: bool,
                  codec: RowCodec | None = None):
@@ -131,6 +131,7 @@ class _Channel:
         self.pack = codec.pack if codec is not None else None  # the same bytes by struct, for a full row
         self.nfields = len(types)
         self.fixed_values = codec.fixed_values if codec is not None else None
+        self.live = None  # the sinks' log(data, log_ns) functions for this channel, in one callable
         self.numeric = str not in types.values()  # then sum(values) screens for NaN and infinities
         self.id = channel_id
         self.topic = topic
@@ -179,6 +180,10 @@ class Recorder:
       whose schema is not scalars with identifier names (a registered
       jsonschema with other types) is JSON either way.
     profile: the MCAP header's profile string.
+    sinks: live copies of what is written (e.g. hil.foxglove_live.FoxgloveLive):
+      each gets open(topic, schema_name, schema_encoding, schema_data,
+      message_encoding) per channel, returning log(data, log_ns) called with
+      each message's bytes as written.
 
     Not thread-safe: call it from one thread (the runner's loop).
     """
@@ -193,6 +198,7 @@ class Recorder:
         compression: str = "zstd",
         encoding: str = "protobuf",
         profile: str = PROFILE,
+        sinks: Sequence[Any] = (),
     ):
         if not isinstance(chunk_size, int) or chunk_size < 1:
             raise ValueError(f"chunk_size must be a positive int (bytes), got {chunk_size!r}")
@@ -201,6 +207,7 @@ class Recorder:
         if encoding not in ENCODINGS:
             raise ValueError(f"encoding must be one of {list(ENCODINGS)}, got {encoding!r}")
         self.encoding = encoding
+        self._sinks = list(sinks)
         checked = {name: _check_metadata(name, data) for name, data in metadata.items()}
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -294,6 +301,12 @@ class Recorder:
             )
             channel_id = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=schema_id)
         channel = _Channel(channel_id, topic, types, closed_fields, codec)
+        if self._sinks:
+            if codec is not None:
+                self._attach(channel, codec.full_name, "protobuf", codec.schema_data, "protobuf")
+            else:
+                self._attach(channel, topic.strip("/") or topic, "jsonschema",
+                             json.dumps(schema, separators=(",", ":")).encode(), "json")
         self._channels[topic] = channel
         return channel
 
@@ -388,6 +401,8 @@ class Recorder:
                 self._count_nonfinite(topic, message)
         writer = self._writer
         writer.add_message(channel.id, log_ns, data, publish_ns, channel.seq)
+        if channel.live is not None:
+            channel.live(data, log_ns)
         channel.seq += 1
         channel.last_ns = log_ns
         if writer.pending_bytes >= self._chunk_size:
@@ -405,6 +420,8 @@ class Recorder:
             channel_id = self._writer.register_channel(topic=topic, message_encoding=message_encoding,
                                                        schema_id=schema_id)
             channel = self._channels[topic] = _Channel(channel_id, topic, {}, True)
+            if self._sinks:
+                self._attach(channel, schema_name, schema_encoding, schema_data, message_encoding)
         elif self._sink.closed:
             self._check_open()
         log_ns = round(sim_time * 1e9)
@@ -413,10 +430,24 @@ class Recorder:
                              f"{channel.last_ns / 1e9!r} s (log time is sim time and must not decrease)")
         writer = self._writer
         writer.add_message(channel.id, log_ns, data, log_ns, channel.seq)
+        if channel.live is not None:
+            channel.live(data, log_ns)
         channel.seq += 1
         channel.last_ns = log_ns
         if writer.pending_bytes >= self._chunk_size:
             self.flush()
+
+    def _attach(self, channel: _Channel, schema_name: str, schema_encoding: str, schema_data: bytes,
+                message_encoding: str) -> None:
+        logs = [sink.open(channel.topic, schema_name, schema_encoding, schema_data, message_encoding)
+                for sink in self._sinks]
+        if len(logs) == 1:
+            channel.live = logs[0]
+        else:
+            def live(data: bytes, log_ns: int) -> None:
+                for log in logs:
+                    log(data, log_ns)
+            channel.live = live
 
     def _count_nonfinite(self, topic: str, message: Mapping[str, Any]) -> None:
         for value in message.values():
