@@ -30,6 +30,10 @@ from mcap.writer import CompressionType, Writer
 
 from logs.metrics import compute_metrics
 from logs.protorow import RowCodec
+from logs.scene import SCHEMAS as _FOXGLOVE_SCHEMAS
+from logs.scene import FoxgloveTopics
+
+FOXGLOVE_TOPICS = set(_FOXGLOVE_SCHEMAS)
 from logs.reader import load_run
 from logs.recorder import Recorder
 from logs.report import write_report
@@ -61,7 +65,7 @@ def _one_step_of_a_real_run(tmp: Path) -> list[tuple[str, float, dict, float | N
     t_step = 0.5
     out = []
     for topic, t, msg in run.iter_messages():
-        if abs(t - t_step) < 1e-9 and topic != "/events":
+        if abs(t - t_step) < 1e-9 and topic != "/events" and topic not in FOXGLOVE_TOPICS:  # those are derived
             out.append((topic, t, msg, None))  # the runner writes wall_time as a field
     return out
 
@@ -71,10 +75,11 @@ def _step_figures(tmp: Path) -> list[dict]:
     steps = 3000
     dt = 0.01
 
-    def recorder(encoding: str):
+    def recorder(encoding: str, foxglove: bool = False):
         def go():
-            with Recorder(tmp / f"steps_{encoding}.mcap", encoding=encoding) as rec:
-                write = rec.write
+            name = f"{encoding}_foxglove" if foxglove else encoding
+            with Recorder(tmp / f"steps_{name}.mcap", encoding=encoding) as rec:
+                write = FoxgloveTopics(rec) if foxglove else rec.write
                 for k in range(steps):
                     t = k * dt
                     for topic, _, msg, wall in records:
@@ -84,7 +89,8 @@ def _step_figures(tmp: Path) -> list[dict]:
                             write(topic, t, msg, wall_time=wall)
         return go
 
-    work = {"json": recorder("json"), "protobuf": recorder("protobuf")}
+    work = {"json": recorder("json"), "protobuf": recorder("protobuf"),
+            "protobuf_foxglove": recorder("protobuf", foxglove=True)}
     samples: dict[str, list[float]] = {name: [] for name in work}
     for _ in range(REPEATS):
         for name, fn in work.items():
@@ -96,7 +102,9 @@ def _step_figures(tmp: Path) -> list[dict]:
         size = (tmp / f"steps_{name}.mcap").stat().st_size
         figs += [
             {"name": f"logs.step.{name}.us_per_step", "value": t / steps * 1e6, "unit": "us",
-             "what": f"Recorder.write of one full-stack step's {len(records)} records ({name}, zstd)",
+             "what": f"Recorder.write of one full-stack step's {len(records)} records ({name}, zstd"
+                     + ("; + /tf, /pose/*, /scene by logs.scene.FoxgloveTopics, as the runner records)"
+                        if name.endswith("foxglove") else ")"),
              **({"baseline": "logs.step.json.us_per_step"} if name != "json" else {})},
             {"name": f"logs.step.{name}.mb_per_min", "value": size / 1e6 / minutes, "unit": "MB/min",
              "what": f"file size per minute of run at 100 Hz ({name}, zstd, 64 KiB chunks)",

@@ -168,17 +168,24 @@ class RowCodec:
                 return pack(*args)
 
             return pack_fixed
-        lengths = tuple(bytes((n,)) for n in range(0x80))
-        string_fields = [(tag, name) for _, name, tag in strings]
+        # A string field's bytes (tag, length, UTF-8) by value, for the first few values seen: most
+        # are a handful of words ("tx", "rx", "plant", "pose"); a field of ever new values (hex
+        # frames) fills its cache once and is then encoded each time.
+        string_fields = [(tag, itemgetter(name), {}) for _, name, tag in strings]
 
         def pack_mixed(row: Mapping[str, Any]) -> bytes:
             args = template.copy()
             args[1::2] = get(row)
             parts = [pack(*args)]
-            for tag, name in string_fields:
-                b = row[name].encode()
-                n = len(b)
-                parts += (tag, lengths[n] if n < 0x80 else _varint(n), b)
+            for tag, field, cache in string_fields:
+                s = field(row)
+                piece = cache.get(s)
+                if piece is None:
+                    b = s.encode()
+                    piece = tag + _varint(len(b)) + b
+                    if len(cache) < 32:
+                        cache[s] = piece
+                parts.append(piece)
             return b"".join(parts)
 
         return pack_mixed

@@ -22,6 +22,7 @@ with no settings; logs/foxglove_layout.json arranges it with the plots.
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -41,6 +42,77 @@ def schema_of(cls) -> tuple[str, str, bytes]:
     """(name, encoding, FileDescriptorSet bytes) of a foxglove-sdk message class."""
     s = cls.get_schema()
     return s.name, s.encoding, bytes(s.data)
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n > 0x7F:
+        out.append((n & 0x7F) | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+def _field(number: int, wire: int) -> int:
+    return (number << 3) | wire
+
+
+# The per-step messages by struct.pack (a step's three cost ~3 us instead of ~20 us through
+# foxglove-sdk's encode); the fields as foxglove.FrameTransform and foxglove.PoseInFrame
+# number them, checked against foxglove-sdk's own schemas when a FoxgloveTopics starts
+# (and foxglove-sdk's encode is used if they ever differ). Every field is written, zeros
+# too (valid protobuf: a decoder reads the same message).
+_VEC3_QUAT = struct.Struct("<BdBdBd" "BB" "BdBdBdBd")  # Vector3 x y z, then Quaternion's tag+length and x y z w
+_EXPECTED = {
+    "foxglove.Vector3": {"x": 1, "y": 2, "z": 3},
+    "foxglove.Quaternion": {"x": 1, "y": 2, "z": 3, "w": 4},
+    "foxglove.Pose": {"position": 1, "orientation": 2},
+    "foxglove.PoseInFrame": {"timestamp": 1, "frame_id": 2, "pose": 3},
+    "foxglove.FrameTransform": {"timestamp": 1, "parent_frame_id": 2, "child_frame_id": 3, "translation": 4,
+                                "rotation": 5},
+    "google.protobuf.Timestamp": {"seconds": 1, "nanos": 2},
+}
+
+
+def _numbers_match(*schemas: tuple[str, str, bytes]) -> bool:
+    from google.protobuf import descriptor_pb2
+
+    found: dict[str, dict[str, int]] = {}
+    for _, _, data in schemas:
+        for f in descriptor_pb2.FileDescriptorSet.FromString(data).file:
+            for m in f.message_type:
+                found[f"{f.package}.{m.name}"] = {fd.name: fd.number for fd in m.field}
+    return all(found.get(name, {}).get(k) == v for name, fields in _EXPECTED.items() for k, v in fields.items())
+
+
+class _Packer:
+    """PoseInFrame and FrameTransform bytes for a planar pose (x, y, psi) at sim time t."""
+
+    def __init__(self):
+        d = 1  # wire type of a double
+        self._vq = (_field(1, d), _field(2, d), _field(3, d), _field(2, 2), 36,
+                    _field(1, d), _field(2, d), _field(3, d), _field(4, d))
+        world, base = b"world", b"base_link"
+        self._frame = bytes((_field(2, 2), len(world))) + world  # PoseInFrame.frame_id
+        self._tf_frames = (bytes((_field(2, 2), len(world))) + world + bytes((_field(3, 2), len(base))) + base)
+        self._pose_head = bytes((_field(3, 2), 2 + 27 + 2 + 36, _field(1, 2), 27))  # pose { position {
+
+    def _stamp(self, t: float) -> bytes:
+        ns = round(t * 1e9)
+        body = bytes((_field(1, 0),)) + _varint(ns // 1_000_000_000) + bytes((_field(2, 0),)) + _varint(ns % 1_000_000_000)
+        return bytes((_field(1, 2), len(body))) + body
+
+    def _vec_quat(self, x: float, y: float, psi: float) -> bytes:
+        a, b, c, qt, ql, qa, qb, qc, qd = self._vq
+        return _VEC3_QUAT.pack(a, x, b, y, c, 0.0, qt, ql, qa, 0.0, qb, 0.0, qc, math.sin(psi / 2), qd, math.cos(psi / 2))
+
+    def pose_in_frame(self, t: float, x: float, y: float, psi: float) -> bytes:
+        return self._stamp(t) + self._frame + self._pose_head + self._vec_quat(x, y, psi)
+
+    def frame_transform(self, t: float, x: float, y: float, psi: float) -> bytes:
+        vq = self._vec_quat(x, y, psi)  # translation (field 4) then rotation (field 5): retag both
+        return (self._stamp(t) + self._tf_frames + bytes((_field(4, 2), 27)) + vq[:27]
+                + bytes((_field(5, 2), 36)) + vq[29:])
 
 
 SCHEMAS = {FOXGLOVE_TF: "FrameTransform", FOXGLOVE_ROBOT_POSE: "PoseInFrame",
@@ -67,6 +139,8 @@ class FoxgloveTopics:
         self.also = list(also or [])
         fm = self.fm
         self._schemas = {topic: schema_of(getattr(fm, name)) for topic, name in SCHEMAS.items()}
+        fast = _numbers_match(self._schemas[FOXGLOVE_TF], self._schemas[FOXGLOVE_ROBOT_POSE])
+        self.packer = _Packer() if fast else None
         self._next_scene = 0.0
         self._segment = 0
         self._robot_path: list[tuple[float, float]] = []
@@ -101,6 +175,17 @@ class FoxgloveTopics:
         x, y, psi = msg.get("x"), msg.get("y"), msg.get("psi")
         if x is None or y is None or psi is None:
             return
+        if self.packer is not None:
+            self._emit(FOXGLOVE_TF, t, self.packer.frame_transform(t, x, y, psi))
+            self._emit(FOXGLOVE_ROBOT_POSE, t, self.packer.pose_in_frame(t, x, y, psi))
+        else:
+            self._plant_sdk(t, x, y, psi)
+        self._robot_path.append((x, y))
+        if t >= self._next_scene - 1e-9:
+            self._scene(t)
+            self._next_scene = t + self.scene_period_s
+
+    def _plant_sdk(self, t: float, x: float, y: float, psi: float) -> None:
         fm = self.fm
         stamp = self._stamp(t)
         half = psi / 2
@@ -110,10 +195,6 @@ class FoxgloveTopics:
             rotation=fm.Quaternion(x=0.0, y=0.0, z=math.sin(half), w=math.cos(half))).encode())
         self._emit(FOXGLOVE_ROBOT_POSE, t, fm.PoseInFrame(timestamp=stamp, frame_id=WORLD_FRAME,
                                                           pose=self._pose(x, y, psi)).encode())
-        self._robot_path.append((x, y))
-        if t >= self._next_scene - 1e-9:
-            self._scene(t)
-            self._next_scene = t + self.scene_period_s
 
     def _reference(self, t: float, msg: Mapping[str, Any]) -> None:
         x, y = msg.get("x_ref"), msg.get("y_ref")
@@ -122,8 +203,12 @@ class FoxgloveTopics:
         if self._last_ref is not None and (x, y) != self._last_ref:
             self._ref_psi = math.atan2(y - self._last_ref[1], x - self._last_ref[0])
         self._last_ref = (x, y)
-        self._emit(FOXGLOVE_REFERENCE_POSE, t, self.fm.PoseInFrame(
-            timestamp=self._stamp(t), frame_id=WORLD_FRAME, pose=self._pose(x, y, self._ref_psi)).encode())
+        if self.packer is not None:
+            data = self.packer.pose_in_frame(t, x, y, self._ref_psi)
+        else:
+            data = self.fm.PoseInFrame(timestamp=self._stamp(t), frame_id=WORLD_FRAME,
+                                       pose=self._pose(x, y, self._ref_psi)).encode()
+        self._emit(FOXGLOVE_REFERENCE_POSE, t, data)
         self._ref_path.append((x, y))
 
     def _scene(self, t: float) -> None:

@@ -125,3 +125,25 @@ def test_the_shipped_layout_is_the_built_one_and_names_topics_a_run_has(recorded
         assert run.has(topic), path
         if field:
             assert field in run.table(topic), path
+
+
+@pytest.mark.parametrize("t, x, y, psi", [(0.0, 0.0, 0.0, 0.0), (1.25, 2.5, -1.0, 3.0), (1e5 + 0.01, -1e3, 7.0, -2.9)])
+def test_packed_poses_are_what_foxglove_sdk_encodes(t, x, y, psi):
+    from logs.protorow import runtime_class
+    from logs.scene import _Packer, _numbers_match, schema_of
+    import foxglove.messages as fm
+
+    assert _numbers_match(schema_of(fm.FrameTransform), schema_of(fm.PoseInFrame))
+    ns = round(t * 1e9)
+    stamp = fm.Timestamp(sec=ns // 10**9, nsec=ns % 10**9)
+    q = fm.Quaternion(x=0.0, y=0.0, z=math.sin(psi / 2), w=math.cos(psi / 2))
+    sdk_tf = fm.FrameTransform(timestamp=stamp, parent_frame_id="world", child_frame_id="base_link",
+                               translation=fm.Vector3(x=x, y=y, z=0.0), rotation=q).encode()
+    sdk_pose = fm.PoseInFrame(timestamp=stamp, frame_id="world",
+                              pose=fm.Pose(position=fm.Vector3(x=x, y=y, z=0.0), orientation=q)).encode()
+    packer = _Packer()
+    for cls, ours, theirs in ((fm.FrameTransform, packer.frame_transform(t, x, y, psi), sdk_tf),
+                              (fm.PoseInFrame, packer.pose_in_frame(t, x, y, psi), sdk_pose)):
+        name, _, data = schema_of(cls)
+        klass = runtime_class(data, name)
+        assert klass.FromString(ours) == klass.FromString(theirs)
