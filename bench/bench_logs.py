@@ -129,7 +129,11 @@ def run() -> list[dict]:
 
     codec = RowCodec("bench.Row", {name: float for name in MESSAGE})
 
-    def protobuf_only():
+    def protobuf_only():  # the Recorder's path for a full row of exact types: one struct.pack
+        for _ in range(MESSAGES):
+            codec.pack(MESSAGE)
+
+    def protobuf_runtime():  # the protobuf runtime (upb): the path for anything else
         for _ in range(MESSAGES):
             codec.encode(MESSAGE)
 
@@ -158,7 +162,8 @@ def run() -> list[dict]:
 
     # Interleaved rounds: the machine is shared, so load drifts; each kind
     # of work gets a sample in every round and the figure is the median.
-    work = {"json": json_only, "orjson": orjson_only, "protobuf": protobuf_only, "struct": struct_only,
+    work = {"json": json_only, "orjson": orjson_only, "protobuf": protobuf_only, "protobuf_upb": protobuf_runtime,
+            "struct": struct_only,
             "raw": mcap_raw, "rec": recorder("zstd"), "rec_json": recorder("zstd", "json"),
             "rec_none": recorder("none"),
             "read": lambda: load_run(tmp / "rec_zstd_protobuf.mcap").table("/plant/state"),
@@ -167,7 +172,7 @@ def run() -> list[dict]:
     for _ in range(REPEATS):
         for name, fn in work.items():
             samples[name].append(_timed(fn))
-    (t_json, t_orjson, t_pb, t_struct, t_raw, t_rec, t_rec_json, t_rec_none, t_read,
+    (t_json, t_orjson, t_pb, t_upb, t_struct, t_raw, t_rec, t_rec_json, t_rec_none, t_read,
      t_read_json) = (statistics.median(samples[n]) for n in work)
     sizes = {"json": len(orjson_dumps(MESSAGE)), "protobuf": len(codec.encode(MESSAGE)), "struct": row.size}
     step_figs = _step_figures(tmp)
@@ -186,7 +191,10 @@ def run() -> list[dict]:
         {"name": "logs.orjson_encode.us_per_msg", "value": us(t_orjson), "unit": "us",
          "what": f"orjson encode of that message ({sizes['json']} B)", "baseline": "logs.json_encode.us_per_msg"},
         {"name": "logs.protobuf_encode.us_per_msg", "value": us(t_pb), "unit": "us",
-         "what": f"protobuf encode of that message (logs.protorow, upb; {sizes['protobuf']} B)",
+         "what": f"protobuf encode of that message, as the Recorder does (logs.protorow: struct.pack; "
+                 f"{sizes['protobuf']} B)", "baseline": "logs.orjson_encode.us_per_msg"},
+        {"name": "logs.protobuf_upb_encode.us_per_msg", "value": us(t_upb), "unit": "us",
+         "what": "the same bytes through the protobuf runtime (upb: Class(**row).SerializeToString())",
          "baseline": "logs.orjson_encode.us_per_msg"},
         {"name": "logs.struct_encode.us_per_msg", "value": us(t_struct), "unit": "us",
          "what": f"struct.pack of its 20 values, no names (the floor; {sizes['struct']} B)",
