@@ -45,7 +45,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--gcs", default=GCS_DEFAULT, help=f"ground-station MAVLink link of the controller "
                      f"(default {GCS_DEFAULT}, where QGroundControl and MAVProxy listen), or none")
     run.add_argument("--no-report", action="store_true", help="do not write report.html next to the log")
-    run.add_argument("--foxglove", nargs="?", const="", type=_foxglove_address, metavar="[HOST:]PORT", help="serve the run live to "
+    run.add_argument("--foxglove", nargs="?", const="", metavar="[HOST:]PORT", help="serve the run live to "
                      "Foxglove (WebSocket, the log's topics) on 127.0.0.1:8765, or the given port / host:port")
 
     ctl = sub.add_parser("controller", help="the controller process alone (for a real robot or another sim)",
@@ -263,16 +263,6 @@ def _plant(args) -> int:
     return 0
 
 
-def _foxglove_address(spec: str) -> str:
-    from hil.foxglove_live import parse_address
-
-    try:
-        parse_address(spec)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-    return spec
-
-
 def _foxglove_live(spec: str | None):
     """The live Foxglove server --foxglove asks for (None without it); its address on stderr."""
     if spec is None:
@@ -289,6 +279,10 @@ def _run(args) -> int:
     from hil.runner import run_scenario
     from hil.scenario import load_scenario
 
+    if getattr(args, "foxglove", None) is not None:  # a bad address is said before anything starts
+        from hil.foxglove_live import parse_address
+
+        parse_address(args.foxglove)
     if args.command == "demo":
         sc = load_scenario(_shipped_scenario())
         out = Path(args.out) / sc.name
@@ -301,12 +295,7 @@ def _run(args) -> int:
     print(f"running {sc.path}: {sc.controller_name} on "
           f"{'the controller called in-process' if in_process else sc.bus}, {sc.duration:g} s at "
           f"{1 / sc.control_period:g} Hz, {sc.mode}", file=sys.stderr)
-    try:
-        live = _foxglove_live(getattr(args, "foxglove", None))
-    except (OSError, RuntimeError) as e:  # the port is taken, the host is not this machine's
-        print(f"ddmr-hil: error: --foxglove: cannot serve on {args.foxglove or 'the default port'}: {e}",
-              file=sys.stderr)
-        return EXIT_BAD_INPUT
+    live = _foxglove_live(getattr(args, "foxglove", None))
     try:
         res = run_scenario(sc, out_dir=out, in_process=in_process, gcs=gcs, progress=True, report=report,
                            sinks=[live] if live is not None else [])

@@ -13,14 +13,20 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-__all__ = ["DEFAULT_PORT", "FoxgloveLive", "parse_address"]
+from ddmr_errors import UserError
+
+__all__ = ["DEFAULT_PORT", "FoxgloveAddressError", "FoxgloveLive", "parse_address"]
 
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"
 
 
+class FoxgloveAddressError(UserError, ValueError):
+    """--foxglove names an address that is not [HOST:]PORT, or one the server cannot bind."""
+
+
 def parse_address(spec: str | int | None) -> tuple[str, int]:
-    """'8765', ':8765', 'HOST:PORT' or None (the default port) -> (host, port); ValueError naming it otherwise."""
+    """'8765', ':8765', 'HOST:PORT' or None (the default port) -> (host, port); FoxgloveAddressError otherwise."""
     if spec is None or spec == "":
         return DEFAULT_HOST, DEFAULT_PORT
     text = str(spec)
@@ -29,9 +35,11 @@ def parse_address(spec: str | int | None) -> tuple[str, int]:
     try:
         number = int(port)
     except ValueError:
-        raise ValueError(f"--foxglove {text!r}: expected PORT or HOST:PORT (e.g. 8765 or 0.0.0.0:8765)") from None
+        raise FoxgloveAddressError(f"--foxglove {text!r}: expected PORT or HOST:PORT (e.g. 8765 or 0.0.0.0:8765)",
+                                   key="--foxglove", value=text) from None
     if not 0 <= number <= 65535:
-        raise ValueError(f"--foxglove {text!r}: port {number} is not in 0..65535")
+        raise FoxgloveAddressError(f"--foxglove {text!r}: port {number} is not in 0..65535", key="--foxglove",
+                                   value=text)
     return host.strip("[]"), number
 
 
@@ -44,7 +52,11 @@ class FoxgloveLive:
 
         self._foxglove = foxglove
         self.context = foxglove.Context()
-        self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context)
+        try:
+            self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context)
+        except Exception as e:  # the port is taken, the host is not this machine's: foxglove-sdk's message
+            raise FoxgloveAddressError(f"--foxglove {host}:{port}: cannot serve there: {e}", key="--foxglove",
+                                       value=f"{host}:{port}") from None
         self.host = host
         self.port = self.server.port
         self._channels: list = []

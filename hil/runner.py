@@ -502,14 +502,16 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
     lock = lock_out_dir(out_dir) if out_dir is not None else None
     try:
         return _run_scenario(scenario, out_dir=out_dir, in_process=in_process, gcs=gcs, record=record,
-                             progress=progress, report=report, mode=mode, external_pose_url=external_pose_url)
+                             progress=progress, report=report, mode=mode, external_pose_url=external_pose_url,
+                             sinks=sinks)
     finally:
         if lock is not None:
             lock.release()
 
 
 def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process: bool, gcs: str | None, record: bool,
-                  progress: bool, report: bool, mode: str | None, external_pose_url: str | None) -> RunResult:
+                  progress: bool, report: bool, mode: str | None, external_pose_url: str | None,
+                  sinks: Sequence[Any] = ()) -> RunResult:
     from logs.recorder import Recorder
     from logs.scene import FoxgloveTopics
 
