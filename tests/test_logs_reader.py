@@ -147,21 +147,27 @@ def test_iter_messages_merges_topics_in_log_time_order(tmp_path):
 
 
 def test_a_log_in_the_earlier_json_format_reads_as_the_protobuf_one(tmp_path):
-    # tests/data/json_run_v0.1.mcap: logs.synthetic.write_synthetic_run(duration_s=2.0,
-    # error=lambda t: 0.01 + 0.001 * math.sin(t), events=[(1.0, "param_change", '{"mass": 1.5}')])
-    # written by the Recorder of the JSON era (JSON messages, a jsonschema per channel).
-    import math
+    # tests/data/json_run_v0.1.mcap: a 2 s run of logs.synthetic (every topic of the contract)
+    # written by the Recorder of the JSON era (JSON messages, a jsonschema per channel). Its
+    # messages, read by mcap's reader and json alone, are written again by today's Recorder
+    # (protobuf); our reader must give the same dicts and columns for both files.
+    import json
     from pathlib import Path
 
     from mcap.reader import make_reader
 
-    from logs.synthetic import write_synthetic_run
+    from logs.recorder import Recorder
 
     old = Path(__file__).parent / "data" / "json_run_v0.1.mcap"
-    new = write_synthetic_run(tmp_path / "new.mcap", duration_s=2.0, error=lambda t: 0.01 + 0.001 * math.sin(t),
-                              events=[(1.0, "param_change", '{"mass": 1.5}')])
+    new = tmp_path / "new.mcap"
     with open(old, "rb") as f:
-        assert {c.message_encoding for c in make_reader(f).get_summary().channels.values()} == {"json"}
+        reader = make_reader(f)
+        assert {c.message_encoding for c in reader.get_summary().channels.values()} == {"json"}
+        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        with Recorder(new, metadata=metadata) as rec:
+            for _, channel, message in reader.iter_messages(log_time_order=False):
+                rec.write(channel.topic, message.log_time / 1e9,
+                          {k: (float("nan") if v is None else v) for k, v in json.loads(message.data).items()})
     with open(new, "rb") as f:
         assert {c.message_encoding for c in make_reader(f).get_summary().channels.values()} == {"protobuf"}
     a, b = load_run(old), load_run(new)
