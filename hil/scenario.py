@@ -275,6 +275,8 @@ def _check_h_max(sc: Scenario, err) -> None:
     from plant_fmu.plant import MAX_INTERNAL_STEPS
 
     h_max = sc.plant.get("h_max")
+    if h_max is not None and (isinstance(h_max, bool) or not isinstance(h_max, (int, float))):
+        raise err("plant.h_max", h_max, "must be a number of seconds")
     if h_max is None or not h_max > 0:
         return  # the FMU names a non-positive h_max itself
     n = sc.control_period / h_max  # may be inf for a subnormal h_max

@@ -129,3 +129,12 @@ def test_signed_ground_station_link_refuses_unsigned_commands(tmp_path):
         ctrl.terminate()
         ctrl.wait(timeout=10)
         gcs.close()
+
+
+@pytest.mark.parametrize("h_max", ["", "0.001", True])
+def test_an_h_max_that_is_not_a_number_is_named(h_max, tmp_path):
+    # Hypothesis found h_max = "" reaching a numeric comparison (TypeError traceback)
+    from hil.scenario import ScenarioError, parse_scenario
+
+    with pytest.raises(ScenarioError, match=r"plant\.h_max.*must be a number"):
+        parse_scenario({"run": {"duration": 1.0}, "plant": {"h_max": h_max}}, path="s.toml")
