@@ -46,6 +46,7 @@ from hil.faults import FrameInjector, link_changes, process_actions
 from hil.frames import COUNTER_MODULO, SYNC_ID, TORQUE_ID, FrameCodec, dbc_sha256
 from hil.node import ControllerNode, Pose, build_controller
 from hil.outdir import lock_out_dir
+from hil.pacing import Lateness
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import SimSide, StepOut
 from logs.topics import BUS_DROPS
@@ -534,6 +535,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
 
     sim = None
     transport = None
+    lateness: Lateness | None = None  # real time only
     stop = _Stop().install()
     k = 0
     t0 = time.perf_counter()
@@ -573,6 +575,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         steps = scenario.steps
         bar = _progress(progress, steps, scenario.name)
         wall0 = time.monotonic()
+        lateness = Lateness(wall0, scenario.control_period / scenario.speed) if realtime else None
         t_prev = -1.0
         try:
             for k in range(steps):
@@ -598,6 +601,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                 with stop.interruptible():  # only the wait for the answer: a signal ends it at once
                     if realtime:
                         until = wall0 + (k + 1) * scenario.control_period / scenario.speed
+                        lateness.mark(k, time.monotonic())
                         got = transport.exchange_realtime(so, out_frames, send_pose, until, while_waiting)
                     else:
                         got = transport.exchange(so, out_frames, send_pose, while_waiting)
@@ -649,6 +653,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                                            "frames_sent": frame_log.sent, "frames_received": frame_log.received,
                                            "stalls": getattr(transport, "stalls", 0),
                                            "telemetry_dropped": deferred.dropped_late,
+                                           **(lateness.summary() if lateness is not None else {}),
                                            **(sim.guard.count_record() if sim is not None else {})})
             counts = recorder.counts()
             recorder.close()

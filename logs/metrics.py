@@ -83,6 +83,12 @@ METRIC_DOCS: list[tuple[str, str, str]] = [
      "rmse_m, max_m, mean_m, duration_s of e in [previous event or t0 + transient_s, t_event) and "
      "[t_event, next later event or end)"),
     ("real_time_factor", "1", "sim time / wall time, from /run/summary (estimated from wall_time fields if absent)"),
+    ("realtime.lateness_p50_s, lateness_p99_s, lateness_p999_s, lateness_max_s", "s",
+     "real-time runs: how late each step went out against its wall-clock slot (wall0 + k period / speed), "
+     "measured by the sim side just before the send (hil/pacing.py); exact percentiles over every step; "
+     "None in lockstep"),
+    ("realtime.missed_deadlines", "1", "real-time runs: steps whose lateness reached a whole slot (period / speed)"),
+    ("realtime.steps", "1", "real-time runs: steps the lateness was measured on"),
     ("steps", "1", "control steps, from /run/summary (the /plant/state row count if absent)"),
     ("sim_time_s", "s", "simulated duration, from /run/summary (last - first /plant/state t if absent)"),
     ("wall_time_s", "s", "wall-clock duration, from /run/summary"),
@@ -384,7 +390,7 @@ def _summary(run: Run, plant: Mapping[str, np.ndarray]) -> dict[str, Any]:
     t = _time(plant)
     out: dict[str, Any] = {"real_time_factor": None, "steps": int(t.size),
                            "sim_time_s": _num(t[-1] - t[0]) if t.size else None,
-                           "wall_time_s": None, "exit_reason": None, "summary_recorded": False}
+                           "wall_time_s": None, "exit_reason": None, "summary_recorded": False, "realtime": None}
     if run.has(RUN_SUMMARY) and run.counts()[RUN_SUMMARY]:
         rows = run.messages(RUN_SUMMARY)
         last = rows[-1]
@@ -396,6 +402,10 @@ def _summary(run: Run, plant: Mapping[str, np.ndarray]) -> dict[str, Any]:
             out["steps"] = int(last["steps"])
         if "exit_reason" in last:
             out["exit_reason"] = None if last["exit_reason"] is None else str(last["exit_reason"])
+        if last.get("lateness_steps"):
+            lateness = {f"lateness_{p}_s": _num(last.get(f"lateness_{p}_s")) for p in ("p50", "p99", "p999", "max")}
+            out["realtime"] = {"steps": int(last["lateness_steps"]), "missed_deadlines": int(last["missed_deadlines"]),
+                               **lateness}
     if out["real_time_factor"] is None:
         wall = _float(plant, "wall_time")
         if wall is not None and wall.size > 1 and np.isfinite(wall[[0, -1]]).all() and wall[-1] > wall[0]:

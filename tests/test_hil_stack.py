@@ -170,6 +170,13 @@ def test_realtime_mode_is_paced_and_still_tracks(tmp_path):
     assert len(tc["tau_L"]) >= 150  # the controller answered (nearly) every Sync
     st = run.table("/plant/state")
     assert np.isfinite(st["x"]).all() and np.abs(st["v"]).max() < 1.0
+    # every step's lateness against its wall-clock slot, in the metrics
+    from logs.metrics import compute_metrics
+
+    rt = compute_metrics(run)["realtime"]
+    assert rt["steps"] == 200 and 0 <= rt["missed_deadlines"] <= 200
+    assert 0.0 <= rt["lateness_p50_s"] <= rt["lateness_p99_s"] <= rt["lateness_p999_s"] <= rt["lateness_max_s"]
+    assert rt["lateness_max_s"] < wall - 1.99  # step 199 went out 1.99 s after step 0 was due, plus its lateness
 
 
 def test_cli_run_writes_log_and_report(tmp_path):
