@@ -292,6 +292,13 @@ def _run(args) -> int:
                                                           duration=args.duration)
         out = Path(args.out) if args.out else Path("out") / sc.name
         gcs, in_process, report = args.gcs, args.in_process, not args.no_report
+        if in_process and sc.mode == "realtime":
+            from hil.scenario import ScenarioError
+
+            # called in-process, the controller answers at once: there is nothing to pace, and the
+            # log would say realtime of a lockstep run
+            raise ScenarioError(sc.path, "run.mode", sc.mode, "--in-process runs lockstep only; drop "
+                                "--in-process to run in real time with the controller as its own process")
     print(f"running {sc.path}: {sc.controller_name} on "
           f"{'the controller called in-process' if in_process else sc.bus}, {sc.duration:g} s at "
           f"{1 / sc.control_period:g} Hz, {sc.mode}", file=sys.stderr)

@@ -158,7 +158,7 @@ def test_a_bus_lost_inside_the_runner_is_a_failed_run_with_its_report(tmp_path, 
 
 def test_a_second_run_into_the_same_out_is_refused_while_the_first_writes(tmp_path):
     out = tmp_path / "o"
-    first = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "scenarios/circle.toml", "--in-process",
+    first = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "scenarios/circle.toml", "--gcs", "none",
                               "--mode", "realtime", "--duration", "20", "--out", str(out)], cwd=REPO,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -283,3 +283,13 @@ def test_a_signal_ends_a_run_promptly_while_the_fmu_computes_and_the_log_is_clos
     last_t = float(run.table("/plant/state")["t"][-1])
     assert abs(last_t - float(summary["sim_time_s"][-1])) <= 0.011  # its last steps are in it
     assert (out / "report.html").is_file()
+
+
+def test_in_process_real_time_is_refused_not_run_as_lockstep(tmp_path):
+    # it used to run lockstep while the banner and the log said realtime
+    r = cli("run", "scenarios/circle.toml", "--in-process", "--mode", "realtime", "--duration", "0.2",
+            "--out", tmp_path / "o")
+    line = error_line(r.stderr)
+    assert r.returncode == 2, r.stderr
+    assert "run.mode = 'realtime'" in line and "--in-process runs lockstep only" in line, line
+    assert not (tmp_path / "o" / "run.mcap").exists()
