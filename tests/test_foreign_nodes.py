@@ -182,3 +182,22 @@ def test_a_foreign_sync_during_a_run_is_a_named_fault(tmp_path):
     assert log.table("/run/summary")["foreign_syncs"][-1] == 1
     raw = log.table("/can/raw")
     assert ((raw["sender"] == "foreign") & (raw["arbitration_id"] == SYNC_ID)).sum() == 1
+
+
+def test_on_a_bus_without_senders_a_forger_is_caught_by_its_second_command(tmp_path):
+    from hil.canbus.remote_hub import remote_hub
+
+    with remote_hub() as bus:
+        forger = Forger(bus)
+        try:
+            r = run_scenario(scenario(3.0, bus=bus), out_dir=tmp_path / "run")
+        finally:
+            forger.close()
+    assert not r.ok and r.exit_reason == "conflicting_command", r.error
+    assert "a second, different TorqueCommand for step" in r.error
+    log = load_run(r.mcap_path)
+    st = log.table("/plant/state")
+    forged = np.isclose(st["tau_L"], FORGED_TAU)
+    # the forger wins each step until the controller's own answer to one of them arrives
+    t_fault = [t for k, t in zip(log.table("/events")["kind"], log.table("/events")["t"]) if k == "fault"][0]
+    assert not forged[st["t"] > t_fault].any() and t_fault < 1.0
