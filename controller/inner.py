@@ -1,6 +1,6 @@
 """Inner velocity loops: FO-STA-AC (paper sections 4-5) and its baselines.
 
-FO-STA-AC, per control period dt (model-notes "Inner loop"):
+FO-STA-AC, per control period dt (docs/model.md "Inner loop"):
 
     e     = v_meas - v_ref                                    eq. 4.5
     s     = e + lambda1 D^alpha e                             eq. 4.6 (the paper's r)
@@ -68,7 +68,7 @@ from .fractional import make_fractional
 from .model import Mat2, det, inverse, matvec
 from .settings import FO_STA_AC, PI, SMC_AC, STA_AC, Settings
 
-# Sign with which the estimates move along s_hat (model-notes errata 5: +).
+# Sign with which the estimates move along s_hat (docs/model.md errata 5: +).
 # Tests flip it (monkeypatch) to show the tracking/Lyapunov tests can fail.
 _ERRATA5_SIGN = 1.0
 

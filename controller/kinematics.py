@@ -9,7 +9,7 @@ import math
 
 # Sign of the position-error feedback in eq. 3.2. The paper prints
 # dx_ref/dt - K_p x_err; with x_err = x_ref - x that is unstable and
-# contradicts eq. 3.5, so the project uses + (model-notes errata 4).
+# contradicts eq. 3.5, so the project uses + (docs/model.md errata 4).
 # Tests flip this (monkeypatch) to show the tracking tests can fail.
 _ERRATA4_SIGN = 1.0
 
@@ -65,7 +65,7 @@ def body_to_wheel(v: float, w: float, r: float, d: float) -> tuple[float, float]
 
 
 class ReferenceRate:
-    """Causal dv_ref/dt for the inner loop (model-notes errata 9).
+    """Causal dv_ref/dt for the inner loop (docs/model.md errata 9).
 
     ``"backward"``: (v_ref[k] - v_ref[k-1]) / dt, zero at the first step; if
     ``filter_tau`` > 0 it passes a first-order low-pass, discretised exactly

@@ -2,7 +2,7 @@
 
     d(v, w)/dt = K_A (v, w) + K_B (tau_L, tau_R) + Delta
 
-with d = L / 2 (model-notes errata 2) and K_A negative (errata 1: friction
+with d = L / 2 (docs/model.md errata 2) and K_A negative (errata 1: friction
 decelerates). Matrices are plain 2x2 tuples of Python floats: the inner loop
 works on 2-vectors, where plain floats are faster than numpy and their
 arithmetic is bit-reproducible.
@@ -16,7 +16,7 @@ Mat2 = tuple[tuple[float, float], tuple[float, float]]
 
 def plant_matrices(m: float, J_z: float, I_w: float, r: float, L: float,
                    c_r: float, c_w: float) -> tuple[Mat2, Mat2]:
-    """K_A, K_B of eq. 2.5 with the errata of model-notes applied."""
+    """K_A, K_B of eq. 2.5 with the errata of docs/model.md applied."""
     d = L / 2.0
     m_eff = m + 2.0 * I_w / r**2
     J_eff = J_z + 2.0 * I_w * d**2 / r**2

@@ -6,7 +6,7 @@ velocity and acceleration as 2-arrays, built from validated parameters by
 a ``@register``; nothing else changes.
 
 Sizes are not given by the paper; the defaults are the project's
-(model-notes, section 6): a circle of radius 2 m at 0.15 rad/s about the
+(docs/model.md, section 6): a circle of radius 2 m at 0.15 rad/s about the
 origin, started from (2.2, -0.2) heading +y (:data:`DEFAULT_START_POSE`).
 """
 from __future__ import annotations

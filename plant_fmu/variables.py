@@ -7,7 +7,7 @@ refuses to run when the two disagree (build.check_value_references).
 
 Defaults: paper Table 2 for the geometry and masses; c_r, c_w, the torque
 limit, the Coulomb terms and the motor lag are the project's defaults from
-shared/design/model-notes.md (the paper gives no numbers for them).
+docs/model.md (the paper gives no numbers for them).
 """
 from __future__ import annotations
 

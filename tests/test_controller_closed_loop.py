@@ -1,6 +1,6 @@
 """Closed loop: each controller against a small Python DDMR plant (not the FMU).
 
-The plant is model-notes' (x, y, psi, v, w) with K_A, K_B from the same
+The plant is docs/model.md's (x, y, psi, v, w) with K_A, K_B from the same
 formulas the controller uses, integrated by RK4 (2 substeps per control
 period, torque held), optionally with the nonlinearities the controller's
 model lacks (Coulomb friction smoothed by tanh(speed/0.01), 20 ms motor lag:

@@ -1,7 +1,7 @@
 """The plant FMU's physics against closed forms and an independent numpy RK4.
 
 Everything runs the real compiled FMU through fmpy (plant_fmu.Plant). The
-reference model below is written from model-notes.md "Plant", not from the C.
+reference model below is written from docs/model.md "Plant", not from the C.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ DEFAULTS = {name: info.default for name, info in PARAMETERS.items()}
 
 
 # --------------------------------------------------------------------------
-# the independent reference: model-notes.md "Plant" in numpy
+# the independent reference: docs/model.md "Plant" in numpy
 
 
 def sat(u, limit):

@@ -14,7 +14,7 @@ def test_parameters_table_matches_the_fmu_start_values():
     with Plant() as plant:
         for name, info in PARAMETERS.items():
             assert plant.get(name) == info.default, name
-    # paper Table 2 and the project defaults of model-notes.md
+    # paper Table 2 and the project defaults of docs/model.md
     expected = {"r": 0.095, "L": 0.330, "m": 9.0, "J_z": 0.35, "I_w": 0.001, "a0": 0.10,
                 "c_r": 1.0, "c_w": 0.1, "tau_max": 5.0, "F_c": 1.0, "T_c": 0.05, "v_eps": 0.01,
                 "T_m": 0.02, "h_max": 1e-3, "coulomb": False, "motor_lag": False}
