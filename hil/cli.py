@@ -16,9 +16,9 @@ import sys
 from pathlib import Path
 
 from ddmr_errors import EXIT_RUN_FAILED, UserError
+from hil import GCS_DEFAULT, STANDALONE_BUS
 
 COMMAND_MODULES = ("hil.replay", "hil.paper", "hil.sweep")
-GCS_DEFAULT = "udpout:127.0.0.1:14550"
 DEFAULT_SCENARIO = "circle.toml"  # of the scenarios shipped with the package (hil.resources)
 
 BUS_HELP = ("CAN bus: socket:PATH|NAME (default; the project's own Unix-socket bus, a fresh channel per run), "
@@ -53,7 +53,7 @@ def _parser() -> argparse.ArgumentParser:
     ctl.add_argument("--scenario", help="file whose [controller], [trajectory] and control period to use "
                      "(default: the shipped circle scenario)")
     ctl.add_argument("--controller", help="controller name instead of the scenario's")
-    ctl.add_argument("--bus", default="socket:ddmr0", help=BUS_HELP + " (default socket:ddmr0)")
+    ctl.add_argument("--bus", default=STANDALONE_BUS, help=BUS_HELP + f" (default {STANDALONE_BUS})")
     ctl.add_argument("--bus-option", action="append", metavar="KEY=VALUE", help=BUS_OPTION_HELP)
     ctl.add_argument("--pose", default="udpin:127.0.0.1:14560", help="MAVLink link the pose (ODOMETRY) arrives on")
     ctl.add_argument("--gcs", default=GCS_DEFAULT, help=f"ground-station link (default {GCS_DEFAULT}), or none")
@@ -68,7 +68,7 @@ def _parser() -> argparse.ArgumentParser:
     plant = sub.add_parser("plant", help="the sim side alone, for a controller written elsewhere",
                            description="Step the plant FMU in lockstep with an external controller on the bus.")
     plant.add_argument("scenario")
-    plant.add_argument("--bus", default="socket:ddmr0", help=BUS_HELP + " (default socket:ddmr0)")
+    plant.add_argument("--bus", default=STANDALONE_BUS, help=BUS_HELP + f" (default {STANDALONE_BUS})")
     plant.add_argument("--bus-option", action="append", metavar="KEY=VALUE", help=BUS_OPTION_HELP)
     plant.add_argument("--pose", default="udpout:127.0.0.1:14560", help="where to send the pose (ODOMETRY)")
     plant.add_argument("--mode", choices=("lockstep", "realtime"))

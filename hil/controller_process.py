@@ -31,7 +31,6 @@ from hil import package_version
 from hil.frames import FEEDBACK_ID, SYNC_ID, FrameCodec
 from hil.node import ControllerNode, Pose, build_controller
 
-GCS_DEFAULT = "udpout:127.0.0.1:14550"
 STATE_EVERY = 10  # steps between ground-station state messages
 HEARTBEAT_PERIOD = 1.0  # s of sim time
 

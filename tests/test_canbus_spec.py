@@ -18,7 +18,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from hil.canbus.spec import DEFAULT_BUS, SCHEMES, BusSpec, BusSpecError, open_bus, parse_bus_spec  # noqa: E402
+from hil.canbus.spec import STANDALONE_BUS, SCHEMES, BusSpec, BusSpecError, open_bus, parse_bus_spec  # noqa: E402
 from hil.canbus.unix_socket import UnixSocketBus  # noqa: E402
 
 
@@ -43,7 +43,7 @@ def test_parse_known_schemes(spec, expected):
 
 
 def test_default_bus_is_the_socket_bus():
-    assert parse_bus_spec(DEFAULT_BUS).interface == "ddmr_socket"
+    assert parse_bus_spec(STANDALONE_BUS).interface == "ddmr_socket"
 
 
 @pytest.mark.parametrize("spec, words", [

@@ -1,12 +1,12 @@
 """CAN buses of the project: the default ``ddmr_socket`` bus and one spec string that opens any bus.
 
 - :mod:`hil.canbus.unix_socket`: :class:`UnixSocketBus`, python-can interface ``ddmr_socket``.
-- :mod:`hil.canbus.spec`: :func:`parse_bus_spec`, :func:`open_bus`, :data:`DEFAULT_BUS`.
+- :mod:`hil.canbus.spec`: :func:`parse_bus_spec`, :func:`open_bus`, :data:`STANDALONE_BUS`.
 - :mod:`hil.canbus.broker`: the broker process of a ``ddmr_socket`` channel (stdlib-only Python),
   and ``broker.c``, the same broker in C that nodes start by default (:mod:`hil.canbus.broker_build`
   compiles and caches it; ``DDMR_CANBUS_BROKER=auto|c|python`` chooses).
 """
-from hil.canbus.spec import DEFAULT_BUS, SCHEMES, BusSpec, BusSpecError, open_bus, parse_bus_spec
+from hil.canbus.spec import STANDALONE_BUS, SCHEMES, BusSpec, BusSpecError, open_bus, parse_bus_spec
 from hil.canbus.unix_socket import (
     BrokerChoiceError,
     BrokerLostError,
@@ -18,7 +18,7 @@ from hil.canbus.unix_socket import (
 )
 
 __all__ = [
-    "DEFAULT_BUS", "SCHEMES", "BusSpec", "BusSpecError", "open_bus", "parse_bus_spec",
+    "STANDALONE_BUS", "SCHEMES", "BusSpec", "BusSpecError", "open_bus", "parse_bus_spec",
     "UnixSocketBus", "BrokerChoiceError", "BrokerLostError", "ChannelPathError", "FrameError",
     "channel_path", "default_socket_dir",
 ]

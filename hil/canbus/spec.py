@@ -50,11 +50,12 @@ import can.interfaces
 from can.util import cast_from_string
 
 from ddmr_errors import UserError
+from hil import STANDALONE_BUS  # noqa: F401 (exported: the standalone nodes' default)
 
-__all__ = ["BusSpec", "BusSpecError", "DEFAULT_BUS", "SCHEMES", "parse_bus_spec", "open_bus",
+__all__ = ["BusSpec", "BusSpecError", "STANDALONE_BUS", "SCHEMES", "parse_bus_spec", "open_bus",
            "python_can_interfaces", "with_options"]
 
-DEFAULT_BUS = "socket:ddmr0"
+
 
 #: scheme -> the python-can interface it opens
 SCHEMES = {
