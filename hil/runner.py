@@ -33,7 +33,7 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import can
 import orjson
@@ -46,6 +46,7 @@ from hil.faults import FrameInjector, link_changes, process_actions
 from hil.frames import COUNTER_MODULO, SYNC_ID, TORQUE_ID, FrameCodec, dbc_sha256
 from hil.node import ControllerNode, Pose, build_controller
 from hil.outdir import lock_out_dir
+from hil.pacing import Lateness
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import SimSide, StepOut
 from logs.topics import BUS_DROPS
@@ -488,8 +489,11 @@ def _fractional_operator(scenario: Scenario) -> str:
 
 def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_process: bool = False,
                  gcs: str | None = None, record: bool = True, progress: bool = False,
-                 report: bool = False, mode: str | None = None, external_pose_url: str | None = None) -> RunResult:
+                 report: bool = False, mode: str | None = None, external_pose_url: str | None = None,
+                 sinks: Sequence[Any] = ()) -> RunResult:
     """Run one scenario; writes out_dir/run.mcap (and report.html with report=True).
+
+    sinks: live copies of the log (logs.recorder.Recorder's sinks, e.g. hil.foxglove_live.FoxgloveLive).
 
     external_pose_url: drive a controller started elsewhere (``ddmr-hil plant``) on the
     scenario's bus instead of spawning one; the pose is sent to that MAVLink URL.
@@ -499,15 +503,18 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
     lock = lock_out_dir(out_dir) if out_dir is not None else None
     try:
         return _run_scenario(scenario, out_dir=out_dir, in_process=in_process, gcs=gcs, record=record,
-                             progress=progress, report=report, mode=mode, external_pose_url=external_pose_url)
+                             progress=progress, report=report, mode=mode, external_pose_url=external_pose_url,
+                             sinks=sinks)
     finally:
         if lock is not None:
             lock.release()
 
 
 def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process: bool, gcs: str | None, record: bool,
-                  progress: bool, report: bool, mode: str | None, external_pose_url: str | None) -> RunResult:
+                  progress: bool, report: bool, mode: str | None, external_pose_url: str | None,
+                  sinks: Sequence[Any] = ()) -> RunResult:
     from logs.recorder import Recorder
+    from logs.scene import FoxgloveTopics
 
     mode = mode or scenario.mode
     out = Path(out_dir) if out_dir is not None else None
@@ -522,12 +529,13 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                     "noise": scenario.noise, "disturbance": scenario.disturbance, "control_period": scenario.control_period,
                     "duration": scenario.duration, "drive_timeout": scenario.drive_timeout}
         recorder = Recorder(mcap_path, attachments={"scenario.toml": scenario.text,
-                                                    "settings.json": json.dumps(settings, indent=2)})
-    deferred = _Deferred(recorder.write if recorder is not None else None)
+                                                    "settings.json": json.dumps(settings, indent=2)}, sinks=sinks)
+    deferred = _Deferred(FoxgloveTopics(recorder) if recorder is not None else None)  # + Foxglove's 3D topics
     rec: Record = deferred.record
 
     sim = None
     transport = None
+    lateness: Lateness | None = None  # real time only
     stop = _Stop().install()
     k = 0
     t0 = time.perf_counter()
@@ -567,6 +575,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         steps = scenario.steps
         bar = _progress(progress, steps, scenario.name)
         wall0 = time.monotonic()
+        lateness = Lateness(wall0, scenario.control_period / scenario.speed) if realtime else None
         t_prev = -1.0
         try:
             for k in range(steps):
@@ -592,6 +601,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                 with stop.interruptible():  # only the wait for the answer: a signal ends it at once
                     if realtime:
                         until = wall0 + (k + 1) * scenario.control_period / scenario.speed
+                        lateness.mark(k, time.monotonic())
                         got = transport.exchange_realtime(so, out_frames, send_pose, until, while_waiting)
                     else:
                         got = transport.exchange(so, out_frames, send_pose, while_waiting)
@@ -643,6 +653,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                                            "frames_sent": frame_log.sent, "frames_received": frame_log.received,
                                            "stalls": getattr(transport, "stalls", 0),
                                            "telemetry_dropped": deferred.dropped_late,
+                                           **(lateness.summary() if lateness is not None else {}),
                                            **(sim.guard.count_record() if sim is not None else {})})
             counts = recorder.counts()
             recorder.close()
