@@ -153,3 +153,22 @@ def test_paper_with_tuned_gains_judges_every_claim_twice(local, tmp_path, capsys
     assert study["tuned"]["runs"]["fo-sta-ac"]["metrics"] != study["runs"]["fo-sta-ac"]["metrics"]
     page = (tmp_path / "paper" / "report.html").read_text()
     assert "verdict after equal tuning" in page and "After equal tuning" in page
+
+
+def test_a_batch_cut_by_an_interruption_is_finished_with_its_asked_gains(local, tmp_path):
+    """A call that asked trial 0 and stopped before telling it (Ctrl-C, a killed machine) leaves it
+    RUNNING in the storage: the next call runs it with the gains it was asked with and goes on to the
+    same trials as an uninterrupted tuning."""
+    from optuna.trial import TrialState
+
+    from hil.experiments import tuning
+
+    path, out = local
+    spec = load_tune(path)
+    tuning._quiet_optuna()
+    study = tuning._study(spec, "fo-sta-ac", tuning._storage(tmp_path))
+    study.ask({g.name: g.distribution() for g in spec.gains["fo-sta-ac"]})
+    assert [t.state for t in study.trials] == [TrialState.RUNNING]
+    res = run_tune(spec, tmp_path, workers=0, report=False)
+    assert res.executed_trials == 6
+    assert trials(tmp_path) == trials(out)

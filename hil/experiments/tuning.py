@@ -37,10 +37,13 @@ its range less 5 % at each end; any other is log-uniform on
 Determinism: trial t of every controller faces the same robots (draws
 t x samples ... of each [vary] quantity, seeded as the sweep's are: common
 random numbers across controllers). Each round asks ``batch`` trials of each
-controller's sampler in turn, a new sampler seeded by (seed, controller,
-batch index), runs them all on the pool, then tells the values in trial order.
+controller's sampler in turn (a new sampler for each trial, seeded by
+(seed, controller, trial number)), runs them all on the pool, then tells the
+values in trial order; batches start at multiples of ``batch``.
 So the trials depend on the file alone, not on --workers or on Dask, and a
-resumed tuning continues the same sequence. The batch size changes what TPE
+resumed tuning continues the same sequence, also after a batch that was cut
+(its trials left RUNNING in the storage are run with the gains they were
+asked with, and the batch's missing trials are asked). The batch size changes what TPE
 sees when it asks (it learns from told trials only): that is why it is fixed
 in the file. TPE's first ``batch`` trials are random (n_startup_trials).
 
@@ -485,10 +488,10 @@ def _quiet_optuna() -> None:
     warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
 
 
-def _sampler(spec: TuneSpec, controller: str, batch_index: int):
+def _sampler(spec: TuneSpec, controller: str, trial: int):
     import optuna
 
-    seed = zlib.crc32(f"{spec.seed}:{controller}:{batch_index}".encode())
+    seed = zlib.crc32(f"{spec.seed}:{controller}:{trial}".encode())
     if spec.sampler == "cmaes":
         return optuna.samplers.CmaEsSampler(seed=seed, n_startup_trials=0, warn_independent_sampling=False)
     return optuna.samplers.TPESampler(seed=seed, n_startup_trials=spec.batch)
@@ -538,14 +541,22 @@ def run_tune(spec: TuneSpec, out_dir: str | Path, *, workers: int | None = None,
             # the round: each controller's unfinished trials (of an interrupted call), else its next batch
             pending: dict[str, list[Trial]] = {}
             for c, study in studies.items():
-                running = [t for t in study.get_trials(deepcopy=False) if t.state == TrialState.RUNNING]
-                trials = [Trial(study, t._trial_id) for t in sorted(running, key=lambda t: t.number)]
-                n = len(study.trials)
-                if not trials and n < spec.trials:
-                    study.sampler = _sampler(spec, c, n // spec.batch)
-                    trials = [study.ask(dists[c]) for _ in range(min(spec.batch, spec.trials - n))]
-                if trials:
-                    pending[c] = trials
+                known = [t for t in study.get_trials(deepcopy=False) if t.state != TrialState.WAITING]
+                running = sorted((t for t in known if t.state == TrialState.RUNNING), key=lambda t: t.number)
+                n = len(known)
+                if running:  # a batch cut by an interruption: finish it, asking what it still lacks
+                    start = running[0].number // spec.batch * spec.batch
+                elif n < spec.trials:
+                    start = n
+                else:
+                    continue
+                trials = [Trial(study, t._trial_id) for t in running]
+                for number in range(n, min(start + spec.batch, spec.trials)):
+                    # a sampler per trial, seeded by its number: what it asks depends on the told
+                    # trials (the batches before) alone, not on what this process asked before
+                    study.sampler = _sampler(spec, c, number)
+                    trials.append(study.ask(dists[c]))
+                pending[c] = trials
             if not pending:
                 break
             tasks, owner = [], []
