@@ -210,6 +210,7 @@ class ProcessTransport:
         self.pose_codec = PoseCodec()
         self._drops = None
         self._t_last = 0.0
+        self.end_time = 0.0  # set by run_scenario before close(): the sim time the run ended at
 
     # -- start-up and process faults ----------------------------------------
     def start(self) -> None:
@@ -412,6 +413,10 @@ class ProcessTransport:
                 rec = orjson.loads(line)
             except orjson.JSONDecodeError:  # a line cut by a killed process
                 continue
+            if rec["topic"] == BUS_DROPS or (rec["topic"] == "/events" and rec["msg"].get("kind") == "bus_drop"):
+                # the controller's last drop count, read as it ended: logged when the run ends, since a
+                # safe stop may have logged later events meanwhile (log time must not go back)
+                rec["t"] = rec["msg"]["t"] = max(rec["t"], self.end_time)
             self.record(rec["topic"], rec["t"], rec["msg"])
 
     def close(self) -> None:
@@ -419,7 +424,7 @@ class ProcessTransport:
         if self.pose_tx is not None:
             self.pose_tx.close()
         if self.bus is not None:
-            self._check_drops(self._t_last)  # drops after the last frame received count too
+            self._check_drops(max(self._t_last, self.end_time))  # drops after the last frame received count too
             self.bus.shutdown()
 
 
@@ -531,6 +536,7 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
     finally:
         wall = time.perf_counter() - t0
         if transport is not None:
+            transport.end_time = k * scenario.control_period  # the last drop counts are logged at the end
             transport.close()
         if sim is not None:
             sim.close()

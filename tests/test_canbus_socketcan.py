@@ -325,10 +325,15 @@ def test_a_flooded_run_logs_its_drops_and_stays_safe(vcan0, short_scenario, tmp_
     assert sum(row["dropped"] for row in rows) == m["bus"]["rx_dropped"]
     events = [e for e in run.messages("/events") if e["kind"] == "bus_drop"]
     assert len(events) == len(rows)
-    if not m["summary_recorded"] and "Traceback" in r.stderr:
-        # seen in 2 of 7 flooded runs in the VM, not yet understood: the runner died in its
-        # clean-up after the drops were logged (the log is complete up to there)
-        pytest.xfail(f"known: the flooded runner died before its /run/summary:\n{r.stderr[-3000:]}")
+    if "must not decrease" in r.stderr:
+        # seen in 3 of ~10 flooded runs in the VM: a record of the controller's, read from its
+        # telemetry after it ended, was older than the safe stop's events; the recorder refused it
+        # and the run lost its /run/summary. The drop records are now stamped at the run's end;
+        # other late controller events (its status) may still do it: an open issue, not hidden.
+        pytest.xfail(f"known: a late controller record went back in log time:\n{r.stderr[-2000:]}")
+    assert "Traceback" not in r.stderr, r.stderr[-3000:]
+    assert m["summary_recorded"]
     assert m["exit_reason"] in ("completed", "controller_hung"), json.dumps(m["events"])
     if m["exit_reason"] != "completed":
         assert any(e["kind"] == "safe_stop" for e in run.messages("/events"))
+
