@@ -20,6 +20,7 @@ zero the torque), records it, closes the log and reports the cause.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -32,15 +33,20 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import can
 import orjson
 
+from ddmr_errors import RunFailedError
 from hil import package_version
-from hil.faults import FrameInjector, process_actions
+from hil.bus_guard import CONFLICTING_COMMAND, FOREIGN_SENDER, FOREIGN_SYNC, BusGuard
+from hil.canbus.unix_socket import BrokerLostError
+from hil.faults import FrameInjector, link_changes, process_actions
 from hil.frames import COUNTER_MODULO, SYNC_ID, TORQUE_ID, FrameCodec, dbc_sha256
 from hil.node import ControllerNode, Pose, build_controller
+from hil.outdir import lock_out_dir
+from hil.pacing import Lateness
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import SimSide, StepOut
 from logs.topics import BUS_DROPS
@@ -55,11 +61,18 @@ FIRST_STEP_RESEND_S = 0.5
 
 
 class RunError(RuntimeError):
-    """A run that could not finish: says what happened and at what sim time."""
+    """A run that could not finish: says what happened and at what sim time.
 
-    def __init__(self, message: str, *, sim_time: float | None = None, reason: str = "error"):
-        self.sim_time, self.reason = sim_time, reason
+    frames: what was received from the bus in the failing step, for the log."""
+
+    def __init__(self, message: str, *, sim_time: float | None = None, reason: str = "error",
+                 frames: list[can.Message] | None = None):
+        self.sim_time, self.reason, self.frames = sim_time, reason, frames or []
         super().__init__(message if sim_time is None else f"{message} (at sim time {sim_time:.3f} s)")
+
+
+# Faults after which the runner steps the plant on with no command before closing the log.
+SAFE_STOP_REASONS = ("controller_died", "controller_hung", FOREIGN_SENDER, CONFLICTING_COMMAND, FOREIGN_SYNC)
 
 
 @dataclass
@@ -72,6 +85,7 @@ class RunResult:
     exit_reason: str
     error: str | None = None
     counts: dict[str, int] = field(default_factory=dict)
+    signum: int | None = None  # the signal (SIGINT, SIGTERM) that ended the run, if one did
 
     @property
     def ok(self) -> bool:
@@ -85,23 +99,29 @@ class RunResult:
 class _FrameLog:
     """Records each CAN frame raw and DBC-decoded, as its receiver got it."""
 
-    def __init__(self, record: Record | None, codec: FrameCodec):
-        self.record, self.codec = record, codec
+    def __init__(self, record: Record | None, codec: FrameCodec, guard: BusGuard | None = None):
+        self.record, self.codec, self.guard = record, codec, guard
         self.sent = 0
         self.received = 0
 
     def __call__(self, frames: list[can.Message], t: float, sender: str, direction: str) -> None:
+        """sender: who sent them as far as the link knows; a received frame whose true
+        sender the bus tells (the default bus) is logged as ``foreign`` if not that one."""
         if direction == "tx":
             self.sent += len(frames)
         else:
             self.received += len(frames)
         if self.record is None:
             return
+        guard = self.guard if direction == "rx" else None
         for msg in frames:
+            node = getattr(msg, "sender", None)  # the bus's word on who sent it, where it knows
             self.record("/can/raw", t, {
                 "t": t, "wall_time": time.time(), "arbitration_id": msg.arbitration_id,
                 "is_extended": bool(msg.is_extended_id), "is_fd": bool(msg.is_fd), "dlc": msg.dlc,
-                "data": bytes(msg.data).hex(), "sender": sender, "direction": direction})
+                "data": bytes(msg.data).hex(), "sender": guard.label(msg, sender) if guard else sender,
+                "sender_pid": node.pid if node is not None else 0,
+                "sender_node": node.node_id if node is not None else 0, "direction": direction})
             dec = self.codec.decode(msg)
             if dec is not None:
                 self.record(f"/can/{dec.name}", t, {"t": t, **{k: float(v) for k, v in dec.signals.items()},
@@ -117,9 +137,18 @@ def _record_pose(record: Record, codec, t: float, buf: bytes) -> Pose:
     return Pose(p.t, p.x, p.y, p.psi, p.v, p.w)
 
 
-def _expected_answers(codec: FrameCodec, frames: list[can.Message]) -> list[int]:
-    """Counters of the TorqueCommands that answer the Syncs among frames (one each)."""
-    return [int(codec.decode(m).signals["step"]) % COUNTER_MODULO for m in frames if m.arbitration_id == SYNC_ID]
+def _expected_answers(codec: FrameCodec, frames: list[can.Message], newest: int | None) -> tuple[list[int], int | None]:
+    """Step echoes of the TorqueCommands that answer the Syncs among frames, and the newest
+    step sent. A Sync older than one sent before (a delayed frame) gets no answer: the
+    controller ignores Syncs from the past."""
+    out = []
+    for m in frames:
+        if m.arbitration_id == SYNC_ID:
+            step = int(codec.decode(m).signals["step"])
+            if newest is None or step > newest or step == 0:
+                out.append(step % codec.step_modulo)
+                newest = step
+    return out, newest
 
 
 class InProcessTransport:
@@ -190,10 +219,13 @@ class ProcessTransport:
     name = "process"
 
     def __init__(self, scenario: Scenario, record: Record, *, bus: str, gcs: str | None,
-                 scenario_path: Path | None, start_timeout: float = START_TIMEOUT_S, external_pose_url: str | None = None):
+                 scenario_path: Path | None, start_timeout: float = START_TIMEOUT_S, external_pose_url: str | None = None,
+                 guard: BusGuard | None = None, record_late: Record | None = None):
         from hil.mavlink import PoseCodec
 
         self.sc, self.record = scenario, record
+        self.record_late = record_late or record  # for the controller's telemetry (see _Deferred.record_late)
+        self.guard = guard
         self.bus_spec = bus
         self.gcs = gcs
         self.scenario_path = scenario_path
@@ -205,6 +237,8 @@ class ProcessTransport:
         self.pose_tx = None
         self._tele_fd: int | None = None
         self._answered = False  # the controller has answered a step of this run
+        self._newest_sent: int | None = None  # the newest step whose Sync went out
+        self.stalls = 0  # stall events the controller reported (real time)
         self._buf = b""
         self.codec = FrameCodec()
         self.pose_codec = PoseCodec()
@@ -220,9 +254,12 @@ class ProcessTransport:
         if self.bus is None:
             from hil.canbus.socketcan_rx import DropWatch
 
-            self.bus = open_bus(self.bus_spec)
+            # the sim role is exclusive on a channel: a second plant is refused here (ChannelBusyError)
+            self.bus = open_bus(self.bus_spec, node_name="sim", claim=True)
             self._drops = DropWatch(self.bus, "sim")  # frames a SocketCAN receive queue dropped
         if self.external_pose_url is not None:
+            if self.guard is not None:
+                self.guard.controller_started(None)
             self.name = f"external controller on {self.bus_spec}"
             self.pose_tx = PoseSender(self.external_pose_url)
             return
@@ -233,6 +270,8 @@ class ProcessTransport:
                "--scenario", str(self.scenario_path), "--bus", self.bus_spec, "--pose", "udpin:127.0.0.1:0",
                "--gcs", self.gcs or "none", "--arm", "--telemetry-fd", str(w)]
         self.proc = subprocess.Popen(cmd, pass_fds=(w,), stdin=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        if self.guard is not None:
+            self.guard.controller_started(self.proc.pid)
         os.close(w)
         self._tele_fd, self._buf = r, b""
         ready = self._read_record(self.start_timeout, waiting_for="start-up")
@@ -270,7 +309,7 @@ class ProcessTransport:
         self._send(so, frames, send_pose)
         while_waiting()  # the sim side's bookkeeping overlaps the controller's step
         self._check_drops(so.t)
-        expected = _expected_answers(self.codec, frames)
+        expected, self._newest_sent = _expected_answers(self.codec, frames, self._newest_sent)
         got: list[can.Message] = []
         first = self.external_pose_url is not None and not self._answered and bool(expected)
         wait = self.start_timeout if first else self.sc.answer_timeout
@@ -287,7 +326,11 @@ class ProcessTransport:
             msg = self.bus.recv(timeout=min(0.5, max(0.0, min(deadline, resend_at) - now)))
             if msg is not None:
                 got.append(msg)
-                if msg.arbitration_id == TORQUE_ID and self.codec.decode(msg).signals["counter"] == expected[0]:
+                fault = self.guard.check(msg, so.step) if self.guard is not None else None
+                if fault is not None:
+                    raise RunError(f"{fault.kind.replace('_', ' ')}: {fault.detail}", sim_time=so.t,
+                                   reason=fault.kind, frames=got)
+                if msg.arbitration_id == TORQUE_ID and self.codec.decode(msg).signals["step"] == expected[0]:
                     expected.pop(0)
                     self._answered = True
                     self._drain_telemetry(so.t, states=1)
@@ -372,9 +415,18 @@ class ProcessTransport:
                 if not ready:
                     return
             rec = self._read_record(self.sc.answer_timeout, waiting_for="a step", t=t)
-            self.record(rec["topic"], rec["t"], rec["msg"])
+            self._take(rec)
             if rec["topic"] == "/controller/state":
                 states -= 1
+
+    def _take(self, rec: dict[str, Any]) -> None:
+        """Record one telemetry record of the controller. One stamped before what the log holds
+        on its topic (the controller answered another sim side's Sync, or the run stopped at a
+        fault meanwhile) is dropped and counted, not a crash of the recorder."""
+        topic, t = rec["topic"], rec["t"]
+        if topic == "/events" and rec["msg"].get("kind") == "stall":
+            self.stalls += 1
+        self.record_late(topic, t, rec["msg"])
 
     def _stop_process(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
@@ -415,9 +467,9 @@ class ProcessTransport:
                 continue
             if rec["topic"] == BUS_DROPS or (rec["topic"] == "/events" and rec["msg"].get("kind") == "bus_drop"):
                 # the controller's last drop count, read as it ended: logged when the run ends, since a
-                # safe stop may have logged later events meanwhile (log time must not go back)
+                # safe stop may have logged later events meanwhile (a late record would not be kept)
                 rec["t"] = rec["msg"]["t"] = max(rec["t"], self.end_time)
-            self.record(rec["topic"], rec["t"], rec["msg"])
+            self._take(rec)
 
     def close(self) -> None:
         self._stop_process()
@@ -428,22 +480,51 @@ class ProcessTransport:
             self.bus.shutdown()
 
 
+def _fractional_operator(scenario: Scenario) -> str:
+    """The D^alpha operator the scenario's controller uses, as one line (controller.fractional)."""
+    from controller.fractional import operator_summary
+    from controller.settings import SCHEMAS
+
+    try:
+        settings = SCHEMAS[scenario.controller_name].parse(scenario.controller_settings)
+    except Exception:  # a plugin's schema the runner cannot read: the run still records
+        return "unknown"
+    return operator_summary(settings, scenario.control_period)
+
+
 def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_process: bool = False,
                  gcs: str | None = None, record: bool = True, progress: bool = False,
-                 report: bool = False, mode: str | None = None, external_pose_url: str | None = None) -> RunResult:
+                 report: bool = False, mode: str | None = None, external_pose_url: str | None = None,
+                 sinks: Sequence[Any] = ()) -> RunResult:
     """Run one scenario; writes out_dir/run.mcap (and report.html with report=True).
+
+    sinks: live copies of the log (logs.recorder.Recorder's sinks, e.g. hil.foxglove_live.FoxgloveLive).
 
     external_pose_url: drive a controller started elsewhere (``ddmr-hil plant``) on the
     scenario's bus instead of spawning one; the pose is sent to that MAVLink URL.
+    out_dir is made, and locked while the run writes it: a second run given the same
+    folder meanwhile is refused (OutDirError, exit 2) instead of writing over the first.
     """
+    lock = lock_out_dir(out_dir) if out_dir is not None else None
+    try:
+        return _run_scenario(scenario, out_dir=out_dir, in_process=in_process, gcs=gcs, record=record,
+                             progress=progress, report=report, mode=mode, external_pose_url=external_pose_url,
+                             sinks=sinks)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process: bool, gcs: str | None, record: bool,
+                  progress: bool, report: bool, mode: str | None, external_pose_url: str | None,
+                  sinks: Sequence[Any] = ()) -> RunResult:
     from logs.recorder import Recorder
+    from logs.scene import FoxgloveTopics
 
     mode = mode or scenario.mode
     out = Path(out_dir) if out_dir is not None else None
     recorder = None
     mcap_path = None
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
     bus = resolve_bus(scenario.bus) if external_pose_url is None else scenario.bus
     transport_name = ("in-process" if in_process else f"external controller on {bus}" if external_pose_url
                       else f"process on {bus}")
@@ -453,12 +534,14 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
                     "noise": scenario.noise, "disturbance": scenario.disturbance, "control_period": scenario.control_period,
                     "duration": scenario.duration, "drive_timeout": scenario.drive_timeout}
         recorder = Recorder(mcap_path, attachments={"scenario.toml": scenario.text,
-                                                    "settings.json": json.dumps(settings, indent=2)})
-    deferred = _Deferred(recorder.write if recorder is not None else None)
+                                                    "settings.json": json.dumps(settings, indent=2)}, sinks=sinks)
+    deferred = _Deferred(FoxgloveTopics(recorder) if recorder is not None else None)  # + Foxglove's 3D topics
     rec: Record = deferred.record
 
     sim = None
     transport = None
+    lateness: Lateness | None = None  # real time only
+    stop = _Stop().install()
     k = 0
     t0 = time.perf_counter()
     exit_reason = "completed"
@@ -473,46 +556,62 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
         if recorder is not None:
             recorder.add_metadata("scenario", {"path": str(scenario.path), "name": scenario.name, "toml": scenario.text})
             recorder.add_metadata("run", {"version": package_version(), "controller": scenario.controller_name,
+                                          "fractional_operator": _fractional_operator(scenario),
                                           "bus": "in-process" if in_process else bus, "mode": mode,
                                           "transport": transport_name, "fmu_sha256": sim.plant.fmu_sha256,
                                           "dbc_sha256": dbc_sha256(), "schema_version": "1",
                                           "control_period": repr(scenario.control_period)})
+        guard = frame_log.guard = sim.guard
         if in_process:
             transport = InProcessTransport(scenario, rec)
         elif external_pose_url is not None:
             transport = ProcessTransport(scenario, rec, bus=bus, gcs=None, scenario_path=None,
-                                         external_pose_url=external_pose_url)
+                                         external_pose_url=external_pose_url, guard=guard,
+                                         record_late=deferred.record_late)
         else:
             spath = (out / "scenario.toml") if out is not None else Path(tempfile.mkstemp(suffix=".toml")[1])
-            spath.write_text(scenario.text)
-            transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath)
+            # the controller waits for each step's pose in lockstep only: it must know the mode run here
+            spath.write_text(scenario.text if mode == scenario.mode else scenario.with_overrides(mode=mode).text)
+            transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath, guard=guard,
+                                         record_late=deferred.record_late)
         realtime = mode == "realtime" and transport.exchange_realtime is not None
-        transport.start()
+        with stop.interruptible():  # waiting for the controller to start: a signal ends it at once
+            transport.start()
         steps = scenario.steps
         bar = _progress(progress, steps, scenario.name)
         wall0 = time.monotonic()
+        lateness = Lateness(wall0, scenario.control_period / scenario.speed) if realtime else None
         t_prev = -1.0
         try:
             for k in range(steps):
+                stop.check()  # a signal during the last step ends the run here, between steps
                 so = sim.outgoing(k)
                 for action in process_actions(faults, t_prev, so.t):
                     rec("/events", so.t, {"t": so.t, "kind": "injected", "detail": f"controller {action}"})
                     if action == "restart":
                         rec("/events", so.t, {"t": so.t, "kind": "controller_restart", "detail": "by fault injection"})
                     transport.fault(action, so.t)
+                for change in link_changes(faults, t_prev, so.t):  # the gcs link is cut in the controller process
+                    rec("/events", so.t, {"t": so.t, "kind": "injected", "detail": f"link {change}"})
                 t_prev = so.t
                 out_frames = to_controller(k, so.t, [so.feedback, so.sync])
+                guard.sent(out_frames)
 
                 def while_waiting(frames=out_frames, t=so.t) -> None:
-                    frame_log(frames, t, "sim", "tx")
-                    deferred.flush()
+                    with stop.deferred():  # the log is written whole: a signal waits for it
+                        frame_log(frames, t, "sim", "tx")
+                        deferred.flush()
 
                 send_pose = not faults.link_down("pose", so.t)
+                with stop.interruptible():  # only the wait for the answer: a signal ends it at once
+                    if realtime:
+                        until = wall0 + (k + 1) * scenario.control_period / scenario.speed
+                        lateness.mark(k, time.monotonic())
+                        got = transport.exchange_realtime(so, out_frames, send_pose, until, while_waiting)
+                    else:
+                        got = transport.exchange(so, out_frames, send_pose, while_waiting)
                 if realtime:
-                    until = wall0 + (k + 1) * scenario.control_period / scenario.speed
-                    got = transport.exchange_realtime(so, out_frames, send_pose, until, while_waiting)
-                else:
-                    got = transport.exchange(so, out_frames, send_pose, while_waiting)
+                    got = _guard_realtime(guard, got, so, rec, frame_log)
                 got = to_drives(k, so.t, got)
                 frame_log(got, so.t, "controller", "rx")
                 sim.incoming(k, got)
@@ -520,16 +619,25 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
                 if bar is not None and k % 200 == 0:
                     bar(k)
             k = steps
+            stalls = getattr(transport, "stalls", 0)
+            if realtime and (stalls or sum(guard.counts.values())):
+                exit_reason = "completed_with_faults"  # see /events: the run went on, but not cleanly
         finally:
             if bar is not None:
                 bar(k, done=True)
     except KeyboardInterrupt:
-        exit_reason, error = "interrupted", f"interrupted by the user at sim time {k * scenario.control_period:.3f} s"
+        by = signal.Signals(stop.signum).name if stop.signum else "the user"
+        exit_reason, error = "interrupted", f"interrupted by {by} at sim time {k * scenario.control_period:.3f} s"
+    except RunFailedError as e:  # e.g. the bus's broker vanished: a failed run, with its log and its report
+        exit_reason = "bus_lost" if isinstance(e, BrokerLostError) else "failed"
+        error = f"{e} (at sim time {k * scenario.control_period:.3f} s)"
     except RunError as e:
         exit_reason, error = e.reason, str(e)
-        if sim is not None and e.reason in ("controller_died", "controller_hung"):
+        if sim is not None and e.frames:
+            frame_log(e.frames, sim.time(k), "controller", "rx")  # the offending frames too, never applied
+        if sim is not None and e.reason in SAFE_STOP_REASONS:
             rec("/events", sim.time(k), {"t": sim.time(k), "kind": "fault", "detail": error})
-            k = _safe_stop(sim, k, scenario, rec)
+            k = _safe_stop(sim, k, scenario, rec, zero_now=e.reason not in ("controller_died", "controller_hung"))
     except Exception as e:  # a bus that does not open, a bad setting found late: the log says so, then it goes up
         exit_reason, error = "error", f"{type(e).__name__}: {e}"
         raise
@@ -544,19 +652,109 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
         counts: dict[str, int] = {}
         deferred.flush()
         if recorder is not None:
-            if error and exit_reason not in ("controller_died", "controller_hung"):
+            if error and exit_reason not in SAFE_STOP_REASONS:
                 recorder.write("/events", sim_time, {"t": sim_time, "kind": "fault", "detail": error})
             recorder.write("/run/summary", sim_time, {"real_time_factor": sim_time / wall if wall > 0 else 0.0, "steps": k,
                                            "wall_time_s": wall, "sim_time_s": sim_time, "exit_reason": exit_reason,
-                                           "frames_sent": frame_log.sent, "frames_received": frame_log.received})
+                                           "frames_sent": frame_log.sent, "frames_received": frame_log.received,
+                                           "stalls": getattr(transport, "stalls", 0),
+                                           "telemetry_dropped": deferred.dropped_late,
+                                           **(lateness.summary() if lateness is not None else {}),
+                                           **(sim.guard.count_record() if sim is not None else {})})
             counts = recorder.counts()
             recorder.close()
-    result = RunResult(out, mcap_path, k, sim_time, wall, exit_reason, error, counts)
+        stop.restore()
+    result = RunResult(out, mcap_path, k, sim_time, wall, exit_reason, error, counts, signum=stop.signum)
     if report and mcap_path is not None:
+        from logs.reader import LogError
         from logs.report import write_report
 
-        write_report([mcap_path], out)
+        try:
+            write_report([mcap_path], out)
+        except LogError as e:
+            if result.ok:
+                raise
+            # a run that failed before its first step has nothing to plot: the failure is the news
+            result.error = f"{result.error}; no report: {e}"
     return result
+
+
+class _Stop:
+    """SIGINT and SIGTERM during a run: noted, and acted on between steps.
+
+    The plant's step and the log's writes are never cut in the middle: the
+    run ends at the next step boundary (each step's cost is bounded: see
+    plant.h_max), with the log closed holding every step taken. Only where the
+    runner waits (the controller's start, its answer) does a signal end the
+    wait at once. A second signal ends the run wherever it is. Installed only
+    in the main thread (where Python runs signal handlers).
+    """
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._interruptible = False
+        self._old: dict[int, Any] = {}
+
+    def install(self) -> "_Stop":
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._old[s] = signal.signal(s, self._handler)
+        return self
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old.clear()
+
+    def _handler(self, signum, frame) -> None:
+        again = self.signum is not None
+        self.signum = self.signum or signum
+        if self._interruptible or again:
+            raise KeyboardInterrupt
+
+    def check(self) -> None:
+        if self.signum is not None:
+            raise KeyboardInterrupt
+
+    @contextlib.contextmanager
+    def interruptible(self):
+        self.check()
+        self._interruptible = True
+        try:
+            yield
+        finally:
+            self._interruptible = False
+
+    @contextlib.contextmanager
+    def deferred(self):
+        was, self._interruptible = self._interruptible, False
+        try:
+            yield
+        finally:
+            self._interruptible = was
+        if was:
+            self.check()
+
+
+def _guard_realtime(guard: BusGuard, got: list[can.Message], so: StepOut, rec: Record,
+                    frame_log: _FrameLog) -> list[can.Message]:
+    """Real time never stops for a bus fault: count it, record each kind once, and keep
+    the frames that showed it from the drives (they are still logged, as ``foreign``)."""
+    kept, dropped = [], []
+    for msg in got:
+        fault = guard.check(msg, so.step)
+        if fault is None:
+            kept.append(msg)
+            continue
+        dropped.append(msg)
+        if guard.counts[fault.kind] == 1:
+            rec("/events", so.t, {"t": so.t, "kind": "fault", "detail": f"{fault.kind.replace('_', ' ')}: "
+                                  f"{fault.detail} (counted in /drive/status from now on)"})
+    if dropped:
+        frame_log(dropped, so.t, "controller", "rx")
+    return kept
 
 
 class _Deferred:
@@ -569,25 +767,43 @@ class _Deferred:
 
     def __init__(self, write: Record | None):
         self._write = write
-        self._held: list[tuple[str, float, dict]] = []
+        self._held: list[tuple[str, float, dict, bool]] = []
+        self._last: dict[str, float] = {}
+        self.dropped_late = 0
 
     def record(self, topic: str, t: float, msg: dict) -> None:
         if self._write is not None:
-            self._held.append((topic, t, msg))
+            self._held.append((topic, t, msg, False))
+
+    def record_late(self, topic: str, t: float, msg: dict) -> None:
+        """A record of the controller's, which may come after this process recorded a later
+        time on its topic (the run stopped at a fault meanwhile): then it is dropped, counted."""
+        if self._write is not None:
+            self._held.append((topic, t, msg, True))
 
     def flush(self) -> None:
         if self._held:
             write, held, self._held = self._write, self._held, []
-            for topic, t, msg in held:
+            last = self._last
+            for topic, t, msg, late in held:
+                if late and t < last.get(topic, -math.inf):
+                    self.dropped_late += 1
+                    continue
+                last[topic] = t
                 write(topic, t, msg)
 
 
-def _safe_stop(sim: SimSide, k: int, scenario: Scenario, rec: Record) -> int:
-    """Step the plant with no command for SAFE_STOP_S: the drives time out and zero the torque."""
+def _safe_stop(sim: SimSide, k: int, scenario: Scenario, rec: Record, *, zero_now: bool = False) -> int:
+    """Step the plant with no command for SAFE_STOP_S: the drives time out and zero the torque.
+
+    zero_now: the held command is not trusted (another node commanded the wheels): zero at once."""
     n = max(1, round(SAFE_STOP_S / scenario.control_period))
     end = min(scenario.steps, k + n)
+    if zero_now:
+        sim.drives.stop()
     rec("/events", sim.time(k), {"t": sim.time(k), "kind": "safe_stop",
-                                 "detail": f"no controller: drives time out after {scenario.drive_timeout} s"})
+                                 "detail": "commands not trusted: torque zeroed at once" if zero_now else
+                                 f"no controller: drives time out after {scenario.drive_timeout} s"})
     for j in range(k, end):
         sim.outgoing(j)
         sim.incoming(j, [])

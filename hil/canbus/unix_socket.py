@@ -63,10 +63,12 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, NamedTuple, Optional
 
 import can
 from can import CanProtocol, Message
+
+from ddmr_errors import RunFailedError, UserError
 
 from hil.canbus import broker as _wire  # constants only: the broker runs as its own process
 
@@ -75,6 +77,9 @@ __all__ = [
     "ChannelPathError",
     "BrokerChoiceError",
     "BrokerLostError",
+    "BusClosedError",
+    "ChannelBusyError",
+    "NodeInfo",
     "FrameError",
     "default_socket_dir",
     "channel_path",
@@ -99,6 +104,7 @@ F_ESI = 0x20
 
 _SUN_PATH_MAX = 107  # sockaddr_un.sun_path is 108 bytes including the NUL
 _DONTWAIT = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
+LEAVE_TIMEOUT_S = 2.0  # how long shutdown() waits for the broker to take what this node sent
 _NOSIGNAL = socket.MSG_NOSIGNAL
 _ZERO64 = bytes(64)
 
@@ -110,12 +116,40 @@ _FAST_MESSAGE = set(getattr(Message, "__slots__", ())) - {"__weakref__"} == {
 }
 
 
-class ChannelPathError(can.CanInitializationError):
+class ChannelPathError(UserError, can.CanInitializationError):
     """The channel path or its directory cannot be used (missing, unsafe, too long, not a socket)."""
 
 
-class BrokerLostError(can.CanOperationError):
+class BrokerLostError(RunFailedError, can.CanOperationError):
     """The broker of the channel vanished: frames in flight may be lost; open the channel again."""
+
+
+class BusClosedError(can.CanOperationError):
+    """This node was shut down: a closed bus neither sends nor receives; open the channel again."""
+
+
+class ChannelBusyError(ChannelPathError):
+    """The node claimed a name on the channel that another node holds (e.g. a second sim side)."""
+
+
+class NodeInfo(NamedTuple):
+    """Who sent a frame, as the broker sees it: its node id, its pid (from the kernel), its name."""
+
+    node_id: int
+    pid: int
+    name: str
+
+    def __str__(self) -> str:
+        return f"{self.name or 'node'} (node {self.node_id}, pid {self.pid})"
+
+
+class Frame(Message):
+    """A received frame with its true sender (``sender``: a :class:`NodeInfo`, or None if unknown).
+
+    A plain :class:`can.Message` otherwise: python-can's tools and filters see no difference.
+    """
+
+    __slots__ = ("sender",)
 
 
 class FrameError(can.CanOperationError, ValueError):
@@ -134,7 +168,12 @@ def default_socket_dir() -> Path:
 
 
 def channel_path(channel: str) -> Path:
-    """The socket path of a channel: a name without '/' lives in :func:`default_socket_dir`."""
+    """The socket path of a channel: a name without '/' lives in :func:`default_socket_dir`.
+
+    An int is the name of its digits: python-can turns a digit-only channel of the command
+    line or of a config file into an int (``-c 7`` arrives as ``7``)."""
+    if isinstance(channel, int) and not isinstance(channel, bool):
+        channel = str(channel)
     if not isinstance(channel, (str, os.PathLike)) or not str(channel):
         raise ChannelPathError(f"ddmr_socket channel must be a non-empty path or name, got {channel!r}")
     text = os.fspath(channel)
@@ -187,7 +226,7 @@ class _DirLock:
         os.close(self.fd)
 
 
-class BrokerChoiceError(ChannelPathError, ValueError):
+class BrokerChoiceError(UserError, can.CanInitializationError, ValueError):
     """$DDMR_CANBUS_BROKER asks for a broker that cannot be started (bad value, or ``c`` without a C compiler)."""
 
 
@@ -255,6 +294,23 @@ def _remove_stale_socket(path: Path) -> None:
     os.unlink(path)
 
 
+def _remove_if_stale(path: Path) -> None:
+    """Remove the channel's socket file if no broker listens on it any more (another node may have started one)."""
+    try:
+        with _DirLock(path.parent):
+            probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            try:
+                probe.connect(str(path))
+            except ConnectionRefusedError:
+                _remove_stale_socket(path)
+            except OSError:
+                pass
+            finally:
+                probe.close()
+    except (OSError, ChannelPathError):
+        pass
+
+
 class UnixSocketBus(can.BusABC):
     """One node on a ddmr_socket CAN channel (classic CAN and CAN FD).
 
@@ -266,6 +322,14 @@ class UnixSocketBus(can.BusABC):
     :param send_only: this node only sends (a player, a traffic generator): the broker forwards
         it nothing, so a node that never reads cannot hold the bus; ``recv`` is an error.
     :param connect_timeout: seconds to wait for a broker to start and welcome this node.
+    :param node_name: this node's name as other nodes see it (``Frame.sender.name``; at most
+        32 bytes of UTF-8). Names are self-declared; the pid beside them is the kernel's.
+    :param claim: the name is exclusive: raise :class:`ChannelBusyError` if a node that
+        claimed the same name is on the channel (the sim side claims "sim").
+    :param senders: tell this node who sent each frame (``Frame.sender``; on by default for a
+        named node). Off, the broker sends it nothing but frames, as python-can's tools expect:
+        a node that only sends and closes with unread input would lose its last frames (the
+        kernel resets a Unix socket closed with data unread).
     Other keyword arguments python-can's tools pass (bitrate, data_bitrate, ...) are accepted
     and ignored: a virtual bus has no bit timing.
     """
@@ -278,6 +342,9 @@ class UnixSocketBus(can.BusABC):
         fd: bool = True,
         connect_timeout: float = 10.0,
         send_only: bool = False,
+        node_name: str = "",
+        claim: bool = False,
+        senders: Optional[bool] = None,
         **kwargs: object,
     ) -> None:
         path = channel_path(channel)
@@ -300,6 +367,12 @@ class UnixSocketBus(can.BusABC):
         self._rx_lock = threading.Lock()
         self._rcvtimeo: Optional[float] = None  # the SO_RCVTIMEO now set (None: blocking)
         self._lost: Optional[str] = None
+        self.node_name = str(node_name)
+        self._name_bytes = self.node_name.encode()[: _wire.HELLO_NAME.size]
+        self._claim = bool(claim)
+        self._senders = bool(node_name or claim) if senders is None else bool(senders)
+        #: the nodes on the channel as the broker announced them, by node id
+        self.peers: dict[int, NodeInfo] = {}
         self._sock = _connect(path, connect_timeout)
         try:
             self._node_id, self.broker_pid = self._handshake(connect_timeout)
@@ -316,10 +389,12 @@ class UnixSocketBus(can.BusABC):
 
     def _handshake(self, timeout: float) -> tuple[int, int]:
         flags = (_wire.HELLO_ECHO_OWN if self.receive_own_messages else 0) | (
-            _wire.HELLO_SEND_ONLY if self.send_only else 0)
+            _wire.HELLO_SEND_ONLY if self.send_only else 0) | (_wire.HELLO_CLAIM if self._claim else 0) | (
+            _wire.HELLO_PEERS if self._senders and not self.send_only else 0)
         self._sock.settimeout(timeout)
         try:
-            self._sock.send(_wire.HELLO.pack(_wire.MAGIC, _wire.VERSION, flags), _NOSIGNAL)
+            self._sock.send(_wire.HELLO.pack(_wire.MAGIC, _wire.VERSION, flags)
+                            + _wire.HELLO_NAME.pack(self._name_bytes), _NOSIGNAL)
             reply = self._sock.recv(_MAX_RECORD)
         except socket.timeout:
             raise ChannelPathError(
@@ -335,6 +410,11 @@ class UnixSocketBus(can.BusABC):
         magic, version, node_id, pid = _wire.WELCOME.unpack(reply)
         if magic != _wire.MAGIC or version != _wire.VERSION:
             raise ChannelPathError(f"{self.path} is not a ddmr_socket v{_wire.VERSION} CAN channel")
+        if node_id == 0:
+            raise ChannelBusyError(
+                f"CAN channel {self.path} already has a {self.node_name!r} node (pid {pid}): "
+                "one per channel; use another channel"
+            )
         return node_id, pid
 
     @property
@@ -412,7 +492,7 @@ class UnixSocketBus(can.BusABC):
 
     def _send_record(self, record: bytes, timeout: Optional[float]) -> None:
         if self._lost:
-            raise BrokerLostError(self._lost)
+            raise self._unusable()
         try:
             self._sock.send(record, _DONTWAIT)
             return
@@ -470,20 +550,29 @@ class UnixSocketBus(can.BusABC):
             self._rx_queue.extend(self._decode_record(record))
 
     # -- receiving -------------------------------------------------------
+    def _on_peer(self, record: bytes) -> None:
+        magic, node_id, pid, name = _wire.PEER.unpack(record)
+        if magic != _wire.PEER_MAGIC:
+            self._broker_lost(f"the broker sent a {len(record)}-byte record that is no PEER record")
+        self.peers[node_id] = NodeInfo(node_id, pid, name.rstrip(b"\0").decode(errors="replace"))
+
     def _decode(self, record: bytes, offset: int = 0) -> Message:
         ts, origin, flags, length, arb, data = FRAME.unpack_from(record, offset)
         remote = flags & F_REMOTE
         if not _FAST_MESSAGE:
-            return Message(
+            msg = Frame(
                 timestamp=ts, arbitration_id=arb, is_extended_id=bool(flags & F_EXTENDED),
                 is_remote_frame=bool(remote), is_error_frame=bool(flags & F_ERROR), channel=self.channel,
                 dlc=length, data=None if remote else data[:length], is_fd=bool(flags & F_FD),
                 is_rx=origin != self._node_id, bitrate_switch=bool(flags & F_BRS),
                 error_state_indicator=bool(flags & F_ESI),
             )
+            msg.sender = self.peers.get(origin)
+            return msg
         # The same fields Message.__init__(check=False) sets, without its argument handling:
         # this is a third of the receive path's CPU time (guarded by _FAST_MESSAGE below).
-        msg = _new_message(Message)
+        msg = _new_message(Frame)
+        msg.sender = self.peers.get(origin)
         msg.timestamp = ts
         msg.arbitration_id = arb
         msg.is_extended_id = bool(flags & F_EXTENDED)
@@ -500,6 +589,9 @@ class UnixSocketBus(can.BusABC):
 
     def _decode_record(self, record: bytes) -> list[Message]:
         n = len(record)
+        if n == _wire.PEER.size:
+            self._on_peer(record)
+            return []
         if n % FRAME_SIZE:
             self._broker_lost(f"the broker sent a {n}-byte record, not whole frames")
         return [self._decode(record, off) for off in range(0, n, FRAME_SIZE)]
@@ -521,34 +613,44 @@ class UnixSocketBus(can.BusABC):
         if self._rx_queue:
             return self._rx_queue.popleft(), False
         if self._lost:
-            raise BrokerLostError(self._lost)
+            raise self._unusable()
         if not self._rx_lock.acquire(timeout=-1 if timeout is None else max(0.0, timeout)):
             return None, False
         try:
             if self._rx_queue:  # a sender drained frames while we waited for the lock
                 return self._rx_queue.popleft(), False
-            try:
-                if timeout is not None and timeout <= 0:
-                    record = self._sock.recv(_MAX_RECORD, _DONTWAIT)
-                else:
-                    # SO_RCVTIMEO makes a blocking recv time out: one system call, not poll + recv.
-                    self._set_rcvtimeo(timeout)
-                    record = self._sock.recv(_MAX_RECORD)
-            except BlockingIOError:
-                return None, False
-            except OSError as e:
-                self._broker_lost(f"receive failed: {e.strerror}")
-            if not record:
-                self._broker_lost("the broker closed the connection")
-            if len(record) == FRAME_SIZE:
-                return self._decode(record), False
-            msgs = self._decode_record(record)
-            self._rx_queue.extend(msgs[1:])
-            return msgs[0], False
+            nonblocking = timeout is not None and timeout <= 0
+            while True:
+                try:
+                    if nonblocking:
+                        record = self._sock.recv(_MAX_RECORD, _DONTWAIT)
+                    else:
+                        # SO_RCVTIMEO makes a blocking recv time out: one system call, not poll + recv.
+                        self._set_rcvtimeo(timeout)
+                        record = self._sock.recv(_MAX_RECORD)
+                except BlockingIOError:
+                    return None, False
+                except OSError as e:
+                    self._broker_lost(f"receive failed: {e.strerror}")
+                if not record:
+                    self._broker_lost("the broker closed the connection")
+                if len(record) == FRAME_SIZE:
+                    return self._decode(record), False
+                msgs = self._decode_record(record)
+                if msgs:
+                    self._rx_queue.extend(msgs[1:])
+                    return msgs[0], False
+                nonblocking = True  # a PEER record: a frame may be right behind it, do not wait again
         finally:
             self._rx_lock.release()
 
+    def _unusable(self) -> can.CanOperationError:
+        """Why this node can no longer be used: it was shut down, or its broker vanished."""
+        return (BusClosedError if self._is_shutdown else BrokerLostError)(self._lost)
+
     def _broker_lost(self, why: str) -> None:
+        if self._is_shutdown:  # our own close() woke another thread's send or recv
+            raise self._unusable()
         self._lost = (
             f"the broker of CAN channel {self.path} vanished ({why}); frames in flight may be lost. "
             "Open the channel again to start a new broker"
@@ -557,13 +659,50 @@ class UnixSocketBus(can.BusABC):
 
     # -- leaving ---------------------------------------------------------
     def shutdown(self) -> None:
-        if self._is_shutdown:
-            return
+        """Leave the channel; safe to call again. BusABC.shutdown always runs first (it is
+        idempotent and stops the periodic tasks), then this node closes its socket once."""
+        was_open = not self._is_shutdown  # BusABC says True until __init__ completed
         super().shutdown()
+        if not was_open:
+            return
+        broker_lost = bool(self._lost)
+        self._lost = f"CAN channel {self.path} is closed: this bus was shut down; open the channel again"
+        self._rx_queue.clear()
+        if not broker_lost:
+            self._leave_cleanly()
         try:
             self._sock.close()
         except OSError:
             pass
+        if broker_lost:  # its broker was killed: leave no stale socket file behind
+            _remove_if_stale(self.path)
+
+    def _leave_cleanly(self, timeout: float = LEAVE_TIMEOUT_S) -> None:
+        """Half-close, then read (and drop) what the broker still sends until it closes its end.
+
+        A Unix socket closed with unread input is reset by the kernel, and the broker then
+        loses the records this node sent but it had not read yet: the last frames of a node
+        that sends and leaves (a player) while others talk. After shutdown(SHUT_WR) the
+        broker reads everything we sent, then our end-of-file, and closes: only then is
+        nothing of ours in flight. Bounded, so a wedged broker cannot hold a shutdown.
+        """
+        try:
+            self._sock.shutdown(socket.SHUT_WR)
+        except OSError:
+            return
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            try:
+                ready, _, _ = select.select([self._sock], [], [], left)
+                if ready and not self._sock.recv(_MAX_RECORD, _DONTWAIT):
+                    return  # the broker closed its end: it has read all we sent
+            except BlockingIOError:
+                continue
+            except OSError:
+                return
 
     @staticmethod
     def _detect_available_configs() -> list[dict[str, Any]]:
