@@ -16,8 +16,10 @@ WheelFeedback  0x120   DRIVES       omega_L, omega_R (rad/s, 1e-4), counter, fau
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+import keyword
+import os
 from pathlib import Path
+from typing import Any, Callable
 
 import can
 import cantools
@@ -56,125 +58,254 @@ def dbc_sha256() -> str:
     return hashlib.sha256(DBC_PATH.read_bytes()).hexdigest()
 
 
-class _LittleEndianLayout:
-    """One DBC message whose signals are all little-endian integers, packed as one integer.
+class Decoded:
+    """One decoded frame: its DBC name, signal values and CRC verdict.
 
-    Built from the cantools message, so the DBC stays the single source: the scaling is
-    the signal's own cantools conversion; only the bit packing is done here, in a few
-    integer operations instead of cantools' generic layers (~5x faster; the hot loop codes
-    several frames a step). tests/test_frames.py holds it to cantools bit for bit.
+    Decoded once where the frame enters (the runner's step, the controller process's
+    receive) and passed along to every reader: do not modify its signals.
     """
 
-    def __init__(self, message):
-        self.length = message.length
-        self.fields = []
-        for sig in message.signals:
-            if sig.byte_order != "little_endian" or sig.is_float or sig.multiplexer_ids or sig.is_multiplexer:
-                raise ValueError(f"{message.name}.{sig.name}: not a plain little-endian integer signal")
-            self.fields.append((sig.name, sig.start, sig.length, sig.is_signed, (1 << sig.length) - 1, sig.conversion))
+    __slots__ = ("name", "signals", "crc_ok")
 
-    def encode(self, values: dict[str, float]) -> bytes:
-        raw = 0
-        for name, start, _, _, mask, conv in self.fields:
-            raw |= (conv.numeric_scaled_to_raw(values.get(name, 0)) & mask) << start
-        return raw.to_bytes(self.length, "little")
+    def __init__(self, name: str, signals: dict[str, float], crc_ok: bool):
+        self.name, self.signals, self.crc_ok = name, signals, crc_ok
 
-    def decode(self, data: bytes) -> dict[str, float]:
-        raw = int.from_bytes(data, "little")
-        out = {}
-        for name, start, length, signed, mask, conv in self.fields:
-            r = (raw >> start) & mask
-            if signed and r >> (length - 1):
-                r -= 1 << length
-            out[name] = conv.raw_to_scaled(r, False)
-        return out
+    def __eq__(self, other: object) -> bool:
+        return (isinstance(other, Decoded) and self.name == other.name and self.signals == other.signals
+                and self.crc_ok == other.crc_ok)
+
+    __hash__ = None  # type: ignore[assignment]  # signals is a dict
+
+    def __repr__(self) -> str:
+        return f"Decoded({self.name!r}, {self.signals!r}, crc_ok={self.crc_ok})"
 
 
-@dataclass(frozen=True)
-class Decoded:
-    name: str
-    signals: dict[str, float]
-    crc_ok: bool
+# ---------------------------------------------------------------------------
+# Codecs generated from the DBC
+#
+# For each message whose signals are plain integers of one byte order (any start bit,
+# length, scale, offset, signedness), load time writes the source of one encode and one
+# decode function with the message's layout as constants (shifts, masks, the DBC range to
+# clip to, the conversion) and compiles it: a frame is then a few integer operations, with
+# no generic layers and no dict of values built on encode. The arithmetic is cantools'
+# own (raw = round((value - offset) / scale), value = raw * scale + offset), so the bytes
+# and values are cantools' bit for bit: tests/test_frames.py runs random values through
+# both, for this DBC and for layouts it does not have (big endian, offsets). Other
+# messages (float or multiplexed signals) go through cantools.
+#
+# DDMR_HIL_CAN_CODEC=cantools, or FrameCodec(reference=True), codes every frame through
+# cantools instead: the plain path that tells a speed bug from a logic bug.
+
+CODEC_ENV = "DDMR_HIL_CAN_CODEC"
+CODECS = ("generated", "cantools")
 
 
-class FrameCodec:
-    """Encode and decode the robot's frames by name, from the DBC."""
+def _shift_of(sig, nbytes: int) -> int:
+    """Bit position of the signal's least significant bit in the frame read as one integer
+    (little endian signals: the bytes read little endian; big endian: read big endian)."""
+    if sig.byte_order == "little_endian":
+        return sig.start
+    # DBC big endian (Motorola): start is the most significant bit, numbered byte * 8 + bit
+    # with bit 7 the byte's MSB; msb = its index counted from the frame's first bit sent
+    msb = (sig.start // 8) * 8 + (7 - sig.start % 8)
+    return nbytes * 8 - (msb + sig.length)
 
-    def __init__(self, dbc_path: Path = DBC_PATH):
-        self.db = cantools.database.load_file(str(dbc_path))
-        self.sync_msg = self.db.get_message_by_frame_id(SYNC_ID)
-        self.torque_msg = self.db.get_message_by_frame_id(TORQUE_ID)
-        self.feedback_msg = self.db.get_message_by_frame_id(FEEDBACK_ID)
-        self._limits = {
-            m.frame_id: {s.name: (s.minimum, s.maximum) for s in m.signals} for m in self.db.messages
-        }
-        # The newest decode per frame id: a frame is decoded by several readers in one step
-        # (the frame log, the drives, the runner's answer check), so the same bytes come back.
-        self._last: dict[int, tuple[bytes, Decoded]] = {}
-        self._layouts = {}
-        for m in self.db.messages:
-            try:
-                self._layouts[m.frame_id] = _LittleEndianLayout(m)
-            except ValueError:  # anything else goes through cantools
-                pass
 
-    def _encode(self, msg, values: dict[str, float], with_crc: bool) -> bytes:
-        lim = self._limits[msg.frame_id]
-        clipped = {k: min(max(v, lim[k][0]), lim[k][1]) for k, v in values.items()}
-        layout = self._layouts.get(msg.frame_id)
-        # strict=False: the values are clipped to the DBC ranges above already
-        data = layout.encode(clipped) if layout else msg.encode(clipped, strict=False)
+def _conversion_source(sig, var: str, env: dict[str, Any], n: int) -> tuple[str, str]:
+    """(scaled -> raw, raw r -> scaled) expressions of the signal's cantools conversion."""
+    from cantools.database.conversion import IdentityConversion, LinearConversion
+
+    conv = sig.conversion
+    if type(conv) is IdentityConversion and not conv.is_float:
+        return f"round({var})", "r"
+    if type(conv) is LinearConversion and not conv.is_float:
+        return (f"round(({var} - {conv.offset!r}) / {conv.scale!r})",
+                f"r * {conv.scale!r} + {conv.offset!r}")
+    # any other conversion (integer scale, choices): cantools' own methods
+    env[f"_to_raw{n}"], env[f"_to_val{n}"] = conv.numeric_scaled_to_raw, conv.raw_to_scaled
+    return f"_to_raw{n}({var})", f"_to_val{n}(r, False)"
+
+
+class _GeneratedCodec:
+    """encode(**signals) -> bytes and decode(data) -> ({signal: value}, crc_ok) of one DBC message."""
+
+    def __init__(self, m, *, with_crc: bool):
+        orders = {s.byte_order for s in m.signals}
+        if len(orders) != 1:
+            raise ValueError(f"{m.name}: mixed byte orders")
+        for s in m.signals:
+            if s.is_float or s.multiplexer_ids or s.is_multiplexer:
+                raise ValueError(f"{m.name}.{s.name}: not a plain integer signal")
+            if not s.name.isidentifier() or keyword.iskeyword(s.name):
+                raise ValueError(f"{m.name}.{s.name}: not usable as a Python name")
+        order = "big" if orders == {"big_endian"} else "little"
+        nbytes = m.length
+        env: dict[str, Any] = {"_crc_table": _CRC8_TABLE}
+        params, enc, dec = [], [], []
+        for n, sig in enumerate(m.signals):
+            var = sig.name
+            if with_crc and var == "crc":  # set by the CRC below, not given
+                dec.append(f"    out['crc'] = (raw >> {_shift_of(sig, nbytes)}) & {(1 << sig.length) - 1:#x}")
+                continue
+            mask = (1 << sig.length) - 1
+            shift = _shift_of(sig, nbytes)
+            to_raw, to_val = _conversion_source(sig, var, env, n)
+            lo, hi = sig.minimum, sig.maximum
+            clip = (f"min(max({var}, {lo!r}), {hi!r})" if lo is not None and hi is not None
+                    else f"max({var}, {lo!r})" if lo is not None else f"min({var}, {hi!r})" if hi is not None
+                    else var)
+            # a value beyond the range saturates at it; a signal not given is 0, unclipped
+            if clip != var and not ((lo is None or lo <= 0) and (hi is None or 0 <= hi)):
+                params.append(f"{var}=None")
+                enc.append(f"    {var} = 0 if {var} is None else {clip}")
+            else:
+                params.append(f"{var}=0")
+                if clip != var:
+                    enc.append(f"    {var} = {clip}")
+            enc.append(f"    raw |= ({to_raw} & {mask:#x}) << {shift}")
+            get = f"(raw >> {shift}) & {mask:#x}" if shift else f"raw & {mask:#x}"
+            if sig.is_signed:
+                sign = 1 << (sig.length - 1)
+                get = f"(({get}) ^ {sign:#x}) - {sign:#x}"
+            dec.append(f"    r = {get}")
+            dec.append(f"    out[{sig.name!r}] = {to_val}")
+        src = [f"def encode(*, {', '.join(params)}):", "    raw = 0", *enc,
+               f"    data = raw.to_bytes({nbytes}, {order!r})"]
+        if with_crc:  # E2E: CRC-8 over the id (2 bytes, little endian, folded in here) and bytes 0..6
+            c = 0xFF
+            for b in (m.frame_id & 0xFF, m.frame_id >> 8):
+                c = _CRC8_TABLE[c ^ b]
+            src += [f"    c = {c}", "    for b in data[:7]:", "        c = _crc_table[c ^ b]",
+                    "    return data[:7] + bytes((c ^ 0xFF,))"]
+        else:
+            src.append("    return data")
+        # decode(data) -> (signals, crc_ok): the CRC over bytes 0..6 against byte 7
+        src += ["", "def decode(data):", f"    raw = int.from_bytes(data, {order!r})", "    out = {}", *dec]
         if with_crc:
+            src += [f"    c = {c}", "    for b in data[:7]:", "        c = _crc_table[c ^ b]",
+                    "    return out, (c ^ 0xFF) == data[7]"]
+        else:
+            src.append("    return out, True")
+        self.source = "\n".join(src) + "\n"
+        exec(compile(self.source, f"<{m.name} codec generated from the DBC>", "exec"), env)
+        self.encode, self.decode = env["encode"], env["decode"]
+
+
+class _CantoolsCodec:
+    """The reference path: cantools' encode and decode, with the same clipping and CRC."""
+
+    def __init__(self, m, *, with_crc: bool):
+        self.msg, self.with_crc = m, with_crc
+        self.limits = {s.name: (s.minimum, s.maximum) for s in m.signals}
+
+    def encode(self, **values: float) -> bytes:
+        def clip(k, v):
+            lo, hi = self.limits[k]
+            return min(max(v, lo), hi) if lo is not None and hi is not None else v
+
+        # a signal not given is 0; strict=False: the values are clipped to the DBC ranges already
+        full = {s.name: 0 for s in self.msg.signals}
+        full.update((k, clip(k, v)) for k, v in values.items())
+        data = self.msg.encode(full, strict=False)
+        if self.with_crc:
             data = bytearray(data)
-            data[7] = crc8(msg.frame_id, data)
+            data[7] = crc8(self.msg.frame_id, data)
             return bytes(data)
         return data
 
+    def decode(self, data: bytes) -> tuple[dict[str, float], bool]:
+        data = bytes(data)
+        return (self.msg.decode(data, decode_choices=False),
+                crc8(self.msg.frame_id, data) == data[7] if self.with_crc else True)
+
+
+_DATABASES: dict[tuple[str, int, int], Any] = {}
+
+
+def load_dbc(dbc_path: Path = DBC_PATH):
+    """The cantools database of a DBC file, loaded once per process (per file version)."""
+    st = os.stat(dbc_path)
+    key = (str(dbc_path), st.st_mtime_ns, st.st_size)
+    db = _DATABASES.get(key)
+    if db is None:
+        db = _DATABASES[key] = cantools.database.load_file(str(dbc_path))
+    return db
+
+
+class FrameCodec:
+    """Encode and decode the robot's frames by name, from the DBC.
+
+    reference=True (or DDMR_HIL_CAN_CODEC=cantools) codes through cantools; the default
+    runs the codecs generated from the DBC. Both give the same bytes and values.
+    """
+
+    def __init__(self, dbc_path: Path = DBC_PATH, *, reference: bool | None = None):
+        if reference is None:
+            choice = os.environ.get(CODEC_ENV, "generated") or "generated"
+            if choice not in CODECS:
+                raise ValueError(f"{CODEC_ENV}={choice!r}: must be one of {', '.join(CODECS)}")
+            reference = choice == "cantools"
+        self.reference = reference
+        self.db = load_dbc(dbc_path)
+        self.sync_msg = self.db.get_message_by_frame_id(SYNC_ID)
+        self.torque_msg = self.db.get_message_by_frame_id(TORQUE_ID)
+        self.feedback_msg = self.db.get_message_by_frame_id(FEEDBACK_ID)
+        self.codecs: dict[int, _GeneratedCodec | _CantoolsCodec] = {}
+        # frame id -> (name, length, decode(data) -> (signals, crc_ok))
+        self._decoders: dict[int, tuple[str, int, Callable[[bytes], tuple[dict, bool]]]] = {}
+        for m in self.db.messages:
+            with_crc = any(s.name == "crc" for s in m.signals)
+            c: _GeneratedCodec | _CantoolsCodec
+            try:
+                c = _CantoolsCodec(m, with_crc=with_crc) if reference else _GeneratedCodec(m, with_crc=with_crc)
+            except ValueError:  # a layout the generator does not write: cantools
+                c = _CantoolsCodec(m, with_crc=with_crc)
+            self.codecs[m.frame_id] = c
+            self._decoders[m.frame_id] = (m.name, m.length, c.decode)
+        self._enc_sync = self.codecs[SYNC_ID].encode
+        self._enc_torque = self.codecs[TORQUE_ID].encode
+        self._enc_feedback = self.codecs[FEEDBACK_ID].encode
+
+    def encode(self, frame_id: int, values: dict[str, float]) -> bytes:
+        """The data bytes of one frame from its signal values (clipped to the DBC range; the
+        CRC, if the frame has one, is computed: a given crc value is ignored)."""
+        if "crc" in values:
+            values = {k: v for k, v in values.items() if k != "crc"}
+        return self.codecs[frame_id].encode(**values)
+
     def sync(self, step: int, t: float) -> can.Message:
-        data = self._encode(self.sync_msg, {"step": step, "sim_time_us": int(round(t * 1e6)) % (1 << 32)}, False)
+        data = self._enc_sync(step=step, sim_time_us=int(round(t * 1e6)) % (1 << 32))
         return can.Message(arbitration_id=SYNC_ID, data=data, is_extended_id=False)
 
     def torque_command(self, tau_L: float, tau_R: float, *, enable: bool, counter: int,
                        ctrl_fault: bool = False) -> can.Message:
-        data = self._encode(self.torque_msg, {"tau_L": tau_L, "tau_R": tau_R, "enable": int(enable),
-                                              "ctrl_fault": int(ctrl_fault), "counter": counter % COUNTER_MODULO},
-                            True)
+        data = self._enc_torque(tau_L=tau_L, tau_R=tau_R, enable=int(enable), ctrl_fault=int(ctrl_fault),
+                                counter=counter % COUNTER_MODULO)
         return can.Message(arbitration_id=TORQUE_ID, data=data, is_extended_id=False)
 
     def wheel_feedback(self, omega_L: float, omega_R: float, *, counter: int, fault_timeout=False,
                        fault_disabled=False, fault_bad_command=False, fault_saturated=False) -> can.Message:
-        data = self._encode(self.feedback_msg, {
-            "omega_L": omega_L, "omega_R": omega_R, "counter": counter % COUNTER_MODULO,
-            "fault_timeout": int(fault_timeout), "fault_disabled": int(fault_disabled),
-            "fault_bad_command": int(fault_bad_command), "fault_saturated": int(fault_saturated)}, True)
+        data = self._enc_feedback(omega_L=omega_L, omega_R=omega_R, counter=counter % COUNTER_MODULO,
+                                  fault_timeout=int(fault_timeout), fault_disabled=int(fault_disabled),
+                                  fault_bad_command=int(fault_bad_command), fault_saturated=int(fault_saturated))
         return can.Message(arbitration_id=FEEDBACK_ID, data=data, is_extended_id=False)
 
     def decode(self, msg: can.Message) -> Decoded | None:
         """Decoded signals and CRC verdict; None for a frame id the DBC lacks or a short frame.
 
-        The result is shared with later decodes of the same bytes: do not modify its signals.
+        Each call decodes: decode a frame once and pass the result to its readers.
         """
         if msg.is_extended_id:  # the DBC's ids are 11-bit: 0x110 extended is another frame
             return None
-        data = bytes(msg.data)
-        last = self._last.get(msg.arbitration_id)
-        if last is not None and last[0] == data:
-            return last[1]
-        try:
-            m = self.db.get_message_by_frame_id(msg.arbitration_id)
-        except KeyError:
+        d = self._decoders.get(msg.arbitration_id)
+        if d is None:
             return None
-        if len(data) != m.length:
+        name, length, decode = d
+        data = msg.data
+        if len(data) != length:
             return None
-        layout = self._layouts.get(msg.arbitration_id)
-        signals = layout.decode(data) if layout else m.decode(data, decode_choices=False)
-        crc_ok = True
-        if "crc" in signals:
-            crc_ok = crc8(msg.arbitration_id, data) == data[7]
-        dec = Decoded(m.name, signals, crc_ok)
-        self._last[msg.arbitration_id] = (data, dec)
-        return dec
-
+        signals, crc_ok = decode(data)
+        return Decoded(name, signals, crc_ok)
 
 def counter_delta(previous: int | None, counter: int) -> int:
     """Steps the rolling counter advanced: 1 is normal, 0 a repeat, >= 8 an old frame."""

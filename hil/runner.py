@@ -39,7 +39,7 @@ import orjson
 
 from hil import package_version
 from hil.faults import FrameInjector, process_actions
-from hil.frames import COUNTER_MODULO, SYNC_ID, TORQUE_ID, FrameCodec, dbc_sha256
+from hil.frames import COUNTER_MODULO, SYNC_ID, TORQUE_ID, Decoded, FrameCodec, dbc_sha256
 from hil.node import ControllerNode, Pose, build_controller
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import SimSide, StepOut
@@ -81,11 +81,35 @@ class RunResult:
         return self.sim_time / self.wall_time if self.wall_time > 0 else float("inf")
 
 
+class _Decodes:
+    """Each frame of a step decoded once: the frame log, the runner's answer check, the
+    drives and the in-process controller read the same Decoded.
+
+    Keyed by the message object (a fault injector's corrupted copy is a new object, so it
+    decodes anew); forgotten at the next step.
+    """
+
+    def __init__(self, codec: FrameCodec):
+        self._decode = codec.decode
+        self._memo: dict[int, tuple[can.Message, Decoded | None]] = {}
+
+    def __call__(self, msg: can.Message) -> Decoded | None:
+        hit = self._memo.get(id(msg))
+        if hit is not None and hit[0] is msg:
+            return hit[1]
+        dec = self._decode(msg)
+        self._memo[id(msg)] = (msg, dec)
+        return dec
+
+    def next_step(self) -> None:
+        self._memo.clear()
+
+
 class _FrameLog:
     """Records each CAN frame raw and DBC-decoded, as its receiver got it."""
 
-    def __init__(self, record: Record | None, codec: FrameCodec):
-        self.record, self.codec = record, codec
+    def __init__(self, record: Record | None, decode: Callable[[can.Message], Decoded | None]):
+        self.record, self.decode = record, decode
         self.sent = 0
         self.received = 0
 
@@ -101,7 +125,7 @@ class _FrameLog:
                 "t": t, "wall_time": time.time(), "arbitration_id": msg.arbitration_id,
                 "is_extended": bool(msg.is_extended_id), "is_fd": bool(msg.is_fd), "dlc": msg.dlc,
                 "data": bytes(msg.data).hex(), "sender": sender, "direction": direction})
-            dec = self.codec.decode(msg)
+            dec = self.decode(msg)
             if dec is not None:
                 self.record(f"/can/{dec.name}", t, {"t": t, **{k: float(v) for k, v in dec.signals.items()},
                                                       "crc_ok": int(dec.crc_ok), "direction": direction})
@@ -116,9 +140,9 @@ def _record_pose(record: Record, codec, t: float, buf: bytes) -> Pose:
     return Pose(p.t, p.x, p.y, p.psi, p.v, p.w)
 
 
-def _expected_answers(codec: FrameCodec, frames: list[can.Message]) -> list[int]:
+def _expected_answers(decode: Callable[[can.Message], Decoded | None], frames: list[can.Message]) -> list[int]:
     """Counters of the TorqueCommands that answer the Syncs among frames (one each)."""
-    return [int(codec.decode(m).signals["step"]) % COUNTER_MODULO for m in frames if m.arbitration_id == SYNC_ID]
+    return [int(decode(m).signals["step"]) % COUNTER_MODULO for m in frames if m.arbitration_id == SYNC_ID]
 
 
 class InProcessTransport:
@@ -131,7 +155,7 @@ class InProcessTransport:
 
         self.sc = scenario
         self.pose_codec = PoseCodec()
-        self.codec = FrameCodec()
+        self.decode: Callable[[can.Message], Decoded | None] = FrameCodec().decode  # the runner's, per step
         self.record = record
         self.node: ControllerNode | None = None
         self._pose: Pose | None = None
@@ -158,7 +182,7 @@ class InProcessTransport:
             self._pose = _record_pose(self.record, self.pose_codec, so.t, buf)
         answers = []
         for m in frames:
-            dec = self.codec.decode(m)
+            dec = self.decode(m)
             if dec is None:
                 continue
             cmd = self.node.on_frame(dec, self._pose_for)
@@ -205,7 +229,7 @@ class ProcessTransport:
         self._tele_fd: int | None = None
         self._answered = False  # the controller has answered a step of this run
         self._buf = b""
-        self.codec = FrameCodec()
+        self.decode: Callable[[can.Message], Decoded | None] = FrameCodec().decode  # the runner's, per step
         self.pose_codec = PoseCodec()
 
     # -- start-up and process faults ----------------------------------------
@@ -262,7 +286,7 @@ class ProcessTransport:
                  while_waiting: Callable[[], None] = lambda: None) -> list[can.Message]:
         self._send(so, frames, send_pose)
         while_waiting()  # the sim side's bookkeeping overlaps the controller's step
-        expected = _expected_answers(self.codec, frames)
+        expected = _expected_answers(self.decode, frames)
         got: list[can.Message] = []
         first = self.external_pose_url is not None and not self._answered and bool(expected)
         wait = self.start_timeout if first else self.sc.answer_timeout
@@ -279,7 +303,8 @@ class ProcessTransport:
             msg = self.bus.recv(timeout=min(0.5, max(0.0, min(deadline, resend_at) - now)))
             if msg is not None:
                 got.append(msg)
-                if msg.arbitration_id == TORQUE_ID and self.codec.decode(msg).signals["counter"] == expected[0]:
+                if msg.arbitration_id == TORQUE_ID and (dec := self.decode(msg)) is not None \
+                        and dec.signals["counter"] == expected[0]:
                     expected.pop(0)
                     self._answered = True
                     self._drain_telemetry(so.t, states=1)
@@ -443,12 +468,13 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
     exit_reason = "completed"
     error: str | None = None
     codec = FrameCodec()
-    frame_log = _FrameLog(rec if recorder is not None else None, codec)
+    decode = _Decodes(codec)
+    frame_log = _FrameLog(rec if recorder is not None else None, decode)
     faults = scenario.faults
     to_controller = FrameInjector(faults, rec, "to_controller")
     to_drives = FrameInjector(faults, rec, "to_drives")
     try:
-        sim = SimSide(scenario, rec)
+        sim = SimSide(scenario, rec, codec=codec)
         if recorder is not None:
             recorder.add_metadata("scenario", {"path": str(scenario.path), "name": scenario.name, "toml": scenario.text})
             recorder.add_metadata("run", {"version": package_version(), "controller": scenario.controller_name,
@@ -466,6 +492,7 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
             spath.write_text(scenario.text)
             transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath)
         realtime = mode == "realtime" and transport.exchange_realtime is not None
+        transport.decode = decode
         transport.start()
         steps = scenario.steps
         bar = _progress(progress, steps, scenario.name)
@@ -473,6 +500,7 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
         t_prev = -1.0
         try:
             for k in range(steps):
+                decode.next_step()
                 so = sim.outgoing(k)
                 for action in process_actions(faults, t_prev, so.t):
                     rec("/events", so.t, {"t": so.t, "kind": "injected", "detail": f"controller {action}"})
@@ -494,7 +522,7 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
                     got = transport.exchange(so, out_frames, send_pose, while_waiting)
                 got = to_drives(k, so.t, got)
                 frame_log(got, so.t, "controller", "rx")
-                sim.incoming(k, got)
+                sim.incoming(k, got, decode)
                 sim.advance(k)
                 if bar is not None and k % 200 == 0:
                     bar(k)

@@ -23,7 +23,7 @@ import numpy as np
 
 from controller import make_trajectory
 from hil.drives import VirtualDrives
-from hil.frames import TORQUE_ID, FrameCodec
+from hil.frames import TORQUE_ID, Decoded, FrameCodec
 from hil.node import Pose
 from hil.scenario import Scenario, ScenarioError
 from plant_fmu.plant import PARAMETERS, Plant, PlantParameterError
@@ -41,7 +41,7 @@ class StepOut:
 
 
 class SimSide:
-    def __init__(self, scenario: Scenario, record: Record | None = None):
+    def __init__(self, scenario: Scenario, record: Record | None = None, *, codec: FrameCodec | None = None):
         self.sc = scenario
         self.dt = scenario.control_period
         self._period_us = round(scenario.control_period * 1e6)
@@ -57,7 +57,7 @@ class SimSide:
         tau_max = float(params.get("tau_max", PARAMETERS["tau_max"].default))
         self.tau_max = tau_max
         self.drives = VirtualDrives(timeout=scenario.drive_timeout, tau_max=tau_max)
-        self.codec = FrameCodec()
+        self.codec = codec or FrameCodec()
         self.rng = np.random.default_rng(int(scenario.noise["seed"]))
         self.disturbance_on = bool(scenario.disturbance["on"])
         self._events = list(scenario.events)
@@ -65,6 +65,7 @@ class SimSide:
         traj = scenario.trajectory
         self.trajectory = make_trajectory(traj["kind"], {k: v for k, v in traj.items() if k != "kind"})
         self._out = self.plant.outputs()
+        self._out_fresh = True  # _out is the plant's outputs now (as step() returned them)
         self._xi = 0.0
 
     def close(self) -> None:
@@ -88,6 +89,7 @@ class SimSide:
             for name, value in ev.set.items():
                 self.plant.set_tunable(name, value)
                 self._scales[name] = value
+                self._out_fresh = False  # outputs are read again after a parameter change
             if ev.disturbance:
                 self.disturbance_on = ev.disturbance == "on"
             kind = "param_change" if ev.set else f"disturbance_{ev.disturbance}"
@@ -95,8 +97,12 @@ class SimSide:
 
     def outgoing(self, k: int) -> StepOut:
         t = self.time(k)
-        self._apply_events(t)
-        o = self._out = self.plant.outputs()
+        if self._events:
+            self._apply_events(t)
+        if not self._out_fresh:
+            self._out = self.plant.outputs()
+            self._out_fresh = True
+        o = self._out
         sv, sw = self.sc.noise["sigma_v"], self.sc.noise["sigma_w"]
         v_m = o.v + (self.rng.normal(0.0, sv) if sv > 0 else 0.0)
         w_m = o.w + (self.rng.normal(0.0, sw) if sw > 0 else 0.0)
@@ -107,11 +113,14 @@ class SimSide:
         fb = self.codec.wheel_feedback(omega_L, omega_R, counter=k, **faults)
         return StepOut(k, t, sync, fb, Pose(t, o.x, o.y, o.psi, o.v, o.w))
 
-    def incoming(self, k: int, frames: list[can.Message]) -> None:
+    def incoming(self, k: int, frames: list[can.Message],
+                 decode: Callable[[can.Message], Decoded | None] | None = None) -> None:
+        """Hand the step's TorqueCommands to the drives; decode: the caller's (decoded once)."""
         t = self.time(k)
+        decode = decode or self.codec.decode
         for msg in frames:
             if msg.arbitration_id == TORQUE_ID:
-                dec = self.codec.decode(msg)
+                dec = decode(msg)
                 if dec is not None:
                     self.drives.on_command(dec, t)
 
@@ -132,4 +141,4 @@ class SimSide:
         p, _, _ = self.trajectory.sample(t)
         self.record("/reference", t, {"t": t, "x_ref": float(p[0]), "y_ref": float(p[1])})
         self.record("/drive/status", t, self.drives.status.as_record(t))
-        self.plant.step(self.dt, tau_L, tau_R, xi_L=xi, xi_R=xi)
+        self._out = self.plant.step(self.dt, tau_L, tau_R, xi_L=xi, xi_R=xi)

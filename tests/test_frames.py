@@ -2,7 +2,7 @@
 import can
 import cantools
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given, settings, strategies as st
 
 from hil.frames import DBC_PATH, FEEDBACK_ID, SYNC_ID, TORQUE_ID, FrameCodec, counter_delta, crc8
 
@@ -89,22 +89,89 @@ def test_unknown_or_short_frame_is_not_decoded():
     assert codec.decode(can.Message(arbitration_id=TORQUE_ID, data=bytes(3))) is None
 
 
-@given(st.sampled_from(["Sync", "TorqueCommand", "WheelFeedback"]), st.data())
-def test_the_fast_layout_equals_cantools_bit_for_bit(name, data):
-    db = cantools.database.load_file(str(DBC_PATH))
-    m = db.get_message_by_name(name)
+reference = FrameCodec(reference=True)
+_DB = cantools.database.load_file(str(DBC_PATH))
+
+
+def _random_values(m, data):
     values = {}
     for sig in m.signals:
         if sig.scale == 1 and sig.offset == 0:
             values[sig.name] = data.draw(st.integers(int(sig.minimum), int(sig.maximum)), sig.name)
-        else:
-            values[sig.name] = data.draw(st.floats(sig.minimum, sig.maximum), sig.name)
-    layout = codec._layouts[m.frame_id]
-    wire = layout.encode(values)
-    assert wire == m.encode(values, strict=False)
-    assert layout.decode(wire) == m.decode(wire, decode_choices=False)
+        else:  # beyond the range too: both saturate at it
+            span = sig.maximum - sig.minimum
+            values[sig.name] = data.draw(st.floats(sig.minimum - span, sig.maximum + span), sig.name)
+    return values
+
+
+@settings(deadline=None)
+@given(st.sampled_from(["Sync", "TorqueCommand", "WheelFeedback"]), st.data())
+def test_the_generated_codec_equals_cantools_bit_for_bit(name, data):
+    m = _DB.get_message_by_name(name)
+    values = _random_values(m, data)
+    clipped = {k: min(max(v, m.get_signal_by_name(k).minimum), m.get_signal_by_name(k).maximum)
+               for k, v in values.items()}
+    fast = codec.encode(m.frame_id, values)
+    assert type(codec.codecs[m.frame_id]).__name__ == "_GeneratedCodec"
+    assert fast == reference.encode(m.frame_id, values)
+    clipped.pop("crc", None)  # the codec sets it
+    plain = m.encode({**clipped, **({"crc": 0} if "crc" in values else {})}, strict=False)
+    if "crc" in values:
+        assert fast[:7] == plain[:7] and fast[7] == crc8(m.frame_id, fast)
+    else:
+        assert fast == plain
+    msg = can.Message(arbitration_id=m.frame_id, data=fast, is_extended_id=False)
+    assert codec.decode(msg) == reference.decode(msg)
     raw = bytes(data.draw(st.binary(min_size=m.length, max_size=m.length), "raw"))
-    assert layout.decode(raw) == m.decode(raw, decode_choices=False)
+    msg = can.Message(arbitration_id=m.frame_id, data=raw, is_extended_id=False)
+    got, want = codec.decode(msg), reference.decode(msg)
+    assert got == want and got.signals == m.decode(raw, decode_choices=False)
+    assert all(type(got.signals[k]) is type(v) for k, v in want.signals.items())  # int stays int
+
+
+# Layouts the project's DBC does not have (yet): the generator reads them from the DBC
+_OTHER_DBC = """VERSION ""
+BU_: A B
+BO_ 273 Other: 8 A
+ SG_ speed : 7|16@0- (0.01,-5) [-300|300] "m/s" B
+ SG_ mode : 23|3@0+ (1,2) [2|9] "" B
+ SG_ temp : 20|13@0+ (0.5,-40) [-40|4055.5] "C" B
+ SG_ step : 39|24@0+ (1,0) [0|16777215] "" B
+ SG_ flag : 63|1@0+ (1,0) [0|1] "" B
+BO_ 274 Little: 6 A
+ SG_ a : 3|11@1- (0.25,1.5) [-250|250] "" B
+ SG_ b : 14|20@1+ (1e-3,0) [0|1048.575] "" B
+ SG_ c : 34|9@1+ (1,-100) [-100|411] "" B
+ SG_ d : 43|5@1- (1,0) [-16|15] "" B
+"""
+
+
+@settings(deadline=None)
+@given(st.sampled_from(["Other", "Little"]), st.data())
+def test_the_generator_follows_any_integer_layout_of_a_dbc(tmp_path_factory, name, data):
+    path = tmp_path_factory.getbasetemp() / "other.dbc"
+    if not path.exists():
+        path.write_text(_OTHER_DBC)
+    db = cantools.database.load_file(str(path))
+    m = db.get_message_by_name(name)
+    from hil.frames import _GeneratedCodec
+
+    gen = _GeneratedCodec(m, with_crc=False)
+    values = _random_values(m, data)
+    clipped = {k: min(max(v, m.get_signal_by_name(k).minimum), m.get_signal_by_name(k).maximum)
+               for k, v in values.items()}
+    assert gen.encode(**values) == m.encode(clipped, strict=False)
+    raw = bytes(data.draw(st.binary(min_size=m.length, max_size=m.length), "raw"))
+    assert gen.decode(raw) == (m.decode(raw, decode_choices=False), True)
+
+
+def test_the_cantools_path_is_selectable(monkeypatch):
+    monkeypatch.setenv("DDMR_HIL_CAN_CODEC", "cantools")
+    c = FrameCodec()
+    assert c.reference and all(type(x).__name__ == "_CantoolsCodec" for x in c.codecs.values())
+    monkeypatch.setenv("DDMR_HIL_CAN_CODEC", "fast")
+    with pytest.raises(ValueError, match="DDMR_HIL_CAN_CODEC"):
+        FrameCodec()
 
 
 def test_an_extended_frame_with_a_dbc_id_is_another_frame():
@@ -116,12 +183,11 @@ def test_an_extended_frame_with_a_dbc_id_is_another_frame():
 
 
 def test_repeated_decodes_follow_the_bytes():
-    # decode shares its result between readers of the same bytes; new bytes decode anew
     codec = FrameCodec()
     a = codec.torque_command(1.0, -1.0, enable=True, counter=3)
     b = codec.torque_command(-2.0, 0.5, enable=False, counter=4)
     first = codec.decode(a)
-    assert codec.decode(can.Message(arbitration_id=TORQUE_ID, data=bytes(a.data), is_extended_id=False)) is first
+    assert codec.decode(can.Message(arbitration_id=TORQUE_ID, data=bytes(a.data), is_extended_id=False)) == first
     got_b = codec.decode(b)
     assert got_b.signals["counter"] == 4 and got_b.signals["enable"] == 0
     assert got_b.signals["tau_L"] == pytest.approx(-2.0, abs=1e-3) and got_b.signals["tau_R"] == pytest.approx(0.5, abs=1e-3)
