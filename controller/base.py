@@ -47,6 +47,9 @@ class Controller(ABC):
             raise SettingsError("trajectory", trajectory, "must have sample(t) -> (p, dp, ddp)")
         self.settings = settings
         self.trajectory = trajectory
+        # the reference as plain float pairs (Trajectory.sample_xy); any other object with
+        # sample(t) -> 2-arrays is read through float() as before
+        self._sample_xy = getattr(trajectory, "sample_xy", None) or self._sample_arrays
         self.dt = float(dt)
         self._configure()
         self.reset()
@@ -60,28 +63,27 @@ class Controller(ABC):
     def step(self, t: float, pose: tuple[float, float, float],
              velocity: tuple[float, float]) -> tuple[float, float]:
         try:
-            x, y, psi = (float(c) for c in pose)
-            v, w = (float(c) for c in velocity)
-            t = float(t)
+            x, y, psi = pose
+            v, w = velocity
+            x, y, psi, v, w, t = float(x), float(y), float(psi), float(v), float(w), float(t)
         except (TypeError, ValueError):
             return self._fault(t)
-        if not _finite(t, x, y, psi, v, w):
+        isfinite = math.isfinite
+        if not (isfinite(t) and isfinite(x) and isfinite(y) and isfinite(psi) and isfinite(v) and isfinite(w)):
             return self._fault(t)
         s = self.settings
-        p, dp, ddp = self.trajectory.sample(t)
-        p0, p1, dp0, dp1 = float(p[0]), float(p[1]), float(dp[0]), float(dp[1])
+        (p0, p1), dp, ddp = self._sample_xy(t)
         x_err = (p0 - x, p1 - y)
-        v_ref = inverse_kinematics(psi, (dp0, dp1), x_err, s.k_x, s.k_y, s.a0)
+        v_ref = inverse_kinematics(psi, dp, x_err, s.k_x, s.k_y, s.a0)
         if s.dvref_method == "model":
-            dv_ref = inverse_kinematics_rate(psi, v, w, (dp0, dp1), (float(ddp[0]), float(ddp[1])),
-                                             x_err, s.k_x, s.k_y, s.a0)
+            dv_ref = inverse_kinematics_rate(psi, v, w, dp, ddp, x_err, s.k_x, s.k_y, s.a0)
         else:
             dv_ref = self._rate.update(v_ref)
         st = self._state
         st.update(t=t, x_ref=p0, y_ref=p1, ex=x_err[0], ey=x_err[1], v_ref=v_ref[0], w_ref=v_ref[1],
                   dv_ref=dv_ref[0], dw_ref=dv_ref[1], e_v=v - v_ref[0], e_w=w - v_ref[1])
         tau = self._inner(v, w, v_ref, dv_ref)
-        if tau is None or not _finite(*tau):
+        if tau is None or not (isfinite(tau[0]) and isfinite(tau[1])):
             st.update(tau_L=0.0, tau_R=0.0, saturated=0.0, fault=1.0)
             return (0.0, 0.0)
         return tau
@@ -118,6 +120,10 @@ class Controller(ABC):
         self._retuned(old, new)
 
     # ------------------------------------------------------------ helpers
+    def _sample_arrays(self, t: float):
+        p, dp, ddp = self.trajectory.sample(t)
+        return (float(p[0]), float(p[1])), (float(dp[0]), float(dp[1])), (float(ddp[0]), float(ddp[1]))
+
     def _fault(self, t: Any) -> tuple[float, float]:
         self._state.update(tau_L=0.0, tau_R=0.0, saturated=0.0, fault=1.0)
         if isinstance(t, (int, float)) and math.isfinite(t):

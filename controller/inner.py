@@ -138,8 +138,13 @@ class AdaptiveSliding(Controller):
     def lyapunov(self, s0: float, s1: float) -> float:
         """V of eq. 5.1 at the current state (nu and estimates before this step's update)."""
         st = self.settings
-        tA = sum((self.K_A_nominal[i][j] - self.K_A_hat[i][j]) ** 2 for i in range(2) for j in range(2))
-        tB = sum((self.K_B_nominal[i][j] - self.K_B_hat[i][j]) ** 2 for i in range(2) for j in range(2))
+        # tr(K~ K~^T), entries in the order 00, 01, 10, 11 (unrolled: the same sums)
+        (a00, a01), (a10, a11) = self.K_A_nominal
+        (h00, h01), (h10, h11) = self.K_A_hat
+        tA = (a00 - h00) ** 2 + (a01 - h01) ** 2 + (a10 - h10) ** 2 + (a11 - h11) ** 2
+        (a00, a01), (a10, a11) = self.K_B_nominal
+        (h00, h01), (h10, h11) = self.K_B_hat
+        tB = (a00 - h00) ** 2 + (a01 - h01) ** 2 + (a10 - h10) ** 2 + (a11 - h11) ** 2
         V = st.k2 * math.hypot(s0, s1) + tA / (2.0 * st.b_A) + tB / (2.0 * st.b_B)
         if self.super_twisting:
             V += 0.5 * (self.nu[0] ** 2 + self.nu[1] ** 2)

@@ -111,6 +111,12 @@ class Settings(Mapping[str, Any]):
     def __init__(self, schema: "Schema", values: dict[str, Any]):
         object.__setattr__(self, "_schema", schema)
         object.__setattr__(self, "_values", dict(values))
+        # s.k1 is read many times a control step: each value is also a plain instance
+        # attribute (no __getattr__ call), except names the class itself has (keys, get...)
+        d = self.__dict__
+        for k, v in values.items():
+            if isinstance(k, str) and not hasattr(Settings, k) and k not in d:
+                d[k] = v
 
     def __getitem__(self, key: str) -> Any:
         return self._values[key]

@@ -5,6 +5,11 @@ velocity and acceleration as 2-arrays, built from validated parameters by
 :func:`make_trajectory`. A new trajectory is one class with a ``schema`` and
 a ``@register``; nothing else changes.
 
+The control step reads ``sample_xy(t)``: the same numbers as plain float pairs
+(a 2-array costs ~10x its two floats to build and read). The built-in
+trajectories compute the pairs and ``sample`` wraps them in arrays; a
+trajectory that only defines ``sample`` gets ``sample_xy`` from it.
+
 Sizes are not given by the paper; the defaults are the project's
 (model-notes, section 6): a circle of radius 2 m at 0.15 rad/s about the
 origin, started from (2.2, -0.2) heading +y (:data:`DEFAULT_START_POSE`).
@@ -24,6 +29,8 @@ from .settings import POINTS, Param, Schema, Settings
 DEFAULT_START_POSE = (2.2, -0.2, math.pi / 2)
 
 Sample = tuple[np.ndarray, np.ndarray, np.ndarray]
+Pair = tuple[float, float]
+PairSample = tuple[Pair, Pair, Pair]
 
 
 class Trajectory(ABC):
@@ -33,9 +40,17 @@ class Trajectory(ABC):
     def __init__(self, settings: Settings):
         self.settings = settings
 
-    @abstractmethod
     def sample(self, t: float) -> Sample:
         """(p, dp/dt, d^2p/dt^2) at time t, each a 2-array."""
+        p, dp, ddp = self.sample_xy(t)
+        return np.array(p), np.array(dp), np.array(ddp)
+
+    def sample_xy(self, t: float) -> PairSample:
+        """What ``sample`` gives, as (x, y) pairs of Python floats."""
+        if type(self).sample is Trajectory.sample:
+            raise NotImplementedError(f"{type(self).__name__} defines neither sample nor sample_xy")
+        p, dp, ddp = self.sample(t)
+        return (float(p[0]), float(p[1])), (float(dp[0]), float(dp[1])), (float(ddp[0]), float(ddp[1]))
 
 
 TRAJECTORIES: dict[str, type[Trajectory]] = {}
@@ -55,15 +70,11 @@ def make_trajectory(name: str, params: Mapping[str, Any] | None = None) -> Traje
     return cls(cls.schema.parse(params))
 
 
-def _arr(a: float, b: float) -> np.ndarray:
-    return np.array((a, b))
-
-
-def _circle(cx: float, cy: float, radius: float, theta: float, omega: float) -> Sample:
+def _circle(cx: float, cy: float, radius: float, theta: float, omega: float) -> PairSample:
     c, s = math.cos(theta), math.sin(theta)
-    return (_arr(cx + radius * c, cy + radius * s),
-            _arr(-radius * omega * s, radius * omega * c),
-            _arr(-radius * omega**2 * c, -radius * omega**2 * s))
+    return ((cx + radius * c, cy + radius * s),
+            (-radius * omega * s, radius * omega * c),
+            (-radius * omega**2 * c, -radius * omega**2 * s))
 
 
 _CENTER = (Param("center_x", float, 0.0, "centre x", "m"), Param("center_y", float, 0.0, "centre y", "m"))
@@ -80,7 +91,7 @@ class Circle(Trajectory):
         Param("phase", float, 0.0, "angle at t = 0", "rad"),
     ))
 
-    def sample(self, t: float) -> Sample:
+    def sample_xy(self, t: float) -> PairSample:
         s = self.settings
         return _circle(s.center_x, s.center_y, s.radius, s.omega * t + s.phase, s.omega)
 
@@ -107,7 +118,7 @@ class Concentric(Trajectory):
         Param("phase", float, 0.0, "angle at t = 0", "rad"),
     ))
 
-    def sample(self, t: float) -> Sample:
+    def sample_xy(self, t: float) -> PairSample:
         s = self.settings
         T = s.switch_period
         k = math.floor(t / T) if t > 0 else 0
@@ -131,11 +142,11 @@ class Line(Trajectory):
         Param("speed", float, 0.3, "speed along the line", "m/s", lo=0.0),
     ))
 
-    def sample(self, t: float) -> Sample:
+    def sample_xy(self, t: float) -> PairSample:
         s = self.settings
         ux, uy = math.cos(s.heading), math.sin(s.heading)
-        return (_arr(s.x0 + s.speed * t * ux, s.y0 + s.speed * t * uy),
-                _arr(s.speed * ux, s.speed * uy), _arr(0.0, 0.0))
+        return ((s.x0 + s.speed * t * ux, s.y0 + s.speed * t * uy),
+                (s.speed * ux, s.speed * uy), (0.0, 0.0))
 
 
 @register
@@ -149,13 +160,13 @@ class Figure8(Trajectory):
         Param("omega", float, 0.1, "rate (one loop of the 8 takes 2 pi / omega)", "rad/s"),
     ))
 
-    def sample(self, t: float) -> Sample:
+    def sample_xy(self, t: float) -> PairSample:
         s = self.settings
         w, A, B = s.omega, s.amplitude_x, s.amplitude_y
         a1, a2 = w * t, 2.0 * w * t
-        return (_arr(s.center_x + A * math.sin(a1), s.center_y + 0.5 * B * math.sin(a2)),
-                _arr(A * w * math.cos(a1), B * w * math.cos(a2)),
-                _arr(-A * w * w * math.sin(a1), -2.0 * B * w * w * math.sin(a2)))
+        return ((s.center_x + A * math.sin(a1), s.center_y + 0.5 * B * math.sin(a2)),
+                (A * w * math.cos(a1), B * w * math.cos(a2)),
+                (-A * w * w * math.sin(a1), -2.0 * B * w * w * math.sin(a2)))
 
 
 @register
@@ -191,14 +202,15 @@ class Waypoints(Trajectory):
             self._cum.append(self._cum[-1] + seg)
         self.length = self._cum[-1]
 
-    def sample(self, t: float) -> Sample:
+    def sample_xy(self, t: float) -> PairSample:
         s = self.settings
         dist = s.speed * max(t, 0.0)
         moving = t >= 0.0
         if s.loop:
             dist = math.fmod(dist, self.length)
         elif dist >= self.length:
-            return _arr(*self._pts[-1]), _arr(0.0, 0.0), _arr(0.0, 0.0)
+            last = self._pts[-1]
+            return (float(last[0]), float(last[1])), (0.0, 0.0), (0.0, 0.0)
         i = 0
         while i < len(self._lengths) - 1 and dist >= self._cum[i + 1]:
             i += 1
@@ -206,5 +218,5 @@ class Waypoints(Trajectory):
         frac = (dist - self._cum[i]) / self._lengths[i]
         ux, uy = (b[0] - a[0]) / self._lengths[i], (b[1] - a[1]) / self._lengths[i]
         v = s.speed if moving else 0.0
-        return (_arr(a[0] + frac * (b[0] - a[0]), a[1] + frac * (b[1] - a[1])),
-                _arr(v * ux, v * uy), _arr(0.0, 0.0))
+        return ((a[0] + frac * (b[0] - a[0]), a[1] + frac * (b[1] - a[1])),
+                (v * ux, v * uy), (0.0, 0.0))

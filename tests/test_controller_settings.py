@@ -129,3 +129,18 @@ def test_live_tuning():
     p = make_controller("pi", {}, CIRCLE, 0.01)
     assert set(p.tunable) >= {"kp_v", "ki_v", "kp_w", "ki_w"}
     assert math.isfinite(p.get_param("anti_windup"))
+
+
+def test_attribute_reads_are_the_values_and_do_not_hide_the_mapping():
+    from controller.settings import Param, Schema
+
+    sch = Schema("t", (Param("k1", float, 1.5, "gain"), Param("keys", float, 2.0, "a name the class has")))
+    s = sch.parse({})
+    assert s.k1 == 1.5 and "k1" in vars(s)  # a plain attribute: no __getattr__ call per read
+    assert callable(s.keys) and s["keys"] == 2.0  # Mapping's method stays the method
+    t = s.replace(k1=3.0)
+    assert t.k1 == 3.0 and s.k1 == 1.5
+    with pytest.raises(AttributeError):
+        s.k1 = 2.0
+    with pytest.raises(AttributeError):
+        s.nope

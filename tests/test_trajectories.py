@@ -97,3 +97,48 @@ def test_bad_names_and_params_raise_naming_them(name, params, key):
         make_trajectory(name, params)
     assert ei.value.key == key
     assert repr(key) in str(ei.value)
+
+
+# --- the float path of the control step (sample_xy) against the arrays and numpy's formula
+@pytest.mark.parametrize("name", sorted(PARAMS))
+def test_sample_xy_is_sample_as_floats_bit_for_bit(name):
+    traj = make_trajectory(name, PARAMS[name])
+    rnd = np.random.default_rng(3)
+    for t in np.concatenate(([0.0, -1.0, 40.0, 1e4], rnd.uniform(-5, 200, 300))):
+        arrays, pairs = traj.sample(float(t)), traj.sample_xy(float(t))
+        for a, p in zip(arrays, pairs):
+            assert isinstance(a, np.ndarray) and a.shape == (2,)
+            assert all(type(x) is float for x in p)
+            assert a[0] == p[0] and a[1] == p[1]
+
+
+def test_circle_pairs_against_the_numpy_formula():
+    s = {"center_x": 0.4, "center_y": -1.2, "radius": 1.7, "omega": -0.23, "phase": 0.9}
+    traj = make_trajectory("circle", s)
+    c, R, w = np.array([s["center_x"], s["center_y"]]), s["radius"], s["omega"]
+    for t in np.random.default_rng(4).uniform(0, 500, 500):
+        th = w * t + s["phase"]
+        u = np.array([np.cos(th), np.sin(th)])
+        want = (c + R * u, R * w * np.array([-u[1], u[0]]), -R * w**2 * u)
+        for got, ref in zip(traj.sample_xy(float(t)), want):
+            np.testing.assert_allclose(got, ref, rtol=1e-15, atol=1e-15 * (abs(R) + 1))
+
+
+def test_a_trajectory_with_only_sample_feeds_the_controller_the_same():
+    from controller import make_controller
+    from controller.trajectories import Trajectory
+
+    class ArraysOnly(Trajectory):  # a user's trajectory written against the array interface
+        def __init__(self, inner):
+            self.inner = inner
+
+        def sample(self, t):
+            return self.inner.sample(t)
+
+    ref = make_trajectory("figure8", {})
+    a = make_controller("fo-sta-ac", {}, ref, 0.01)
+    b = make_controller("fo-sta-ac", {}, ArraysOnly(ref), 0.01)
+    for k in range(300):
+        pose, vel = (0.1 * math.sin(k / 30), 0.05 * k / 300, 0.3), (0.2, 0.05)
+        assert a.step(k * 0.01, pose, vel) == b.step(k * 0.01, pose, vel)
+    assert a.state() == b.state()
