@@ -263,3 +263,117 @@ def test_remote_url_allowed_only_explicitly():
     assert check_url("udpout:10.0.0.5:14550", allow_remote=True) == ("udpout", "10.0.0.5", 14550)
     assert check_url("udpin:127.0.0.1:0") == ("udpin", "127.0.0.1", 0)
     assert check_url("tcp:localhost:5760") == ("tcp", "localhost", 5760)
+
+
+# ---- the struct path (hil.mavlink.wire) against pymavlink, byte for byte ----------------
+from hil.mavlink.pose_link import ODOMETRY_WIRE, PoseCodec, pack_pose, unpack_pose  # noqa: E402
+from hil.mavlink.wire import MessageWire, x25crc  # noqa: E402
+
+_finite = st.floats(-1e6, 1e6, allow_nan=False)
+
+
+@settings(deadline=None, max_examples=300)
+@given(st.floats(0, 1e7), _finite, _finite, st.floats(-50, 50), _finite, _finite,
+       st.integers(0, 255), st.integers(1, 255), st.integers(0, 255))
+def test_struct_pose_frame_is_pymavlinks_bytes(t, x, y, psi, v, w, seq, sysid, compid):
+    mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    mav.seq = seq
+    want = pose_message(mav, t, x, y, psi, v, w).pack(mav)
+    got = pack_pose(seq, sysid, compid, t, x, y, psi, v, w)
+    assert got == want
+    # both decoders give the same pose, bit for bit, and the same ids
+    ids, pose = unpack_pose(got)
+    ref = decode_pose(mavlink2.MAVLink(None).decode(bytearray(want)))
+    assert ids == (seq, sysid, compid)
+    assert [v.hex() if isinstance(v, float) else v for v in pose] == \
+           [v.hex() if isinstance(v, float) else v for v in ref]
+
+
+@settings(deadline=None, max_examples=300)
+@given(st.data())
+def test_struct_framing_truncates_and_restores_trailing_zeros_as_pymavlink(data):
+    # any ODOMETRY field values, zeros at the end included (MAVLink 2 cuts them off the payload)
+    cls = mavlink2.MAVLink_odometry_message
+    fmt = cls.unpacker.format
+    codes = [c for c in fmt.lstrip("<").replace("4f", "ffff").replace("21f", "f" * 21)]
+    zero_tail = data.draw(st.integers(0, len(codes)), "zero tail")
+    values = []
+    for i, c in enumerate(codes):
+        if i >= len(codes) - zero_tail:
+            values.append(0)
+        elif c == "Q":
+            values.append(data.draw(st.integers(0, 2**64 - 1)))
+        elif c == "f":
+            values.append(data.draw(st.floats(width=32)))
+        elif c == "B":
+            values.append(data.draw(st.integers(0, 255)))
+        else:
+            values.append(data.draw(st.integers(-128, 127)))
+    seq, sysid, compid = (data.draw(st.integers(0, 255)) for _ in range(3))
+    mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    mav.seq = seq
+    names = cls.ordered_fieldnames
+    kw, i = {}, 0
+    for name, n in zip(names, cls.array_lengths):
+        kw[name] = values[i:i + n] if n else values[i]
+        i += n or 1
+    want = cls(**{k: kw[k] for k in cls.fieldnames}).pack(mav)
+    got = ODOMETRY_WIRE.pack(seq, sysid, compid, *values)
+    assert got == want
+    ids, fields = ODOMETRY_WIRE.unpack(got)
+    ref = mavlink2.MAVLink(None).decode(bytearray(want))
+    flat = []
+    for name, n in zip(names, cls.array_lengths):
+        flat += list(getattr(ref, name)) if n else [getattr(ref, name)]
+    assert ids == (seq, sysid, compid)
+    assert struct_bytes(fields) == struct_bytes(flat)
+
+
+def struct_bytes(values):
+    return ODOMETRY_WIRE.payload.pack(*values)
+
+
+def test_struct_decode_leaves_everything_else_to_pymavlink():
+    buf = bytearray(pack_pose(3, 1, 197, 1.0, 0.5, 0.25, 0.1, 0.2, 0.3))
+    assert unpack_pose(bytes(buf)) is not None
+    bad = bytearray(buf)
+    bad[20] ^= 0x04
+    assert unpack_pose(bytes(bad)) is None  # CRC
+    assert unpack_pose(bytes(buf[:-1])) is None  # length
+    mav = mavlink2.MAVLink(None, 1, 1)
+    assert unpack_pose(mav.heartbeat_encode(0, 0, 0, 0, 0).pack(mav)) is None  # another message
+    signed = mavlink2.MAVLink(None, 1, 197)
+    signed.signing.secret_key = bytes(range(32))
+    signed.signing.sign_outgoing = True
+    frame = encode_pose(signed, 1.0, 0.5, 0.25, 0.1, 0.2, 0.3)  # signed: pymavlink packs it
+    assert frame[2] & 0x01 and unpack_pose(frame) is None
+    assert PoseCodec().decode(pack_pose(0, 1, 197, 2.0, 1, 2, 3, 4, 5)).t == 2.0
+
+
+def test_x25_crc_is_pymavlinks():
+    from pymavlink.generator.mavcrc import x25crc_slow
+
+    rnd = np.random.default_rng(7)
+    for n in (0, 1, 7, 240, 281):
+        d = bytes(rnd.integers(0, 256, n, dtype=np.uint8))
+        assert x25crc(d) == x25crc_slow(d).crc
+
+
+def test_pymavlink_path_is_selectable(monkeypatch, link):
+    tx, rx = link
+    tx.send(0.5, 1.0, 2.0, 0.3, 0.1, 0.2)
+    fast = rx.recv(timeout=2.0)
+    monkeypatch.setenv("DDMR_HIL_MAVLINK_CODEC", "pymavlink")
+    rx2 = PoseReceiver("udpin:127.0.0.1:0")
+    tx2 = PoseSender(f"udpout:127.0.0.1:{rx2.local_address[1]}")
+    try:
+        assert not rx2._fast and not tx2._struct
+        tx2.send(0.5, 1.0, 2.0, 0.3, 0.1, 0.2)
+        assert rx2.recv(timeout=2.0) == fast
+        assert rx2.last_message.get_type() == "ODOMETRY" and rx.last_message.get_type() == "ODOMETRY"
+    finally:
+        tx2.close()
+        rx2.close()
+    monkeypatch.setenv("DDMR_HIL_MAVLINK_CODEC", "cython")
+    with pytest.raises(ValueError, match="DDMR_HIL_MAVLINK_CODEC"):
+        PoseCodec()

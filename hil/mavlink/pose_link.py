@@ -45,12 +45,19 @@ import time
 from typing import Any, NamedTuple
 
 from .transport import MavlinkEndpoint, check_finite, mavlink2
+from .wire import MessageWire, struct_codec_enabled
 
 __all__ = ["PoseSample", "encode_pose", "decode_pose", "pose_message", "wrap_angle",
            "PoseSender", "PoseReceiver"]
 
 _NAN21 = [math.nan] + [0.0] * 20
 POSE_RECEIVE_BUFFER = 4 << 20  # bytes asked for the pose socket's receive buffer
+# ODOMETRY framed with struct (hil.mavlink.wire), byte-identical to pymavlink's; pymavlink
+# frames it when signing is on, and DDMR_HIL_MAVLINK_CODEC=pymavlink forces its path
+ODOMETRY_WIRE = MessageWire(mavlink2.MAVLink_odometry_message)
+_FRAME_LOCAL_NED, _FRAME_BODY_FRD = mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD
+_MOCAP = mavlink2.MAV_ESTIMATOR_TYPE_MOCAP
+_NAN20 = (0.0,) * 20
 
 
 class PoseSample(NamedTuple):
@@ -69,18 +76,51 @@ def wrap_angle(a: float) -> float:
     return r + 2.0 * math.pi if r <= -math.pi else r
 
 
-def pose_message(mav: mavlink2.MAVLink, t: float, x: float, y: float, psi: float,
-                 v: float, w: float) -> Any:
-    """The ODOMETRY message for a pose (not packed). See the module doc for the mapping."""
+def _checked(t: float, x: float, y: float, psi: float, v: float, w: float):
+    """(time_usec, x, y, q, v, w) of a pose: validated, yaw and quaternion of the mapping."""
     t = check_finite("t", t)
     if t < 0:
         raise ValueError(f"t must be >= 0 (sim time), got {t!r}")
-    x, y, psi, v, w = (check_finite(n, val) for n, val in
-                       (("x", x), ("y", y), ("psi", psi), ("v", v), ("w", w)))
+    x, y, psi, v, w = (check_finite("x", x), check_finite("y", y), check_finite("psi", psi),
+                       check_finite("v", v), check_finite("w", w))
     yaw = wrap_angle(math.pi / 2 - psi)
-    q = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+    return round(t * 1e6), x, y, [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)], v, w
+
+
+def pack_pose(seq: int, sysid: int, compid: int, t: float, x: float, y: float, psi: float,
+              v: float, w: float) -> bytes:
+    """The unsigned ODOMETRY frame of a pose with struct: the bytes pymavlink packs."""
+    time_usec, x, y, q, v, w = _checked(t, x, y, psi, v, w)
+    # wire order: time_usec, x, y, z, q[4], vx, vy, vz, rollspeed, pitchspeed, yawspeed,
+    # pose_covariance[21], velocity_covariance[21], frame_id, child_frame_id, reset_counter,
+    # estimator_type, quality (see the module doc for the mapping)
+    return ODOMETRY_WIRE.pack(seq, sysid, compid, time_usec, y, x, 0.0, q[0], q[1], q[2], q[3],
+                              v, 0.0, 0.0, 0.0, 0.0, -w, math.nan, *_NAN20, math.nan, *_NAN20,
+                              _FRAME_LOCAL_NED, _FRAME_BODY_FRD, 0, _MOCAP, 100)
+
+
+def unpack_pose(buf: bytes) -> tuple[tuple[int, int, int], PoseSample] | None:
+    """((seq, sysid, compid), pose) of an unsigned ODOMETRY frame with struct, or None for
+    anything else (another message, signed, bad CRC): then pymavlink decodes it.
+    Raises ValueError, as decode_pose does, for an ODOMETRY in other frames."""
+    got = ODOMETRY_WIRE.unpack(buf)
+    if got is None:
+        return None
+    return got[0], _pose_of_fields(got[1])
+
+
+def _pose_of_fields(f: tuple) -> PoseSample:
+    # f in wire order: time_usec, x, y, z, q0..q3, vx, vy, vz, roll, pitch, yawspeed,
+    # 42 covariances, frame_id, child_frame_id, reset_counter, estimator_type, quality
+    return _pose_of(f[0], f[56], f[57], f[4], f[5], f[6], f[7], f[1], f[2], f[8], f[13])
+
+
+def pose_message(mav: mavlink2.MAVLink, t: float, x: float, y: float, psi: float,
+                 v: float, w: float) -> Any:
+    """The ODOMETRY message for a pose (not packed). See the module doc for the mapping."""
+    time_usec, x, y, q, v, w = _checked(t, x, y, psi, v, w)
     return mav.odometry_encode(
-        time_usec=round(t * 1e6),
+        time_usec=time_usec,
         frame_id=mavlink2.MAV_FRAME_LOCAL_NED,
         child_frame_id=mavlink2.MAV_FRAME_BODY_FRD,
         x=y, y=x, z=0.0, q=q,
@@ -96,7 +136,10 @@ def encode_pose(mav: mavlink2.MAVLink, t: float, x: float, y: float, psi: float,
 
     Advances ``mav.seq`` as ``MAVLink.send`` does.
     """
-    buf = pose_message(mav, t, x, y, psi, v, w).pack(mav)
+    if not mav.signing.sign_outgoing and struct_codec_enabled():
+        buf = pack_pose(mav.seq, mav.srcSystem, mav.srcComponent, t, x, y, psi, v, w)
+    else:
+        buf = pose_message(mav, t, x, y, psi, v, w).pack(mav)
     mav.seq = (mav.seq + 1) % 256
     return buf
 
@@ -109,17 +152,24 @@ def decode_pose(msg: Any) -> PoseSample:
     kind = msg.get_type() if hasattr(msg, "get_type") else type(msg).__name__
     if kind != "ODOMETRY":
         raise ValueError(f"decode_pose needs an ODOMETRY message, got {kind}")
-    if msg.frame_id != mavlink2.MAV_FRAME_LOCAL_NED:
-        raise ValueError(f"ODOMETRY frame_id must be MAV_FRAME_LOCAL_NED "
-                         f"({mavlink2.MAV_FRAME_LOCAL_NED}), got {msg.frame_id}")
-    if msg.child_frame_id != mavlink2.MAV_FRAME_BODY_FRD:
-        raise ValueError(f"ODOMETRY child_frame_id must be MAV_FRAME_BODY_FRD "
-                         f"({mavlink2.MAV_FRAME_BODY_FRD}), got {msg.child_frame_id}")
     q0, q1, q2, q3 = msg.q
+    return _pose_of(msg.time_usec, msg.frame_id, msg.child_frame_id, q0, q1, q2, q3, msg.x, msg.y, msg.vx,
+                    msg.yawspeed)
+
+
+def _pose_of(time_usec: int, frame_id: int, child_frame_id: int, q0: float, q1: float, q2: float, q3: float,
+             nx: float, ey: float, vx: float, yawspeed: float) -> PoseSample:
+    """The pose of ODOMETRY fields (both decoders: pymavlink's message, struct's tuple)."""
+    if frame_id != _FRAME_LOCAL_NED:
+        raise ValueError(f"ODOMETRY frame_id must be MAV_FRAME_LOCAL_NED "
+                         f"({_FRAME_LOCAL_NED}), got {frame_id}")
+    if child_frame_id != _FRAME_BODY_FRD:
+        raise ValueError(f"ODOMETRY child_frame_id must be MAV_FRAME_BODY_FRD "
+                         f"({_FRAME_BODY_FRD}), got {child_frame_id}")
     # Full ZYX yaw of the quaternion, so a source with small roll/pitch still decodes.
     yaw = math.atan2(2.0 * (q0 * q3 + q1 * q2), 1.0 - 2.0 * (q2 * q2 + q3 * q3))
-    return PoseSample(t=msg.time_usec / 1e6, x=float(msg.y), y=float(msg.x),
-                      psi=wrap_angle(math.pi / 2 - yaw), v=float(msg.vx), w=-float(msg.yawspeed))
+    return PoseSample(t=time_usec / 1e6, x=float(ey), y=float(nx),
+                      psi=wrap_angle(math.pi / 2 - yaw), v=float(vx), w=-float(yawspeed))
 
 
 class PoseSender:
@@ -134,10 +184,17 @@ class PoseSender:
                  allow_remote: bool = False, signing_key: bytes | None = None) -> None:
         self._ep = MavlinkEndpoint(url, sysid=sysid, compid=compid, allow_remote=allow_remote,
                                    signing_key=signing_key)
+        self._struct = struct_codec_enabled()
 
     def send(self, t: float, x: float, y: float, psi: float, v: float, w: float) -> bytes:
         """Send the pose for sim time t; return the frame's bytes."""
-        return self._ep._send(pose_message(self._ep.mav, t, x, y, psi, v, w))
+        ep = self._ep
+        if ep.signing_enabled or ep._hooks or not self._struct:
+            return ep._send(pose_message(ep.mav, t, x, y, psi, v, w))
+        mav = ep.mav
+        buf = pack_pose(mav.seq, mav.srcSystem, mav.srcComponent, t, x, y, psi, v, w)
+        ep._write_raw(buf, "ODOMETRY")
+        return buf
 
     @property
     def endpoint(self) -> MavlinkEndpoint:
@@ -188,7 +245,21 @@ class PoseReceiver:
         self._last_seq: dict[tuple[int, int], int] = {}
         self.lost = 0
         self.poses_received = 0
-        self.last_message: Any = None
+        self._last_message: Any = None
+        self._last_raw: bytes | None = None  # the newest pose frame taken by the struct path
+        # the struct path: unsigned UDP datagrams, read without pymavlink (and without its
+        # EAGAIN exception per empty read); anything it does not frame goes to pymavlink
+        self._fast = (self._ep.scheme.startswith("udp") and not self._ep.signing_enabled and sock is not None
+                      and struct_codec_enabled())
+        self._sock = sock
+
+    @property
+    def last_message(self) -> Any:
+        """The newest ODOMETRY received, as a pymavlink message."""
+        if self._last_raw is not None:
+            self._last_message = self._ep.mav.decode(bytearray(self._last_raw))
+            self._last_raw = None
+        return self._last_message
 
     @property
     def local_address(self) -> tuple[str, int] | None:
@@ -234,6 +305,9 @@ class PoseReceiver:
             self._ep._wait_readable(remaining)
 
     def _pump(self) -> None:
+        if self._fast and not self._ep._hooks:
+            self._pump_struct()
+            return
         for m in self._ep._drain():
             if m.get_type() != "ODOMETRY":
                 continue
@@ -252,8 +326,40 @@ class PoseReceiver:
                 self._ep.messages_rejected["pose_frame"] += 1
                 continue
             self.poses_received += 1
-            self.last_message = m
+            self._last_message, self._last_raw = m, None
             self._queue.append(pose)
+
+    def _pump_struct(self) -> None:
+        ep = self._ep
+        for data in ep._read_datagrams():
+            got = ODOMETRY_WIRE.unpack(data)
+            if got is None:  # not an unsigned ODOMETRY: pymavlink decodes, counts and says what
+                for m in ep._decode_all(data):
+                    ep._count_rx(m)
+                    if m.get_type() == "ODOMETRY":
+                        self._take(m, (m.get_srcSystem(), m.get_srcComponent()), m.get_seq(), None, None)
+                continue
+            (seq, sysid, compid), fields = got
+            ep.messages_received["ODOMETRY"] += 1
+            self._take(None, (sysid, compid), seq, fields, data)
+
+    def _take(self, m: Any, src: tuple[int, int], seq: int, fields: tuple | None, raw: bytes | None) -> None:
+        """One ODOMETRY received (m: pymavlink's message, or its fields and raw from struct)."""
+        if self._from_sysid is not None and src[0] != self._from_sysid:
+            return
+        if src in self._last_seq:
+            gap = (seq - self._last_seq[src] - 1) % 256
+            if gap < 128:  # a larger "gap" is a duplicate or reordered frame, not a loss
+                self.lost += gap
+        self._last_seq[src] = seq
+        try:
+            pose = decode_pose(m) if fields is None else _pose_of_fields(fields)
+        except ValueError:
+            self._ep.messages_rejected["pose_frame"] += 1
+            return
+        self.poses_received += 1
+        self._last_message, self._last_raw = m, raw
+        self._queue.append(pose)
 
     def close(self) -> None:
         self._ep.close()
@@ -275,11 +381,21 @@ class PoseCodec:
     def __init__(self, sysid: int = 1, compid: int = mavlink2.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY):
         self._tx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._rx = mavlink2.MAVLink(None)
+        self._struct = struct_codec_enabled()
 
     def encode(self, t: float, x: float, y: float, psi: float, v: float, w: float) -> bytes:
+        if self._struct:
+            mav = self._tx
+            buf = pack_pose(mav.seq, mav.srcSystem, mav.srcComponent, t, x, y, psi, v, w)
+            mav.seq = (mav.seq + 1) % 256
+            return buf
         return encode_pose(self._tx, t, x, y, psi, v, w)
 
     def decode(self, buf: bytes) -> PoseSample:
+        if self._struct:
+            got = unpack_pose(buf)
+            if got is not None:
+                return got[1]
         # one whole frame: MAVLink.decode unpacks it (CRC checked) without the byte-wise parser
         return decode_pose(self._rx.decode(bytearray(buf)))
 

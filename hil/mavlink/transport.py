@@ -19,6 +19,7 @@ import math
 import os
 import select
 import threading
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
@@ -140,6 +141,7 @@ class MavlinkEndpoint:
         self._hooks: list[Callable[[MessageEvent], None]] = []
         self._lock = threading.RLock()
         self._closed = False
+        self._poller: Any = None
         self._conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
         # Force the MAVLink 2 "common" codec: mavutil's own choice depends on
         # global state (MAVLINK20 at import, set_dialect calls by others).
@@ -203,6 +205,49 @@ class MavlinkEndpoint:
         self.messages_sent[name] += 1
         if self._hooks:
             self._emit("tx", msg, buf)
+
+    def _write_raw(self, buf: bytes, name: str) -> None:
+        """Write a frame the caller packed for this endpoint's ids and current sequence
+        (unsigned: the struct path), advance the sequence, count it. No hooks are called:
+        callers take this path only when there are none."""
+        with self._lock:
+            self._check_open()
+            self._conn.mav.seq = (self._conn.mav.seq + 1) % 256
+            self._conn.write(buf)
+            self.messages_sent[name] += 1
+
+    def _read_datagrams(self) -> list[bytes]:
+        """Every datagram queued on a UDP endpoint now, not decoded: a poll says whether one
+        is there, so an empty socket costs no EAGAIN exception (pymavlink's recv raises and
+        catches one per empty read). The sender bookkeeping is mavudp.recv's."""
+        out: list[bytes] = []
+        with self._lock:
+            self._check_open()
+            conn = self._conn
+            if self._poller is None:
+                self._poller = select.poll()
+                self._poller.register(conn.port.fileno(), select.POLLIN)
+            poll, recvfrom = self._poller.poll, conn.port.recvfrom
+            while poll(0):
+                try:
+                    data, addr = recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+                except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+                    break
+                if conn.udp_server:
+                    conn.clients.add(addr)
+                    conn.clients_last_alive[addr] = time.time()
+                elif conn.broadcast:
+                    conn.last_address = addr
+                out.append(data)
+        return out
+
+    def _decode_all(self, data: bytes) -> list[Any]:
+        """The messages of one datagram, through pymavlink (as _drain decodes them)."""
+        with self._lock:
+            msgs = self._decode_datagram(data) if self.scheme.startswith("udp") else None
+            if msgs is None:
+                msgs = self._conn.mav.parse_buffer(data) or []
+            return msgs
 
     def _drain(self) -> list[Any]:
         """Read every datagram/byte chunk available now; return decoded messages."""
