@@ -53,6 +53,70 @@ START_TIMEOUT_S = 60.0  # wall s a controller may take to come up (or, external,
 FIRST_STEP_RESEND_S = 0.5
 
 
+CPU_ENV = "DDMR_HIL_CPU"  # lockstep CPU pinning: "auto" (default), "off", or a CPU number
+
+
+def _current_cpu() -> int | None:
+    """The CPU this process last ran on (/proc/self/stat field 39), or None."""
+    try:
+        stat = Path("/proc/self/stat").read_text()
+        return int(stat.rsplit(")", 1)[1].split()[36])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def choose_cpu(setting: str | int | None) -> int | None:
+    """The one CPU a lockstep run's processes share, or None for no pinning.
+
+    In lockstep the sim side, the controller process and the bus broker run one after
+    another; on one CPU a hand-over is a wake-up on the same core (a socketpair round trip
+    ~4 us here) instead of a cross-core one (~120 us). setting: None (the DDMR_HIL_CPU
+    variable, default "auto"), "auto" (the CPU this process runs on now, so parallel runs
+    of a pool spread as the scheduler placed them), "off" / "none", or a CPU number.
+    """
+    if setting is None:
+        setting = os.environ.get(CPU_ENV, "auto") or "auto"
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    text = str(setting).strip().lower()
+    if text in ("off", "none", "no", "false"):
+        return None
+    allowed = sorted(os.sched_getaffinity(0))
+    if text == "auto":
+        cpu = _current_cpu()
+        return cpu if cpu in allowed else allowed[os.getpid() % len(allowed)]
+    try:
+        cpu = int(text)
+    except ValueError:
+        raise ValueError(f"{CPU_ENV}={setting!r}: must be auto, off or a CPU number") from None
+    if cpu not in allowed:
+        raise ValueError(f"{CPU_ENV}={setting!r}: CPU {cpu} is not one this process may use "
+                         f"({', '.join(map(str, allowed))})")
+    return cpu
+
+
+class _Pinned:
+    """This process on one CPU while a run starts its children (they inherit the mask) and
+    steps; the previous mask back at the end (a sweep or test process runs on)."""
+
+    def __init__(self, cpu: int | None):
+        self.cpu = cpu
+        self._before = os.sched_getaffinity(0) if cpu is not None else None
+        if cpu is not None:
+            os.sched_setaffinity(0, {cpu})
+
+    def describe(self) -> str:
+        return "off" if self.cpu is None else str(self.cpu)
+
+    def restore(self) -> None:
+        if self._before is not None:
+            try:
+                os.sched_setaffinity(0, self._before)
+            except OSError:
+                pass
+            self._before = None
+
+
 class RunError(RuntimeError):
     """A run that could not finish: says what happened and at what sim time."""
 
@@ -434,11 +498,15 @@ class ProcessTransport:
 
 def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_process: bool = False,
                  gcs: str | None = None, record: bool = True, progress: bool = False,
-                 report: bool = False, mode: str | None = None, external_pose_url: str | None = None) -> RunResult:
+                 report: bool = False, mode: str | None = None, external_pose_url: str | None = None,
+                 cpu: str | int | None = None) -> RunResult:
     """Run one scenario; writes out_dir/run.mcap (and report.html with report=True).
 
     external_pose_url: drive a controller started elsewhere (``ddmr-hil plant``) on the
     scenario's bus instead of spawning one; the pose is sent to that MAVLink URL.
+    cpu: a lockstep run with a controller process puts this process, the bus broker and
+    the controller process on one CPU (see choose_cpu; None: the DDMR_HIL_CPU variable,
+    default auto; "off": no pinning); recorded in the run metadata as cpu_affinity.
     """
     from logs.recorder import Recorder
 
@@ -463,6 +531,7 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
 
     sim = None
     transport = None
+    pinned = _Pinned(None)
     k = 0
     t0 = time.perf_counter()
     exit_reason = "completed"
@@ -475,13 +544,16 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
     to_drives = FrameInjector(faults, rec, "to_drives")
     try:
         sim = SimSide(scenario, rec, codec=codec)
+        if not in_process and external_pose_url is None and mode != "realtime":
+            pinned = _Pinned(choose_cpu(cpu))
         if recorder is not None:
             recorder.add_metadata("scenario", {"path": str(scenario.path), "name": scenario.name, "toml": scenario.text})
             recorder.add_metadata("run", {"version": package_version(), "controller": scenario.controller_name,
                                           "bus": "in-process" if in_process else bus, "mode": mode,
                                           "transport": transport_name, "fmu_sha256": sim.plant.fmu_sha256,
                                           "dbc_sha256": dbc_sha256(), "schema_version": "1",
-                                          "control_period": repr(scenario.control_period)})
+                                          "control_period": repr(scenario.control_period),
+                                          "cpu_affinity": pinned.describe()})
         if in_process:
             transport = InProcessTransport(scenario, rec)
         elif external_pose_url is not None:
@@ -544,6 +616,7 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
         wall = time.perf_counter() - t0
         if transport is not None:
             transport.close()
+        pinned.restore()
         if sim is not None:
             sim.close()
         sim_time = k * scenario.control_period
