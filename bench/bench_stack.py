@@ -49,10 +49,13 @@ PROFILE_DURATION = 10.0  # s of sim time of the cProfile'd controller run (100 H
 
 #: the probe's components, in the order of a step, with what each covers
 COMPONENTS = {
-    "fmu": "Plant.step + Plant.outputs (setReal, fmi2DoStep, getReal through ctypes)",
-    "can_codec": "FrameCodec encode/decode of Sync, WheelFeedback, TorqueCommand (cantools, CRC)",
+    "fmu_dostep": "the FMU's fmi2DoStep itself (the ctypes call into the model)",
+    "fmu": "Plant.step + Plant.outputs less the doStep (setReal, getReal, ctypes glue)",
+    "can_codec": "FrameCodec encode/decode of Sync, WheelFeedback, TorqueCommand (codecs generated from the DBC, "
+                 "CRC; each frame decoded once a step, by its first reader)",
     "sim_side": "SimSide's own code: events, sensor noise, drives, reference sample, record dicts",
-    "pose_codec": "in-process: PoseCodec encode + decode of the step's ODOMETRY (pymavlink)",
+    "pose_codec": "in-process: PoseCodec encode + decode of the step's ODOMETRY (struct framing, "
+                  "byte-identical to pymavlink's)",
     "controller_node": "in-process: ControllerNode (frame handling, wheel speeds to v, w, staleness, state record)",
     "controller_law": "in-process: Controller.step (the FO-STA-AC law)",
     "pose_send": "full stack: PoseSender.send (ODOMETRY encode + UDP sendto)",
@@ -61,7 +64,8 @@ COMPONENTS = {
     "telemetry": "full stack: reading the controller's /controller/state JSON line from its pipe",
     "recording": "Recorder.write of every record of the step, and holding them until the wait for the "
                  "controller (full stack: with the ODOMETRY decode that only the log needs)",
-    "frame_log": "the CAN frame log's records: each frame raw and DBC-decoded (decoded again for the log)",
+    "frame_log": "the CAN frame log's records: each frame raw and DBC-decoded (the decode of the frames it "
+                 "reads first is charged here)",
     "runner_glue": "the transport's exchange()/send() own lines, the frame fault injectors (idle here)",
 }
 
@@ -69,19 +73,23 @@ COMPONENTS = {
 # ---------------------------------------------------------------------------
 # the probe: exclusive time per component, inside a child interpreter
 class _Probe:
-    """Wraps methods so each call's time, less its wrapped callees', is charged to a component.
+    """The run's probe (hil.runner.RunProbe): the runner names the callables of each part
+    (hil.runner.probe_points) and this wraps them so each call's time, less its wrapped
+    callees', is charged to its component; it also marks the loop's start and end.
 
-    ``absorb`` charges everything under the call to its component (the frame
-    log decodes frames again only to record them: that decode is recording).
+    ``absorb`` charges everything under the call to its component. With
+    ``timing=False`` it only marks the loop (the plain runs).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, timing: bool = True, relay_pid: int | None = None) -> None:
+        self.timing = timing
+        self.relay_pid = relay_pid
+        self.marks: dict[str, dict] = {}
         self.seconds: dict[str, float] = {}
         self.calls: dict[str, int] = {}
         self._child: list[float] = []
         self._absorbing = 0
         self._restore: list[tuple[Any, str, Any]] = []
-        self.missing: list[str] = []
         self.cpu_seconds: dict[str, float] = {}
 
     def timed(self, fn, component: str, absorb: bool = False, cpu: bool = False):
@@ -125,66 +133,24 @@ class _Probe:
         return wrapper
 
     def wrap(self, owner, attr: str, component: str, absorb: bool = False, cpu: bool = False) -> None:
-        """Wrap owner.attr (a class's own method, or an instance's); a name the code no longer has is
-        noted in ``missing`` (the runner changes; the parts it covered then fall into ``unaccounted``)."""
-        original = owner.__dict__.get(attr) if isinstance(owner, type) else getattr(owner, attr, None)
-        if original is None:
-            self.missing.append(f"{getattr(owner, '__name__', type(owner).__name__)}.{attr}")
+        """Wrap owner.attr (a class's own method, a module's function or an instance's attribute;
+        the runner checks that it exists)."""
+        if not self.timing:
             return
+        original = owner.__dict__[attr] if isinstance(owner, type) else getattr(owner, attr)
         setattr(owner, attr, self.timed(original, component, absorb, cpu))
         self._restore.append((owner, attr, original))
 
-    def install(self, in_process: bool) -> None:
-        import controller.base as cbase
-        import hil.faults as faults
-        import hil.frames as frames
-        import hil.mavlink.pose_link as pose_link
-        import hil.node as node
-        import hil.runner as runner
-        import hil.sim as sim
-        import logs.recorder as recorder
-        import plant_fmu.plant as plant
+    def loop_started(self, transport) -> None:
+        self.marks["start"] = _cpu_now(transport, self.relay_pid)
 
-        self.wrap(plant.Plant, "step", "fmu")
-        self.wrap(plant.Plant, "outputs", "fmu")
-        for name in ("_encode", "decode", "sync", "torque_command", "wheel_feedback"):
-            self.wrap(frames.FrameCodec, name, "can_codec")
-        for name in ("outgoing", "incoming", "advance"):
-            self.wrap(sim.SimSide, name, "sim_side")
-        self.wrap(sim.SimSide, "__init__", "startup", absorb=True)
-        self.wrap(runner.InProcessTransport, "__init__", "startup", absorb=True)
-        self.wrap(runner.InProcessTransport, "start", "startup", absorb=True)
-        for name in ("encode", "decode"):
-            self.wrap(pose_link.PoseCodec, name, "pose_codec")
-        if not in_process and hasattr(runner, "_record_pose"):  # the pose decoded only for the log
-            setattr(runner, "_record_pose", self.timed(runner._record_pose, "recording", absorb=True))
-        if hasattr(runner, "_Deferred"):  # the step's records, held until the wait for the controller
-            for name in ("record", "flush"):
-                self.wrap(runner._Deferred, name, "recording")
-        for name in ("on_frame", "step", "step_at", "sync_time", "state_record"):
-            self.wrap(node.ControllerNode, name, "controller_node")
-        self.wrap(cbase.Controller, "step", "controller_law")
-        self.wrap(recorder.Recorder, "write", "recording")
-        self.wrap(runner._FrameLog, "__call__", "frame_log", absorb=True)
-        self.wrap(faults.FrameInjector, "__call__", "runner_glue")
-        self.wrap(runner.InProcessTransport, "exchange", "runner_glue")
-        for name in ("exchange", "_send"):
-            if name in runner.ProcessTransport.__dict__:
-                self.wrap(runner.ProcessTransport, name, "runner_glue")
-        self.wrap(runner.ProcessTransport, "_drain_telemetry", "telemetry")
+    def loop_ended(self, transport) -> None:
+        self.marks["close"] = _cpu_now(transport, self.relay_pid)
 
-        probe = self
-        start = runner.ProcessTransport.__dict__["start"]
-
-        def start_then_wrap(transport):
-            start(transport)  # the bus and pose link exist only once started: wrap the instances
-            probe.wrap(transport.bus, "send", "bus_send", cpu=True)
-            if hasattr(transport.bus, "send_many"):  # the socket bus: a step's frames in one record
-                probe.wrap(transport.bus, "send_many", "bus_send", cpu=True)
-            probe.wrap(transport.bus, "recv", "bus_wait", cpu=True)
-            probe.wrap(transport.pose_tx, "send", "pose_send", cpu=True)
-
-        runner.ProcessTransport.start = self.timed(start_then_wrap, "startup", absorb=True)
+    def unwrap(self) -> None:
+        for owner, attr, original in reversed(self._restore):
+            setattr(owner, attr, original)
+        self._restore.clear()
 
 
 def _cpu_now(transport, relay_pid: int | None) -> dict[str, Any]:
@@ -200,24 +166,6 @@ def _cpu_now(transport, relay_pid: int | None) -> dict[str, Any]:
     return now
 
 
-def _watch_cpu(marks: dict[str, dict], relay_pid: int | None) -> None:
-    """CPU of every process of the run between the transport's start (after start-up) and its close."""
-    import hil.runner as runner
-
-    for cls in (runner.InProcessTransport, runner.ProcessTransport):
-        start, close = getattr(cls, "start"), getattr(cls, "close")
-
-        def start_then_mark(transport, _start=start):
-            _start(transport)
-            marks["start"] = _cpu_now(transport, relay_pid)
-
-        def mark_then_close(transport, _close=close):
-            marks["close"] = _cpu_now(transport, relay_pid)
-            _close(transport)
-
-        cls.start, cls.close = start_then_mark, mark_then_close
-
-
 def measure(payload: dict[str, Any], result_path: str) -> None:
     """In a child interpreter: one run of the circle scenario; writes the result as JSON."""
     import json
@@ -227,14 +175,12 @@ def measure(payload: dict[str, Any], result_path: str) -> None:
     sc = scenario_variant(CIRCLE, duration=payload["duration"], control_period=payload["period"],
                           bus=payload["bus"])
     in_process = payload["transport"] == "in_process"
-    probe = _Probe() if payload.get("probe") else None
-    if probe is not None:
-        probe.install(in_process)
-    marks: dict[str, dict] = {}
-    _watch_cpu(marks, payload.get("relay_pid"))
+    probe = _Probe(timing=bool(payload.get("probe")), relay_pid=payload.get("relay_pid"))
+    marks = probe.marks
     out = Path(tempfile.mkdtemp(prefix="ddmr-bench-stack-"))
     try:
-        res = run_scenario(sc, out_dir=out, in_process=in_process, record=payload["record"], gcs=None)
+        res = run_scenario(sc, out_dir=out, in_process=in_process, record=payload["record"], gcs=None,
+                           probe=probe, **({"cpu": payload["cpu"]} if "cpu" in payload else {}))
         mcap_bytes = res.mcap_path.stat().st_size if res.mcap_path is not None and res.mcap_path.exists() else 0
     finally:
         shutil.rmtree(out, ignore_errors=True)
@@ -255,8 +201,8 @@ def measure(payload: dict[str, Any], result_path: str) -> None:
         "peak_rss_mib": {"runner": own["peak_rss_mib"],
                          **{who: marks["close"][who]["peak_rss_mib"] for who in ("controller", "relay")
                             if marks.get("close", {}).get(who)}},
-        "probe": None if probe is None else {"seconds": probe.seconds, "calls": probe.calls,
-                                             "cpu_seconds": probe.cpu_seconds, "missing": probe.missing},
+        "probe": None if not probe.timing else {"seconds": probe.seconds, "calls": probe.calls,
+                                                "cpu_seconds": probe.cpu_seconds},
     }
     Path(result_path).write_text(json.dumps(result))
 
@@ -264,18 +210,16 @@ def measure(payload: dict[str, Any], result_path: str) -> None:
 # ---------------------------------------------------------------------------
 # the parent: runs, then figures
 def _run(label: str, *, rate: str, transport: str, bus: str, record: bool, probe: bool = False,
-         env: dict[str, str] | None = None, hub_pid: int | None = None, duration: float | None = None) -> dict:
+         env: dict[str, str] | None = None, hub_pid: int | None = None, duration: float | None = None,
+         cpu: str | None = None) -> dict:
     period, default_duration = RATES[rate]
     payload = {"period": period, "duration": duration or default_duration, "transport": transport,
-               "bus": bus, "record": record, "probe": probe}
+               "bus": bus, "record": record, "probe": probe, **({"cpu": cpu} if cpu is not None else {})}
     if hub_pid:
         payload["relay_pid"] = hub_pid
     t0 = time.perf_counter()
     res = run_child("bench.bench_stack:measure", payload, env=env)
     res["child_wall_s"] = time.perf_counter() - t0
-    if res.get("probe") and res["probe"]["missing"]:
-        print(f"[bench_stack] {label}: probe found no {', '.join(res['probe']['missing'])} (the runner changed): "
-              "their time is in 'unaccounted'", file=sys.stderr, flush=True)
     print(f"[bench_stack] {label}: {res['steps']} steps in {res['wall_time']:.2f} s, "
           f"{res['rtf']:.1f}x real time" + ("" if res["ok"] else f", FAILED: {res['error']}"),
           file=sys.stderr, flush=True)
@@ -469,6 +413,117 @@ def _top(parts: dict[str, float], n: int = 3, total: float | None = None) -> str
     return ", ".join(f"{k} {v:.0f} us ({100 * v / total:.0f}%)" for k, v in items)
 
 
+def _pinning_figures(runs: dict[str, dict]) -> list[dict]:
+    figs = []
+    for rate, (period, duration) in RATES.items():
+        pinned, unpinned = runs.get(_key(rate, "socket", True)), runs.get(_key(rate, "socket", True) + ".unpinned")
+        if not (pinned and unpinned and pinned["ok"] and unpinned["ok"]):
+            continue
+        what = (f"full stack (socket bus, recording) at {round(1 / period)} Hz, {duration:g} s, with DDMR_HIL_CPU=off: "
+                "the runner, controller process and broker on every CPU instead of sharing one (the lockstep "
+                "default); baseline: the pinned run")
+        figs.append({"name": f"{_key(rate, 'socket', True)}.unpinned.rtf", "value": unpinned["rtf"], "unit": "x",
+                     "what": "real-time factor: " + what, "baseline": f"{_key(rate, 'socket', True)}.rtf"})
+        if pinned["loop_cpu"] and unpinned["loop_cpu"]:
+            us = {k: _per_step_us(r["loop_cpu"]["wall"], r["steps"]) for k, r in (("p", pinned), ("u", unpinned))}
+            figs.append({"name": f"stack.{rate}.socket.rec.unpinned.loop_us", "value": us["u"], "unit": "us/step",
+                         "what": f"wall per step of the loop (start-up excluded): {what} ({us['p']:.0f} us pinned)",
+                         "baseline": f"stack.{rate}.socket.rec.loop_us"})
+            figs.append({"name": f"stack.{rate}.socket.rec.loop_us", "value": us["p"], "unit": "us/step",
+                         "what": "wall per step of the pinned full-stack loop (start-up excluded)"})
+    return figs
+
+
+COMMAND_DURATION = 1.0  # s of sim time of the timed `ddmr-hil run` commands (100 Hz)
+
+
+def _command_runs(failures: list[str]) -> dict[str, dict]:
+    """`ddmr-hil run` as a user types it (controller process, report), timed from the spawn to
+    the first step and from the last step to the exit (DDMR_HIL_TIMING_FILE)."""
+    exe = Path(sys.executable).with_name("ddmr-hil")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "hil.cli"]
+    out: dict[str, dict] = {}
+    for label, extra in (("report", []), ("no_report", ["--no-report"]), ("in_process", ["--in-process", "--no-report"])):
+        tmp = Path(tempfile.mkdtemp(prefix="ddmr-bench-cmd-"))
+        marks = tmp / "timing.txt"
+        try:
+            t0 = time.time()
+            proc = subprocess.run([*cmd, "run", str(CIRCLE), "--duration", f"{COMMAND_DURATION:g}", "--out",
+                                   str(tmp / "out"), "--gcs", "none", *extra], cwd=ROOT, stdin=subprocess.DEVNULL,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=300,
+                                  env={**os.environ, "DDMR_HIL_TIMING_FILE": str(marks)})
+            t1 = time.time()
+            if proc.returncode != 0:
+                raise RuntimeError(proc.stderr.decode(errors="replace").strip()[-300:])
+            ev = dict(line.split() for line in marks.read_text().splitlines())
+            out[label] = {"to_first_step": float(ev["first_step"]) - t0, "to_exit": t1 - float(ev["last_step"]),
+                          "total": t1 - t0, "loop": float(ev["last_step"]) - float(ev["first_step"])}
+        except Exception as e:
+            failures.append(f"ddmr-hil run ({label}): {e}")
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        print(f"[bench_stack] ddmr-hil run ({label}): {out.get(label)}", file=sys.stderr, flush=True)
+    return out
+
+
+def _command_figures(commands: dict[str, dict]) -> list[dict]:
+    figs = []
+    desc = {"report": "`ddmr-hil run circle.toml --gcs none` (controller process, report.html)",
+            "no_report": "the same with --no-report", "in_process": "the same with --in-process --no-report"}
+    for label, c in commands.items():
+        what = f"{desc[label]}, {COMMAND_DURATION:g} s at 100 Hz: "
+        figs.append({"name": f"stack.command.{label}.to_first_step_s", "value": c["to_first_step"], "unit": "s",
+                     "what": what + "wall time from spawning the command to its first step (interpreter, imports, "
+                                    "scenario, FMU load, controller process up)"})
+        figs.append({"name": f"stack.command.{label}.last_step_to_exit_s", "value": c["to_exit"], "unit": "s",
+                     "what": what + "wall time from the end of the last step to the command's exit (controller "
+                                    "stopped, log closed" + (", report written)" if label == "report" else ")")})
+        figs.append({"name": f"stack.command.{label}.total_s", "value": c["total"], "unit": "s",
+                     "what": what + f"the whole command ({c['loop']:.2f} s of it stepping)"})
+    return figs
+
+
+def _framework_figures(runs: dict[str, dict], breakdowns: dict[str, dict[str, dict]]) -> list[dict]:
+    """Everything but the control law and the FMU's doStep, per step of the plain recorded runs."""
+    figs = []
+    for rate, (period, _d) in RATES.items():
+        bd = breakdowns.get(rate, {})
+        law = bd.get("in_process", {}).get("parts", {}).get("controller_law")
+        if law is None:
+            continue
+        for label, transport in (("in_process", "in_process"), ("full", "socket")):
+            r = runs.get(_key(rate, transport, True))
+            dostep = bd.get(label, {}).get("parts", {}).get("fmu_dostep")
+            if not (r and r["ok"] and r["loop_cpu"]) or dostep is None:
+                continue
+            loop = _per_step_us(r["loop_cpu"]["wall"], r["steps"])
+            figs.append({"name": f"stack.{rate}.{label}.framework_us", "value": loop - law - dostep, "unit": "us/step",
+                         "what": f"framework overhead per step at {round(1 / period)} Hz, "
+                                 f"{'in-process' if label == 'in_process' else 'full stack'} with recording: the plain "
+                                 f"run's loop wall per step ({loop:.0f} us, start-up excluded) less the control law "
+                                 f"({law:.0f} us, probed in-process: the same law on the same inputs) and the FMU's "
+                                 f"doStep ({dostep:.0f} us, probed); goal <= 40 us at 100 Hz"})
+            if rate == "100hz" and label == "full":
+                fw = loop - law - dostep
+                figs.append({"name": "stack.goal.framework_100hz", "value": fw, "unit": "us/step",
+                             "what": f"framework overhead per step of the full stack at 100 Hz: {fw:.0f} us; goal "
+                                     f"<= 40 us: {'MET' if fw <= 40 else 'NOT MET'} (stack.100hz.full.framework_us)"})
+    return figs
+
+
+def _command_goal(runs: dict[str, dict], commands: dict[str, dict]) -> list[dict]:
+    full, c = runs.get(_key("100hz", "socket", True)), commands.get("report")
+    if not (full and full["ok"] and full["loop_cpu"] and c):
+        return []
+    total = c["to_first_step"] + full["loop_cpu"]["wall"] + c["to_exit"]
+    rtf = full["sim_time"] / total
+    return [{"name": "stack.goal.command_rtf_100hz", "value": rtf, "unit": "x",
+             "what": f"whole `ddmr-hil run` of the {full['sim_time']:g} s circle at 100 Hz, start-up and report "
+                     f"included, composed from this run's parts: {c['to_first_step']:.2f} s to the first step + "
+                     f"{full['loop_cpu']['wall']:.2f} s of steps (the full-stack run) + {c['to_exit']:.2f} s to exit; "
+                     f"goal >= 25x: {'MET' if rtf >= 25 else 'NOT MET'}"}]
+
+
 def _goal_figures(runs: dict[str, dict], breakdowns: dict[str, dict[str, dict]]) -> list[dict]:
     figs = []
     for rate, (period, duration) in RATES.items():
@@ -591,6 +646,9 @@ def run() -> list[dict]:
                         bus = remote_spec if transport == "remote" else "socket:"
                         attempt(_key(rate, transport, record), runs, rate=rate, transport=transport, bus=bus,
                                 record=record, hub_pid=hub_pid if transport == "remote" else None)
+                # the same full stack without the one-CPU pinning of lockstep runs
+                attempt(_key(rate, "socket", True) + ".unpinned", runs, rate=rate, transport="socket",
+                        bus="socket:", record=True, cpu="off")
                 for label, transport in (("in_process", "in_process"), ("full", "socket")):
                     attempt(f"{rate}/{label}", probed[rate], rate=rate, transport=transport, bus="socket:",
                             record=True, probe=True, duration=PROBE_DURATION[rate])
@@ -599,7 +657,10 @@ def run() -> list[dict]:
         attempt("controller_profile", prof_run, rate="100hz", transport="socket", bus="socket:", record=True,
                 duration=PROFILE_DURATION, env={"DDMR_HIL_PROFILE_CONTROLLER": str(profile)})
 
+        commands = _command_runs(failures)
         figs = _throughput_figures(runs)
+        figs += _pinning_figures(runs)
+        figs += _command_figures(commands)
         breakdowns: dict[str, dict[str, dict]] = {}
         for rate in RATES:
             f, breakdowns[rate] = _cost_figures(rate, runs, probed[rate])
@@ -607,6 +668,8 @@ def run() -> list[dict]:
         if prof_run.get("controller_profile", {}).get("ok") and profile.exists():
             figs += _controller_profile_figures(profile, prof_run["controller_profile"]["steps"])
         figs += _memory_figures(runs)
+        figs += _framework_figures(runs, breakdowns)
+        figs += _command_goal(runs, commands)
         figs += _goal_figures(runs, breakdowns)
         try:
             figs += _paper_figure()

@@ -53,6 +53,18 @@ START_TIMEOUT_S = 60.0  # wall s a controller may take to come up (or, external,
 FIRST_STEP_RESEND_S = 0.5
 
 
+TIMING_ENV = "DDMR_HIL_TIMING_FILE"  # if set: wall clock of the first and after the last step, appended
+
+
+def _mark(event: str) -> None:
+    """One line "event unix_time" to $DDMR_HIL_TIMING_FILE (the bench's start-up and exit
+    measure of the whole command); nothing when the variable is unset."""
+    path = os.environ.get(TIMING_ENV)
+    if path:
+        with open(path, "a") as f:
+            f.write(f"{event} {time.time():.6f}\n")
+
+
 CPU_ENV = "DDMR_HIL_CPU"  # lockstep CPU pinning: "auto" (default), "off", or a CPU number
 
 
@@ -96,14 +108,25 @@ def choose_cpu(setting: str | int | None) -> int | None:
 
 
 class _Pinned:
-    """This process on one CPU while a run starts its children (they inherit the mask) and
-    steps; the previous mask back at the end (a sweep or test process runs on)."""
+    """This process (its stepping thread), the controller process and the bus broker on one
+    CPU once all are up (they start in parallel, on every CPU); this thread's previous mask
+    back at the end (a sweep or test process runs on). A controller process started later
+    (a restart fault) inherits the mask."""
 
     def __init__(self, cpu: int | None):
         self.cpu = cpu
-        self._before = os.sched_getaffinity(0) if cpu is not None else None
-        if cpu is not None:
-            os.sched_setaffinity(0, {cpu})
+        self._before: set[int] | None = None
+
+    def apply(self, pids: list[int]) -> None:
+        if self.cpu is None:
+            return
+        self._before = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {self.cpu})
+        for pid in pids:
+            try:
+                os.sched_setaffinity(pid, {self.cpu})
+            except OSError:  # gone already: the run will say so
+                pass
 
     def describe(self) -> str:
         return "off" if self.cpu is None else str(self.cpu)
@@ -115,6 +138,85 @@ class _Pinned:
             except OSError:
                 pass
             self._before = None
+
+
+class RunProbe:
+    """A profiler's hook into a run (``run_scenario(probe=...)``); every method is a no-op.
+
+    The runner names the callables that make up each part of a step (probe_points) and
+    hands each to ``wrap`` before the run builds its objects; the parts that exist only
+    once the transport is up (the bus, the pose sender, the FMU's doStep) follow after its
+    start. A point whose name the code no longer has is an error here, not a part that
+    silently drops out of a profile (tests/test_runner_probe.py resolves every point).
+    """
+
+    def wrap(self, owner: Any, attr: str, part: str, *, absorb: bool = False, cpu: bool = False) -> None:
+        """Time owner.attr (a class's own method, a module's function or an instance's
+        attribute) as part of `part`; absorb: charge everything under the call to it; cpu:
+        also measure this process's CPU inside the call."""
+
+    def loop_started(self, transport: Any) -> None:
+        """The transport is up: the first step comes next (start-up ends here)."""
+
+    def loop_ended(self, transport: Any) -> None:
+        """The last step is done; the transport is about to close."""
+
+    def unwrap(self) -> None:
+        """The run is over: put back what wrap replaced."""
+
+
+def probe_points(in_process: bool) -> list[tuple[Any, str, str, dict[str, bool]]]:
+    """(owner, attribute, part, options) of every callable of a step's parts.
+
+    Parts: fmu, can_codec, sim_side, pose_codec, controller_node, controller_law, recording,
+    frame_log, runner_glue, telemetry, and startup (absorbing: what the run does before its
+    first step). bench/bench_stack.py documents what each covers.
+    """
+    import controller.base as cbase
+    import hil.faults as faults
+    from hil.mavlink.pose_link import PoseCodec
+    from logs.recorder import Recorder
+    from plant_fmu.plant import Plant
+
+    this = sys.modules[__name__]
+    absorb = {"absorb": True}
+    pts: list[tuple[Any, str, str, dict[str, bool]]] = [(Plant, "step", "fmu", {}), (Plant, "outputs", "fmu", {})]
+    pts += [(FrameCodec, n, "can_codec", {}) for n in ("encode", "decode", "sync", "torque_command", "wheel_feedback")]
+    pts += [(SimSide, n, "sim_side", {}) for n in ("outgoing", "incoming", "advance")]
+    pts += [(SimSide, "__init__", "startup", absorb), (InProcessTransport, "__init__", "startup", absorb),
+            (InProcessTransport, "start", "startup", absorb), (ProcessTransport, "start", "startup", absorb)]
+    pts += [(PoseCodec, n, "pose_codec", {}) for n in ("encode", "decode")]
+    if not in_process:  # the pose decoded only for the log
+        pts.append((this, "_record_pose", "recording", absorb))
+    pts += [(_Deferred, n, "recording", {}) for n in ("record", "flush")]  # held until the wait
+    pts += [(ControllerNode, n, "controller_node", {}) for n in ("on_frame", "step", "step_at", "sync_time",
+                                                                   "state_record")]
+    pts += [(cbase.Controller, "step", "controller_law", {}), (Recorder, "write", "recording", {}),
+            (_FrameLog, "__call__", "frame_log", absorb), (faults.FrameInjector, "__call__", "runner_glue", {}),
+            (InProcessTransport, "exchange", "runner_glue", {}), (ProcessTransport, "exchange", "runner_glue", {}),
+            (ProcessTransport, "_send", "runner_glue", {}), (ProcessTransport, "_drain_telemetry", "telemetry", {})]
+    return pts
+
+
+def _instance_points(sim: SimSide, transport: Any) -> list[tuple[Any, str, str, dict[str, bool]]]:
+    """The parts that exist once the run is up: the FMU's doStep, the bus, the pose sender."""
+    pts: list[tuple[Any, str, str, dict[str, bool]]] = [(sim.plant, "_do_step", "fmu_dostep", {})]
+    if isinstance(transport, ProcessTransport):
+        cpu = {"cpu": True}
+        pts.append((transport.bus, "send", "bus_send", cpu))
+        if hasattr(transport.bus, "send_many"):  # the socket bus: a step's frames in one record
+            pts.append((transport.bus, "send_many", "bus_send", cpu))
+        pts += [(transport.bus, "recv", "bus_wait", cpu), (transport.pose_tx, "send", "pose_send", cpu)]
+    return pts
+
+
+def _install(probe: RunProbe, points) -> None:
+    for owner, attr, part, opts in points:
+        has = attr in vars(owner) if isinstance(owner, type) else hasattr(owner, attr)
+        if not has:
+            raise RuntimeError(f"probe point {getattr(owner, '__name__', type(owner).__name__)}.{attr} "
+                               "does not exist (renamed?): update hil.runner.probe_points")
+        probe.wrap(owner, attr, part, **opts)
 
 
 class RunError(RuntimeError):
@@ -292,20 +394,21 @@ class ProcessTransport:
         self.pose_tx = None
         self._tele_fd: int | None = None
         self._answered = False  # the controller has answered a step of this run
+        self._launched = False  # launch() spawned the process; start() waits for it
         self._buf = b""
         self.decode: Callable[[can.Message], Decoded | None] = FrameCodec().decode  # the runner's, per step
         self.pose_codec = PoseCodec()
 
     # -- start-up and process faults ----------------------------------------
-    def start(self) -> None:
+    def launch(self) -> None:
+        """Open the bus and spawn the controller process without waiting for it: its start-up
+        (interpreter, imports, bus join) overlaps the runner's own (FMU load, recorder).
+        start() then waits for its /ready line."""
         from hil.canbus.spec import open_bus
-        from hil.mavlink import PoseSender
 
         if self.bus is None:
             self.bus = open_bus(self.bus_spec)
-        if self.external_pose_url is not None:
-            self.name = f"external controller on {self.bus_spec}"
-            self.pose_tx = PoseSender(self.external_pose_url)
+        if self.external_pose_url is not None or self.proc is not None:
             return
         r, w = os.pipe()
         # DDMR_HIL_PROFILE_CONTROLLER=FILE runs the controller process under cProfile
@@ -316,6 +419,18 @@ class ProcessTransport:
         self.proc = subprocess.Popen(cmd, pass_fds=(w,), stdin=subprocess.DEVNULL, stderr=subprocess.PIPE)
         os.close(w)
         self._tele_fd, self._buf = r, b""
+        self._launched = True
+
+    def start(self) -> None:
+        from hil.mavlink import PoseSender
+
+        if not self._launched:
+            self.launch()
+        self._launched = False  # a restart (fault) launches again
+        if self.external_pose_url is not None:
+            self.name = f"external controller on {self.bus_spec}"
+            self.pose_tx = PoseSender(self.external_pose_url)
+            return
         ready = self._read_record(self.start_timeout, waiting_for="start-up")
         if ready["topic"] != "/ready":
             raise RunError(f"controller process sent {ready['topic']} before /ready")
@@ -499,7 +614,7 @@ class ProcessTransport:
 def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_process: bool = False,
                  gcs: str | None = None, record: bool = True, progress: bool = False,
                  report: bool = False, mode: str | None = None, external_pose_url: str | None = None,
-                 cpu: str | int | None = None) -> RunResult:
+                 cpu: str | int | None = None, probe: RunProbe | None = None) -> RunResult:
     """Run one scenario; writes out_dir/run.mcap (and report.html with report=True).
 
     external_pose_url: drive a controller started elsewhere (``ddmr-hil plant``) on the
@@ -507,7 +622,21 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
     cpu: a lockstep run with a controller process puts this process, the bus broker and
     the controller process on one CPU (see choose_cpu; None: the DDMR_HIL_CPU variable,
     default auto; "off": no pinning); recorded in the run metadata as cpu_affinity.
+    probe: a profiler's hook (RunProbe): the parts of a step to time, the loop's start and end.
     """
+    if probe is not None:
+        _install(probe, probe_points(in_process))
+    try:
+        return _run_scenario(scenario, out_dir=out_dir, in_process=in_process, gcs=gcs, record=record,
+                             progress=progress, report=report, mode=mode, external_pose_url=external_pose_url,
+                             cpu=cpu, probe=probe)
+    finally:
+        if probe is not None:
+            probe.unwrap()
+
+
+def _run_scenario(scenario: Scenario, *, out_dir, in_process, gcs, record, progress, report, mode,
+                  external_pose_url, cpu, probe: RunProbe | None) -> RunResult:
     from logs.recorder import Recorder
 
     mode = mode or scenario.mode
@@ -531,6 +660,7 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
 
     sim = None
     transport = None
+    looping = False
     pinned = _Pinned(None)
     k = 0
     t0 = time.perf_counter()
@@ -543,9 +673,15 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
     to_controller = FrameInjector(faults, rec, "to_controller")
     to_drives = FrameInjector(faults, rec, "to_drives")
     try:
-        sim = SimSide(scenario, rec, codec=codec)
         if not in_process and external_pose_url is None and mode != "realtime":
             pinned = _Pinned(choose_cpu(cpu))
+        if not in_process and external_pose_url is None:
+            # the controller process starts while this one loads the FMU
+            spath = (out / "scenario.toml") if out is not None else Path(tempfile.mkstemp(suffix=".toml")[1])
+            spath.write_text(scenario.text)
+            transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath)
+            transport.launch()
+        sim = SimSide(scenario, rec, codec=codec)
         if recorder is not None:
             recorder.add_metadata("scenario", {"path": str(scenario.path), "name": scenario.name, "toml": scenario.text})
             recorder.add_metadata("run", {"version": package_version(), "controller": scenario.controller_name,
@@ -559,17 +695,22 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
         elif external_pose_url is not None:
             transport = ProcessTransport(scenario, rec, bus=bus, gcs=None, scenario_path=None,
                                          external_pose_url=external_pose_url)
-        else:
-            spath = (out / "scenario.toml") if out is not None else Path(tempfile.mkstemp(suffix=".toml")[1])
-            spath.write_text(scenario.text)
-            transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath)
         realtime = mode == "realtime" and transport.exchange_realtime is not None
         transport.decode = decode
         transport.start()
+        if pinned.cpu is not None:
+            # the broker too when it is this run's own (the default bus: a fresh channel)
+            own_broker = getattr(transport.bus, "broker_pid", None) if scenario.bus == DEFAULT_BUS else None
+            pinned.apply([p for p in (getattr(transport.proc, "pid", None), own_broker) if p])
+        if probe is not None:
+            _install(probe, _instance_points(sim, transport))
+            probe.loop_started(transport)
+        looping = True
         steps = scenario.steps
         bar = _progress(progress, steps, scenario.name)
         wall0 = time.monotonic()
         t_prev = -1.0
+        _mark("first_step")
         try:
             for k in range(steps):
                 decode.next_step()
@@ -614,6 +755,10 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
         raise
     finally:
         wall = time.perf_counter() - t0
+        if looping:
+            _mark("last_step")
+        if probe is not None and transport is not None and looping:
+            probe.loop_ended(transport)
         if transport is not None:
             transport.close()
         pinned.restore()
