@@ -64,6 +64,7 @@ class ControllerNode:
         self._was_stale = False
         self._stepped = False
         self._pending_fb: Decoded | None = None
+        self._state: dict[str, float] | None = None  # the controller's state after this step
         self.t = 0.0
         self._wraps = 0
         self._last_us = 0
@@ -76,6 +77,7 @@ class ControllerNode:
     def reset(self) -> None:
         """Forget the run: controller state, last inputs, clock (live-tuned gains stay)."""
         self.controller.reset()
+        self._state = None
         self._last_fb = self._last_pose = None
         self._was_stale = False
         self.health = NodeHealth()
@@ -118,6 +120,7 @@ class ControllerNode:
         if step == 0 and self._stepped:  # a Sync counting from 0 again: a new run starts
             self.reset()
         self._stepped = True
+        self._state = None
         self.t = t
         h = self.health
         if feedback is not None and feedback.crc_ok:
@@ -138,13 +141,15 @@ class ControllerNode:
             return self.codec.torque_command(0.0, 0.0, enable=False, counter=step, ctrl_fault=True)
         v, w = wheel_to_body(fb[1], fb[2], self.r, self.d)
         tau_L, tau_R = self.controller.step(t, (ps.x, ps.y, ps.psi), (v, w))
-        fault = bool(self.controller.state().get("fault", 0)) or stale
+        state = self._state = self.controller.state()  # one copy a step: state_record reads it too
+        fault = bool(state.get("fault", 0)) or stale
         enable = self.armed and not fault
         return self.codec.torque_command(tau_L, tau_R, enable=enable, counter=step, ctrl_fault=fault)
 
     def state_record(self) -> dict[str, float]:
         """The controller's internal state after the last step, stamped with its Sync time."""
-        rec = {k: float(v) for k, v in self.controller.state().items()}
+        state = self._state if self._state is not None else self.controller.state()
+        rec = {k: float(v) for k, v in state.items()}
         rec["t"] = self.t
         rec["armed"] = int(self.armed)
         rec["stale"] = int(self.health.stale)

@@ -670,8 +670,11 @@ def _run_scenario(scenario: Scenario, *, out_dir, in_process, gcs, record, progr
     decode = _Decodes(codec)
     frame_log = _FrameLog(rec if recorder is not None else None, decode)
     faults = scenario.faults
-    to_controller = FrameInjector(faults, rec, "to_controller")
-    to_drives = FrameInjector(faults, rec, "to_drives")
+    if faults.frames:
+        to_controller = FrameInjector(faults, rec, "to_controller")
+        to_drives = FrameInjector(faults, rec, "to_drives")
+    else:  # no frame faults: the frames pass as they are (no per-step pass through an idle injector)
+        to_controller = to_drives = _pass_frames
     try:
         if not in_process and external_pose_url is None and mode != "realtime":
             pinned = _Pinned(choose_cpu(cpu))
@@ -781,6 +784,10 @@ def _run_scenario(scenario: Scenario, *, out_dir, in_process, gcs, record, progr
 
         write_report([mcap_path], out)
     return result
+
+
+def _pass_frames(k: int, t: float, frames: list[can.Message]) -> list[can.Message]:
+    return frames
 
 
 class _Deferred:
