@@ -1,9 +1,11 @@
 """``ddmr-hil``: the command line of the co-simulation stack.
 
 Errors a user can act on (a bad scenario, an unknown controller or bus, a
-broken log) are printed as one line naming the file, key and value, with exit
-status 2; a run that fails (controller died or hung) exits with status 1
-after closing its log.
+broken log) are ``ddmr_errors.UserError``: printed as one line naming the
+file, key and value, with the error's exit status (2 for bad input); a run
+that fails (controller died or hung, bus lost) exits with status 1 after
+closing its log and writing its report. Anything else is a bug and keeps its
+traceback.
 """
 from __future__ import annotations
 
@@ -13,14 +15,16 @@ import importlib.util
 import sys
 from pathlib import Path
 
-EXIT_RUN_FAILED, EXIT_BAD_INPUT = 1, 2
+from ddmr_errors import EXIT_RUN_FAILED, UserError
+
 COMMAND_MODULES = ("hil.replay", "hil.paper", "hil.sweep")
 GCS_DEFAULT = "udpout:127.0.0.1:14550"
-HERE = Path(__file__).resolve().parent
-DEFAULT_SCENARIO = HERE.parent / "scenarios" / "circle.toml"
+DEFAULT_SCENARIO = "circle.toml"  # of the scenarios shipped with the package (hil.resources)
 
 BUS_HELP = ("CAN bus: socket:PATH|NAME (default; the project's own Unix-socket bus, a fresh channel per run), "
-            "socketcan:vcan0, remote:ws://127.0.0.1:54701, udp_multicast:239.74.163.2, virtual:NAME")
+            "socketcan:vcan0, remote:ws://127.0.0.1:54701, udp_multicast:239.74.163.2, virtual:NAME, or "
+            "INTERFACE:CHANNEL[?KEY=VALUE&...] for any python-can interface (pcan:PCAN_USBBUS1?bitrate=500000)")
+BUS_OPTION_HELP = "KEY=VALUE keyword argument of the bus interface, e.g. bitrate=500000 (repeatable)"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -32,6 +36,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("scenario", help="scenario TOML file (see scenarios/)")
     run.add_argument("--controller", help="controller to use instead of the scenario's (fo-sta-ac, sta-ac, smc-ac, pi)")
     run.add_argument("--bus", help=BUS_HELP)
+    run.add_argument("--bus-option", action="append", metavar="KEY=VALUE", help=BUS_OPTION_HELP)
     run.add_argument("--mode", choices=("lockstep", "realtime"), help="lockstep (deterministic, as fast as possible) "
                      "or realtime (paced to the wall clock times the scenario's speed)")
     run.add_argument("--duration", type=float, help="override the scenario's duration (s of sim time)")
@@ -43,10 +48,11 @@ def _parser() -> argparse.ArgumentParser:
 
     ctl = sub.add_parser("controller", help="the controller process alone (for a real robot or another sim)",
                          description="Answer every Sync on the bus with a TorqueCommand; MAVLink ground rover toward ground stations.")
-    ctl.add_argument("--scenario", default=str(DEFAULT_SCENARIO), help="file whose [controller], [trajectory] and "
-                     "control period to use")
+    ctl.add_argument("--scenario", help="file whose [controller], [trajectory] and control period to use "
+                     "(default: the shipped circle scenario)")
     ctl.add_argument("--controller", help="controller name instead of the scenario's")
     ctl.add_argument("--bus", default="socket:ddmr0", help=BUS_HELP + " (default socket:ddmr0)")
+    ctl.add_argument("--bus-option", action="append", metavar="KEY=VALUE", help=BUS_OPTION_HELP)
     ctl.add_argument("--pose", default="udpin:127.0.0.1:14560", help="MAVLink link the pose (ODOMETRY) arrives on")
     ctl.add_argument("--gcs", default=GCS_DEFAULT, help=f"ground-station link (default {GCS_DEFAULT}), or none")
     ctl.add_argument("--arm", action="store_true", help="start armed (else a ground station must arm it)")
@@ -61,6 +67,7 @@ def _parser() -> argparse.ArgumentParser:
                            description="Step the plant FMU in lockstep with an external controller on the bus.")
     plant.add_argument("scenario")
     plant.add_argument("--bus", default="socket:ddmr0", help=BUS_HELP + " (default socket:ddmr0)")
+    plant.add_argument("--bus-option", action="append", metavar="KEY=VALUE", help=BUS_OPTION_HELP)
     plant.add_argument("--pose", default="udpout:127.0.0.1:14560", help="where to send the pose (ODOMETRY)")
     plant.add_argument("--mode", choices=("lockstep", "realtime"))
     plant.add_argument("--out", default=None, help="output folder for run.mcap")
@@ -79,6 +86,14 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("-o", "--out", default="report", help="output folder (default report)")
     rep.add_argument("--transient", type=float, default=10.0, help="seconds left out of steady-state figures")
 
+    exp = sub.add_parser("export", help="a run's CAN frames as a python-can capture, or its time series for pandas",
+                         description="RUN.mcap -o capture.blf|.asc|.log|.csv|.trc: every CAN frame through python-can's "
+                         "writer; -o series.csv|.parquet --topics ...: the decoded topics as one table (see logs/export.py)")
+    exp.add_argument("run", help="run.mcap")
+    exp.add_argument("-o", "--output", required=True, help="output file; its suffix chooses the format")
+    exp.add_argument("--topics", help="comma-separated topics for a time series (default with .parquet: "
+                     "/plant/state,/controller/state); with .csv it makes a time series instead of a CAN capture")
+
     # Commands that live in their own module: each has add_parser(subparsers) and
     # run(args) -> exit status (set as the parser's handler).
     for name in COMMAND_MODULES:
@@ -87,14 +102,34 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
+_SIGNAL_SEEN: list[int] = []  # the signal that interrupted this process's run, for its exit status
+
+
 def _sigterm_as_interrupt() -> None:
-    """SIGTERM ends a run as Ctrl-C does: the log is closed, not cut."""
+    """SIGTERM ends a run as Ctrl-C does: the log is closed, not cut.
+
+    The handler runs between Python bytecodes, so also right after a call into
+    the FMU returns: each doStep's cost is bounded (plant.h_max, the FMU's
+    MAX_SUB_STEPS), so a signal ends a run within a step, not after minutes.
+    """
     import signal
 
     def handler(signum, frame):
+        _SIGNAL_SEEN.append(signum)
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def _interrupted(res) -> int:
+    """One line for a run ended by a signal (its log closed), and 128 + the signal as exit status."""
+    import signal
+
+    signum = res.signum or (_SIGNAL_SEEN[0] if _SIGNAL_SEEN else signal.SIGINT)
+    print(f"ddmr-hil: interrupted by {signal.Signals(signum).name} at sim time {res.sim_time:.3f} s; "
+          f"the log is closed: {res.mcap_path}", file=sys.stderr)
+    return 128 + signum
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -105,23 +140,19 @@ def main(argv: list[str] | None = None) -> int:
         return _dispatch(args)
     except KeyboardInterrupt:
         print("ddmr-hil: interrupted", file=sys.stderr)
-        return 130
-    except Exception as e:  # user-facing errors are typed; anything else is a bug and keeps its traceback
-        if _is_user_error(e):
-            print(f"ddmr-hil: error: {e}", file=sys.stderr)
-            return EXIT_BAD_INPUT
-        raise
-
-
-def _is_user_error(e: Exception) -> bool:
-    from hil.scenario import ScenarioError
-
-    names = {"SettingsError", "PlantParameterError", "BusSpecError", "LogError", "ScenarioError", "MavlinkOptionError",
-             "ChannelPathError"}
-    return isinstance(e, ScenarioError) or type(e).__name__ in names or any(c.__name__ in names for c in type(e).__mro__)
+        return 128 + (_SIGNAL_SEEN[0] if _SIGNAL_SEEN else 2)
+    except UserError as e:  # the one marker of an error the user can act on; anything else is a bug
+        print(f"ddmr-hil: error: {e}", file=sys.stderr)
+        return e.exit_status
 
 
 def _dispatch(args) -> int:
+    if getattr(args, "bus_option", None):  # --bus-option folds into the spec: one string reaches every process
+        from hil.canbus.spec import BusSpecError, with_options
+
+        if not args.bus:
+            raise BusSpecError("--bus-option needs --bus (the options belong to that interface)")
+        args.bus = with_options(args.bus, args.bus_option)
     if getattr(args, "handler", None) is not None:
         return args.handler(args)
     if args.command == "fmu":
@@ -136,16 +167,28 @@ def _dispatch(args) -> int:
 
         _check_link("--gcs", args.gcs, args.gcs_allow_remote, "--gcs-allow-remote")
         _check_link("--pose", args.pose)
-        sc = load_scenario(args.scenario)
+        sc = load_scenario(args.scenario or _shipped_scenario())
         if args.controller:
             sc = sc.with_overrides(controller=args.controller)
         return run_controller(scenario=sc, bus_spec=args.bus, pose_url=args.pose, gcs_url=args.gcs,
                               armed=args.arm, telemetry_fd=args.telemetry_fd, sysid=args.sysid,
                               gcs_allow_remote=args.gcs_allow_remote, signing_key=_signing_key(args.mavlink_key))
+    if args.command == "export":
+        from logs import export
+        from logs.reader import load_run
+
+        run, out = load_run(args.run), Path(args.output)
+        topics = [t.strip() for t in args.topics.split(",") if t.strip()] if args.topics else None
+        if topics or out.suffix.lower() == ".parquet":
+            print(f"wrote {out}: {export.export_series(run, out, topics)} rows")
+        else:
+            print(f"wrote {out}: {export.export_can(run, out)} CAN frames")
+        return 0
     if args.command == "report":
+        from hil.outdir import make_out_dir
         from logs.report import write_report
 
-        path = write_report([Path(r) for r in args.runs], Path(args.out), transient_s=args.transient)
+        path = write_report([Path(r) for r in args.runs], make_out_dir(args.out, "-o"), transient_s=args.transient)
         print(f"report: {path}")
         return 0
     if args.command in ("run", "demo"):
@@ -158,7 +201,13 @@ def _dispatch(args) -> int:
     raise AssertionError(args.command)
 
 
-class MavlinkOptionError(ValueError):
+def _shipped_scenario() -> Path:
+    from hil.resources import packaged
+
+    return packaged("scenarios", DEFAULT_SCENARIO)
+
+
+class MavlinkOptionError(UserError, ValueError):
     """A MAVLink option a user can fix: a link address or a signing key."""
 
 
@@ -188,11 +237,12 @@ def _signing_key(spec: str | None) -> bytes | None:
 
 def _plant(args) -> int:
     from hil.runner import START_TIMEOUT_S, run_scenario
-    from hil.scenario import load_scenario
+    from hil.scenario import ScenarioError, load_scenario
 
     sc = load_scenario(args.scenario).with_overrides(bus=args.bus, mode=args.mode)
     if sc.bus == "socket:":
-        raise SystemExit("ddmr-hil plant: give --bus: the controller must be told the same bus")
+        raise ScenarioError(sc.path, "run.bus", sc.bus, "ddmr-hil plant needs a named bus (give --bus, e.g. "
+                            "socket:robot0): the controller must be told the same bus")
     out = Path(args.out) if args.out else Path("out") / f"{sc.name}-plant"
     print(f"plant on {sc.bus}, pose to {args.pose}: waiting up to {START_TIMEOUT_S:g} s for a controller's first "
           f"TorqueCommand (step 0 is sent again until one answers), then up to {sc.answer_timeout:g} s per step",
@@ -200,9 +250,14 @@ def _plant(args) -> int:
     res = run_scenario(sc, out_dir=out, external_pose_url=args.pose, progress=True)
     print(f"{res.steps} steps, {res.sim_time:.2f} s of sim time in {res.wall_time:.2f} s")
     print(f"log: {res.mcap_path}")
+    if res.exit_reason == "interrupted":
+        return _interrupted(res)
     if not res.ok:
         print(f"ddmr-hil: run failed: {res.error}", file=sys.stderr)
         return EXIT_RUN_FAILED
+    if res.exit_reason != "completed":  # e.g. completed_with_faults: stalls or bus faults, in /events
+        print(f"ddmr-hil: warning: run {res.exit_reason.replace('_', ' ')}: see /events in {res.mcap_path}",
+              file=sys.stderr)
     return 0
 
 
@@ -211,7 +266,7 @@ def _run(args) -> int:
     from hil.scenario import load_scenario
 
     if args.command == "demo":
-        sc = load_scenario(DEFAULT_SCENARIO)
+        sc = load_scenario(_shipped_scenario())
         out = Path(args.out) / sc.name
         gcs, in_process, report = GCS_DEFAULT, False, True
     else:
@@ -228,9 +283,14 @@ def _run(args) -> int:
     print(f"log: {res.mcap_path}")
     if report:
         print(f"report: {out / 'report.html'}")
+    if res.exit_reason == "interrupted":
+        return _interrupted(res)
     if not res.ok:
         print(f"ddmr-hil: run failed: {res.error}", file=sys.stderr)
         return EXIT_RUN_FAILED
+    if res.exit_reason != "completed":  # e.g. completed_with_faults: stalls or bus faults, in /events
+        print(f"ddmr-hil: warning: run {res.exit_reason.replace('_', ' ')}: see /events in {res.mcap_path}",
+              file=sys.stderr)
     return 0
 
 

@@ -1,15 +1,18 @@
 """The robot's CAN frames, defined once in ``ddmr.dbc`` and coded with cantools.
 
 Every frame is classic CAN, 8 bytes, little endian. Integrity follows AUTOSAR
-E2E profile 1: a 4-bit rolling counter and a CRC-8/SAE-J1850 over the frame id
-(2 bytes, little endian) and data bytes 0..6, carried in byte 7. Values beyond
-a signal's DBC range saturate at the range (cantools would refuse them).
+E2E profile 1: a CRC-8/SAE-J1850 over the frame id (2 bytes, little endian) and
+data bytes 0..6, carried in byte 7, and a sequence number: WheelFeedback's 4-bit
+rolling counter; TorqueCommand's 12-bit ``step``, the step of the Sync it
+answers mod 4096, so that a command delayed by up to 4095 steps is still known
+for what it is (see :func:`answered_step`). Values beyond a signal's DBC range
+saturate at the range (cantools would refuse them).
 
 =============  ======  ===========  ==================================================
 frame          id      sender       signals
 =============  ======  ===========  ==================================================
 Sync           0x080   SIM          step (uint32), sim_time_us (uint32, wraps at 71 min)
-TorqueCommand  0x110   CONTROLLER   tau_L, tau_R (N m, 1e-5), enable, ctrl_fault, counter, crc
+TorqueCommand  0x110   CONTROLLER   tau_L, tau_R (N m, 1e-5, +-10.49), enable, ctrl_fault, step (12 bits), crc
 WheelFeedback  0x120   DRIVES       omega_L, omega_R (rad/s, 1e-4), counter, fault bits, crc
 =============  ======  ===========  ==================================================
 """
@@ -18,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import keyword
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -26,7 +30,7 @@ import cantools
 
 DBC_PATH = Path(__file__).with_name("ddmr.dbc")
 SYNC_ID, TORQUE_ID, FEEDBACK_ID = 0x080, 0x110, 0x120
-COUNTER_MODULO = 16
+COUNTER_MODULO = 16  # WheelFeedback's rolling counter
 
 
 
@@ -126,10 +130,24 @@ def _conversion_source(sig, var: str, env: dict[str, Any], n: int) -> tuple[str,
     return f"_to_raw{n}({var})", f"_to_val{n}(r, False)"
 
 
-class _GeneratedCodec:
-    """encode(**signals) -> bytes and decode(data) -> ({signal: value}, crc_ok) of one DBC message."""
+def _check_crc_signal(m, crc: str | None) -> None:
+    """The CRC signal must be the frame's last byte, 8 bits (what dbc_timing_and_e2e accepts)."""
+    if crc is None:
+        return
+    sig = m.get_signal_by_name(crc)
+    if sig.length != 8 or sig.start % 8 or sig.start // 8 != 7 or m.length != 8:
+        raise ValueError(f"{m.name}.{crc}: a CRC must be byte 7 of an 8-byte frame")
 
-    def __init__(self, m, *, with_crc: bool):
+
+class _GeneratedCodec:
+    """encode(**signals) -> bytes and decode(data) -> ({signal: value}, crc_ok) of one DBC message.
+
+    crc: the name of the message's E2E CRC signal (FrameCodec.e2e[frame_id].crc), None for none.
+    """
+
+    def __init__(self, m, *, crc: str | None = None):
+        _check_crc_signal(m, crc)
+        with_crc = crc is not None
         orders = {s.byte_order for s in m.signals}
         if len(orders) != 1:
             raise ValueError(f"{m.name}: mixed byte orders")
@@ -144,8 +162,8 @@ class _GeneratedCodec:
         params, enc, dec = [], [], []
         for n, sig in enumerate(m.signals):
             var = sig.name
-            if with_crc and var == "crc":  # set by the CRC below, not given
-                dec.append(f"    out['crc'] = (raw >> {_shift_of(sig, nbytes)}) & {(1 << sig.length) - 1:#x}")
+            if var == crc:  # set by the CRC below, not given
+                dec.append(f"    out[{var!r}] = (raw >> {_shift_of(sig, nbytes)}) & {(1 << sig.length) - 1:#x}")
                 continue
             mask = (1 << sig.length) - 1
             shift = _shift_of(sig, nbytes)
@@ -194,8 +212,9 @@ class _GeneratedCodec:
 class _CantoolsCodec:
     """The reference path: cantools' encode and decode, with the same clipping and CRC."""
 
-    def __init__(self, m, *, with_crc: bool):
-        self.msg, self.with_crc = m, with_crc
+    def __init__(self, m, *, crc: str | None = None):
+        _check_crc_signal(m, crc)
+        self.msg, self.crc, self.with_crc = m, crc, crc is not None
         self.limits = {s.name: (s.minimum, s.maximum) for s in m.signals}
 
     def encode(self, **values: float) -> bytes:
@@ -253,13 +272,19 @@ class FrameCodec:
         self.codecs: dict[int, _GeneratedCodec | _CantoolsCodec] = {}
         # frame id -> (name, length, decode(data) -> (signals, crc_ok))
         self._decoders: dict[int, tuple[str, int, Callable[[bytes], tuple[dict, bool]]]] = {}
+        #: TorqueCommand's step echo wraps at this (from its DBC length: 4096)
+        self.step_modulo = 1 << self.torque_msg.get_signal_by_name("step").length
+        self.cycle_times, self.e2e = dbc_timing_and_e2e(self.db)  # from the DBC's attributes
+        self._crc_names: dict[int, str] = {}  # frame id -> its E2E CRC signal
         for m in self.db.messages:
-            with_crc = any(s.name == "crc" for s in m.signals)
+            crc = self.e2e[m.frame_id].crc if m.frame_id in self.e2e else None
+            if crc is not None:
+                self._crc_names[m.frame_id] = crc
             c: _GeneratedCodec | _CantoolsCodec
             try:
-                c = _CantoolsCodec(m, with_crc=with_crc) if reference else _GeneratedCodec(m, with_crc=with_crc)
+                c = _CantoolsCodec(m, crc=crc) if reference else _GeneratedCodec(m, crc=crc)
             except ValueError:  # a layout the generator does not write: cantools
-                c = _CantoolsCodec(m, with_crc=with_crc)
+                c = _CantoolsCodec(m, crc=crc)
             self.codecs[m.frame_id] = c
             self._decoders[m.frame_id] = (m.name, m.length, c.decode)
         self._enc_sync = self.codecs[SYNC_ID].encode
@@ -269,18 +294,20 @@ class FrameCodec:
     def encode(self, frame_id: int, values: dict[str, float]) -> bytes:
         """The data bytes of one frame from its signal values (clipped to the DBC range; the
         CRC, if the frame has one, is computed: a given crc value is ignored)."""
-        if "crc" in values:
-            values = {k: v for k, v in values.items() if k != "crc"}
+        crc = self._crc_names.get(frame_id)
+        if crc is not None and crc in values:
+            values = {k: v for k, v in values.items() if k != crc}
         return self.codecs[frame_id].encode(**values)
 
     def sync(self, step: int, t: float) -> can.Message:
         data = self._enc_sync(step=step, sim_time_us=int(round(t * 1e6)) % (1 << 32))
         return can.Message(arbitration_id=SYNC_ID, data=data, is_extended_id=False)
 
-    def torque_command(self, tau_L: float, tau_R: float, *, enable: bool, counter: int,
+    def torque_command(self, tau_L: float, tau_R: float, *, enable: bool, step: int,
                        ctrl_fault: bool = False) -> can.Message:
+        """The TorqueCommand answering the Sync of ``step`` (carried mod :attr:`step_modulo`)."""
         data = self._enc_torque(tau_L=tau_L, tau_R=tau_R, enable=int(enable), ctrl_fault=int(ctrl_fault),
-                                counter=counter % COUNTER_MODULO)
+                                step=step % self.step_modulo)
         return can.Message(arbitration_id=TORQUE_ID, data=data, is_extended_id=False)
 
     def wheel_feedback(self, omega_L: float, omega_R: float, *, counter: int, fault_timeout=False,
@@ -307,8 +334,63 @@ class FrameCodec:
         signals, crc_ok = decode(data)
         return Decoded(name, signals, crc_ok)
 
+
+def answered_step(newest: int, echo: int, modulo: int) -> int:
+    """The step a TorqueCommand answers: the latest step <= ``newest`` (the newest Sync sent)
+    whose low bits are ``echo``. Exact for any command delayed by less than ``modulo`` steps."""
+    return newest - ((newest - echo) % modulo)
+
+
 def counter_delta(previous: int | None, counter: int) -> int:
     """Steps the rolling counter advanced: 1 is normal, 0 a repeat, >= 8 an old frame."""
     if previous is None:
         return 1
     return (counter - previous) % COUNTER_MODULO
+
+
+# --------------------------------------------------------------------------
+# cycle times and E2E layout, from the DBC's attributes
+#
+# GenMsgCycleTime (BO_, INT, ms): the nominal period of the frame (the de-facto
+# standard attribute of Vector's tools; cantools reads it as Message.cycle_time).
+# E2EProfile (BO_, STRING): "P01" for AUTOSAR E2E profile 1 style protection;
+# E2ECounterSignal and E2ECRCSignal (BO_, STRING): the names of the frame's
+# rolling-counter and CRC signals. The CRC covers the frame id (2 bytes LE) and
+# every data byte before the CRC's byte.
+
+
+@dataclass(frozen=True)
+class E2ELayout:
+    profile: str
+    counter: str  # signal name
+    crc: str  # signal name
+    counter_modulo: int  # 2 ** the counter's length
+    crc_byte: int  # the byte the CRC is in
+
+
+def dbc_timing_and_e2e(db) -> tuple[dict[int, float], dict[int, E2ELayout]]:
+    """Frame id -> cycle time (s) and frame id -> E2E layout, from the DBC's attributes.
+
+    Refuses a layout this codec cannot honour (a CRC not a whole byte, a counter modulo
+    other than COUNTER_MODULO on WheelFeedback), so a DBC edit fails loudly here instead of mis-coding.
+    """
+    cycle_times, e2e = {}, {}
+    for m in db.messages:
+        attrs = {k: a.value for k, a in (m.dbc.attributes.items() if m.dbc else ())}
+        if m.cycle_time:
+            cycle_times[m.frame_id] = m.cycle_time / 1000
+        profile = attrs.get("E2EProfile") or ""
+        if not profile:
+            continue
+        counter, crc = m.get_signal_by_name(attrs["E2ECounterSignal"]), m.get_signal_by_name(attrs["E2ECRCSignal"])
+        layout = E2ELayout(profile, counter.name, crc.name, 1 << counter.length, crc.start // 8)
+        # WheelFeedback's counter is coded modulo COUNTER_MODULO; TorqueCommand's step echo
+        # takes its modulo from the DBC (FrameCodec.step_modulo), so any length codes
+        expected_modulo = COUNTER_MODULO if m.frame_id == FEEDBACK_ID else layout.counter_modulo
+        if profile != "P01" or crc.length != 8 or crc.start % 8 or layout.counter_modulo != expected_modulo \
+                or layout.crc_byte != m.length - 1:
+            raise ValueError(f"{DBC_PATH.name}: {m.name}: E2E layout {layout} is not what hil/frames.py codes "
+                             f"(profile P01, an 8-bit CRC in the last byte, WheelFeedback's counter "
+                             f"modulo {COUNTER_MODULO})")
+        e2e[m.frame_id] = layout
+    return cycle_times, e2e

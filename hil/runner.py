@@ -20,6 +20,7 @@ zero the torque), records it, closes the log and reports the cause.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -37,12 +38,17 @@ from typing import Any, Callable
 import can
 import orjson
 
+from ddmr_errors import RunFailedError
 from hil import package_version
-from hil.faults import FrameInjector, process_actions
-from hil.frames import COUNTER_MODULO, SYNC_ID, TORQUE_ID, Decoded, FrameCodec, dbc_sha256
+from hil.bus_guard import CONFLICTING_COMMAND, FOREIGN_SENDER, FOREIGN_SYNC, BusGuard
+from hil.canbus.unix_socket import BrokerLostError
+from hil.faults import FrameInjector, link_changes, process_actions
+from hil.frames import SYNC_ID, TORQUE_ID, Decoded, FrameCodec, dbc_sha256
 from hil.node import ControllerNode, Pose, build_controller
+from hil.outdir import lock_out_dir
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import SimSide, StepOut
+from logs.topics import BUS_DROPS
 
 Record = Callable[[str, float, dict], None]
 SAFE_STOP_S = 1.0  # s of sim time recorded after a controller failure
@@ -220,11 +226,18 @@ def _install(probe: RunProbe, points) -> None:
 
 
 class RunError(RuntimeError):
-    """A run that could not finish: says what happened and at what sim time."""
+    """A run that could not finish: says what happened and at what sim time.
 
-    def __init__(self, message: str, *, sim_time: float | None = None, reason: str = "error"):
-        self.sim_time, self.reason = sim_time, reason
+    frames: what was received from the bus in the failing step, for the log."""
+
+    def __init__(self, message: str, *, sim_time: float | None = None, reason: str = "error",
+                 frames: list[can.Message] | None = None):
+        self.sim_time, self.reason, self.frames = sim_time, reason, frames or []
         super().__init__(message if sim_time is None else f"{message} (at sim time {sim_time:.3f} s)")
+
+
+# Faults after which the runner steps the plant on with no command before closing the log.
+SAFE_STOP_REASONS = ("controller_died", "controller_hung", FOREIGN_SENDER, CONFLICTING_COMMAND, FOREIGN_SYNC)
 
 
 @dataclass
@@ -237,6 +250,7 @@ class RunResult:
     exit_reason: str
     error: str | None = None
     counts: dict[str, int] = field(default_factory=dict)
+    signum: int | None = None  # the signal (SIGINT, SIGTERM) that ended the run, if one did
 
     @property
     def ok(self) -> bool:
@@ -274,23 +288,30 @@ class _Decodes:
 class _FrameLog:
     """Records each CAN frame raw and DBC-decoded, as its receiver got it."""
 
-    def __init__(self, record: Record | None, decode: Callable[[can.Message], Decoded | None]):
-        self.record, self.decode = record, decode
+    def __init__(self, record: Record | None, decode: Callable[[can.Message], Decoded | None],
+                 guard: BusGuard | None = None):
+        self.record, self.decode, self.guard = record, decode, guard
         self.sent = 0
         self.received = 0
 
     def __call__(self, frames: list[can.Message], t: float, sender: str, direction: str) -> None:
+        """sender: who sent them as far as the link knows; a received frame whose true
+        sender the bus tells (the default bus) is logged as ``foreign`` if not that one."""
         if direction == "tx":
             self.sent += len(frames)
         else:
             self.received += len(frames)
         if self.record is None:
             return
+        guard = self.guard if direction == "rx" else None
         for msg in frames:
+            node = getattr(msg, "sender", None)  # the bus's word on who sent it, where it knows
             self.record("/can/raw", t, {
                 "t": t, "wall_time": time.time(), "arbitration_id": msg.arbitration_id,
                 "is_extended": bool(msg.is_extended_id), "is_fd": bool(msg.is_fd), "dlc": msg.dlc,
-                "data": bytes(msg.data).hex(), "sender": sender, "direction": direction})
+                "data": bytes(msg.data).hex(), "sender": guard.label(msg, sender) if guard else sender,
+                "sender_pid": node.pid if node is not None else 0,
+                "sender_node": node.node_id if node is not None else 0, "direction": direction})
             dec = self.decode(msg)
             if dec is not None:
                 self.record(f"/can/{dec.name}", t, {"t": t, **{k: float(v) for k, v in dec.signals.items()},
@@ -306,9 +327,19 @@ def _record_pose(record: Record, codec, t: float, buf: bytes) -> Pose:
     return Pose(p.t, p.x, p.y, p.psi, p.v, p.w)
 
 
-def _expected_answers(decode: Callable[[can.Message], Decoded | None], frames: list[can.Message]) -> list[int]:
-    """Counters of the TorqueCommands that answer the Syncs among frames (one each)."""
-    return [int(decode(m).signals["step"]) % COUNTER_MODULO for m in frames if m.arbitration_id == SYNC_ID]
+def _expected_answers(decode: Callable[[can.Message], Decoded | None], frames: list[can.Message],
+                      newest: int | None, step_modulo: int) -> tuple[list[int], int | None]:
+    """Step echoes of the TorqueCommands that answer the Syncs among frames, and the newest
+    step sent. A Sync older than one sent before (a delayed frame) gets no answer: the
+    controller ignores Syncs from the past. decode: the runner's (each frame decoded once)."""
+    out = []
+    for m in frames:
+        if m.arbitration_id == SYNC_ID:
+            step = int(decode(m).signals["step"])
+            if newest is None or step > newest or step == 0:
+                out.append(step % step_modulo)
+                newest = step
+    return out, newest
 
 
 class InProcessTransport:
@@ -379,10 +410,13 @@ class ProcessTransport:
     name = "process"
 
     def __init__(self, scenario: Scenario, record: Record, *, bus: str, gcs: str | None,
-                 scenario_path: Path | None, start_timeout: float = START_TIMEOUT_S, external_pose_url: str | None = None):
+                 scenario_path: Path | None, start_timeout: float = START_TIMEOUT_S, external_pose_url: str | None = None,
+                 guard: BusGuard | None = None, record_late: Record | None = None):
         from hil.mavlink import PoseCodec
 
         self.sc, self.record = scenario, record
+        self.record_late = record_late or record  # for the controller's telemetry (see _Deferred.record_late)
+        self.guard = guard
         self.bus_spec = bus
         self.gcs = gcs
         self.scenario_path = scenario_path
@@ -395,9 +429,15 @@ class ProcessTransport:
         self._tele_fd: int | None = None
         self._answered = False  # the controller has answered a step of this run
         self._launched = False  # launch() spawned the process; start() waits for it
+        self._newest_sent: int | None = None  # the newest step whose Sync went out
+        self.stalls = 0  # stall events the controller reported (real time)
         self._buf = b""
-        self.decode: Callable[[can.Message], Decoded | None] = FrameCodec().decode  # the runner's, per step
+        codec = FrameCodec()
+        self.decode: Callable[[can.Message], Decoded | None] = codec.decode  # the runner's, per step
+        self.step_modulo = codec.step_modulo
         self.pose_codec = PoseCodec()
+        self._drops = None
+        self._t_last = 0.0
 
     # -- start-up and process faults ----------------------------------------
     def launch(self) -> None:
@@ -407,7 +447,11 @@ class ProcessTransport:
         from hil.canbus.spec import open_bus
 
         if self.bus is None:
-            self.bus = open_bus(self.bus_spec)
+            from hil.canbus.socketcan_rx import DropWatch
+
+            # the sim role is exclusive on a channel: a second plant is refused here (ChannelBusyError)
+            self.bus = open_bus(self.bus_spec, node_name="sim", claim=True)
+            self._drops = DropWatch(self.bus, "sim")  # frames a SocketCAN receive queue dropped
         if self.external_pose_url is not None or self.proc is not None:
             return
         r, w = os.pipe()
@@ -427,6 +471,8 @@ class ProcessTransport:
         if not self._launched:
             self.launch()
         self._launched = False  # a restart (fault) launches again
+        if self.guard is not None:  # set after launch(): the runner's guard exists once the sim side does
+            self.guard.controller_started(self.proc.pid if self.proc is not None else None)
         if self.external_pose_url is not None:
             self.name = f"external controller on {self.bus_spec}"
             self.pose_tx = PoseSender(self.external_pose_url)
@@ -465,7 +511,8 @@ class ProcessTransport:
                  while_waiting: Callable[[], None] = lambda: None) -> list[can.Message]:
         self._send(so, frames, send_pose)
         while_waiting()  # the sim side's bookkeeping overlaps the controller's step
-        expected = _expected_answers(self.decode, frames)
+        self._check_drops(so.t)
+        expected, self._newest_sent = _expected_answers(self.decode, frames, self._newest_sent, self.step_modulo)
         got: list[can.Message] = []
         first = self.external_pose_url is not None and not self._answered and bool(expected)
         wait = self.start_timeout if first else self.sc.answer_timeout
@@ -482,8 +529,12 @@ class ProcessTransport:
             msg = self.bus.recv(timeout=min(0.5, max(0.0, min(deadline, resend_at) - now)))
             if msg is not None:
                 got.append(msg)
+                fault = self.guard.check(msg, so.step) if self.guard is not None else None
+                if fault is not None:
+                    raise RunError(f"{fault.kind.replace('_', ' ')}: {fault.detail}", sim_time=so.t,
+                                   reason=fault.kind, frames=got)
                 if msg.arbitration_id == TORQUE_ID and (dec := self.decode(msg)) is not None \
-                        and dec.signals["counter"] == expected[0]:
+                        and dec.signals["step"] == expected[0]:
                     expected.pop(0)
                     self._answered = True
                     self._drain_telemetry(so.t, states=1)
@@ -507,7 +558,15 @@ class ProcessTransport:
             got.append(msg)
         self._check_alive(so.t)
         self._drain_telemetry(so.t, states=0)
+        self._check_drops(so.t)
         return got
+
+    def _check_drops(self, t: float) -> None:
+        self._t_last = t
+        drop = self._drops.check(t) if self._drops is not None else None
+        if drop is not None:
+            self.record("/events", t, drop[0])
+            self.record(BUS_DROPS, t, drop[1])
 
     # -- the controller's telemetry pipe ----------------------------------
     def _check_alive(self, t: float) -> None:
@@ -560,9 +619,18 @@ class ProcessTransport:
                 if not ready:
                     return
             rec = self._read_record(self.sc.answer_timeout, waiting_for="a step", t=t)
-            self.record(rec["topic"], rec["t"], rec["msg"])
+            self._take(rec)
             if rec["topic"] == "/controller/state":
                 states -= 1
+
+    def _take(self, rec: dict[str, Any]) -> None:
+        """Record one telemetry record of the controller. One stamped before what the log holds
+        on its topic (the controller answered another sim side's Sync, or the run stopped at a
+        fault meanwhile) is dropped and counted, not a crash of the recorder."""
+        topic, t = rec["topic"], rec["t"]
+        if topic == "/events" and rec["msg"].get("kind") == "stall":
+            self.stalls += 1
+        self.record_late(topic, t, rec["msg"])
 
     def _stop_process(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
@@ -601,14 +669,27 @@ class ProcessTransport:
                 rec = orjson.loads(line)
             except orjson.JSONDecodeError:  # a line cut by a killed process
                 continue
-            self.record(rec["topic"], rec["t"], rec["msg"])
+            self._take(rec)
 
     def close(self) -> None:
         self._stop_process()
         if self.pose_tx is not None:
             self.pose_tx.close()
         if self.bus is not None:
+            self._check_drops(self._t_last)  # drops after the last frame received count too
             self.bus.shutdown()
+
+
+def _fractional_operator(scenario: Scenario) -> str:
+    """The D^alpha operator the scenario's controller uses, as one line (controller.fractional)."""
+    from controller.fractional import operator_summary
+    from controller.settings import SCHEMAS
+
+    try:
+        settings = SCHEMAS[scenario.controller_name].parse(scenario.controller_settings)
+    except Exception:  # a plugin's schema the runner cannot read: the run still records
+        return "unknown"
+    return operator_summary(settings, scenario.control_period)
 
 
 def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_process: bool = False,
@@ -623,28 +704,34 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
     the controller process on one CPU (see choose_cpu; None: the DDMR_HIL_CPU variable,
     default auto; "off": no pinning); recorded in the run metadata as cpu_affinity.
     probe: a profiler's hook (RunProbe): the parts of a step to time, the loop's start and end.
+    out_dir is made, and locked while the run writes it: a second run given the same
+    folder meanwhile is refused (OutDirError, exit 2) instead of writing over the first.
     """
-    if probe is not None:
-        _install(probe, probe_points(in_process))
+    lock = lock_out_dir(out_dir) if out_dir is not None else None
     try:
-        return _run_scenario(scenario, out_dir=out_dir, in_process=in_process, gcs=gcs, record=record,
-                             progress=progress, report=report, mode=mode, external_pose_url=external_pose_url,
-                             cpu=cpu, probe=probe)
-    finally:
         if probe is not None:
-            probe.unwrap()
+            _install(probe, probe_points(in_process))
+        try:
+            return _run_scenario(scenario, out_dir=out_dir, in_process=in_process, gcs=gcs, record=record,
+                                 progress=progress, report=report, mode=mode, external_pose_url=external_pose_url,
+                                 cpu=cpu, probe=probe)
+        finally:
+            if probe is not None:
+                probe.unwrap()
+    finally:
+        if lock is not None:
+            lock.release()
 
 
-def _run_scenario(scenario: Scenario, *, out_dir, in_process, gcs, record, progress, report, mode,
-                  external_pose_url, cpu, probe: RunProbe | None) -> RunResult:
+def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process: bool, gcs: str | None, record: bool,
+                  progress: bool, report: bool, mode: str | None, external_pose_url: str | None,
+                  cpu: str | int | None, probe: RunProbe | None) -> RunResult:
     from logs.recorder import Recorder
 
     mode = mode or scenario.mode
     out = Path(out_dir) if out_dir is not None else None
     recorder = None
     mcap_path = None
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
     bus = resolve_bus(scenario.bus) if external_pose_url is None else scenario.bus
     transport_name = ("in-process" if in_process else f"external controller on {bus}" if external_pose_url
                       else f"process on {bus}")
@@ -662,6 +749,7 @@ def _run_scenario(scenario: Scenario, *, out_dir, in_process, gcs, record, progr
     transport = None
     looping = False
     pinned = _Pinned(None)
+    stop = _Stop().install()
     k = 0
     t0 = time.perf_counter()
     exit_reason = "completed"
@@ -681,26 +769,34 @@ def _run_scenario(scenario: Scenario, *, out_dir, in_process, gcs, record, progr
         if not in_process and external_pose_url is None:
             # the controller process starts while this one loads the FMU
             spath = (out / "scenario.toml") if out is not None else Path(tempfile.mkstemp(suffix=".toml")[1])
-            spath.write_text(scenario.text)
+            # the controller waits for each step's pose in lockstep only: it must know the mode run here
+            spath.write_text(scenario.text if mode == scenario.mode else scenario.with_overrides(mode=mode).text)
             transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath)
             transport.launch()
         sim = SimSide(scenario, rec, codec=codec)
         if recorder is not None:
             recorder.add_metadata("scenario", {"path": str(scenario.path), "name": scenario.name, "toml": scenario.text})
             recorder.add_metadata("run", {"version": package_version(), "controller": scenario.controller_name,
+                                          "fractional_operator": _fractional_operator(scenario),
                                           "bus": "in-process" if in_process else bus, "mode": mode,
                                           "transport": transport_name, "fmu_sha256": sim.plant.fmu_sha256,
                                           "dbc_sha256": dbc_sha256(), "schema_version": "1",
                                           "control_period": repr(scenario.control_period),
                                           "cpu_affinity": pinned.describe()})
+        guard = frame_log.guard = sim.guard
+        guard.decode = decode  # the guard reads the step's frames decoded once, as the rest does
         if in_process:
             transport = InProcessTransport(scenario, rec)
         elif external_pose_url is not None:
             transport = ProcessTransport(scenario, rec, bus=bus, gcs=None, scenario_path=None,
-                                         external_pose_url=external_pose_url)
+                                         external_pose_url=external_pose_url, guard=guard,
+                                         record_late=deferred.record_late)
+        else:  # launched above
+            transport.guard, transport.record_late = guard, deferred.record_late
         realtime = mode == "realtime" and transport.exchange_realtime is not None
         transport.decode = decode
-        transport.start()
+        with stop.interruptible():  # waiting for the controller to start: a signal ends it at once
+            transport.start()
         if pinned.cpu is not None:
             # the broker too when it is this run's own (the default bus: a fresh channel)
             own_broker = getattr(transport.bus, "broker_pid", None) if scenario.bus == DEFAULT_BUS else None
@@ -716,6 +812,7 @@ def _run_scenario(scenario: Scenario, *, out_dir, in_process, gcs, record, progr
         _mark("first_step")
         try:
             for k in range(steps):
+                stop.check()  # a signal during the last step ends the run here, between steps
                 decode.next_step()
                 so = sim.outgoing(k)
                 for action in process_actions(faults, t_prev, so.t):
@@ -723,19 +820,26 @@ def _run_scenario(scenario: Scenario, *, out_dir, in_process, gcs, record, progr
                     if action == "restart":
                         rec("/events", so.t, {"t": so.t, "kind": "controller_restart", "detail": "by fault injection"})
                     transport.fault(action, so.t)
+                for change in link_changes(faults, t_prev, so.t):  # the gcs link is cut in the controller process
+                    rec("/events", so.t, {"t": so.t, "kind": "injected", "detail": f"link {change}"})
                 t_prev = so.t
                 out_frames = to_controller(k, so.t, [so.feedback, so.sync])
+                guard.sent(out_frames)
 
                 def while_waiting(frames=out_frames, t=so.t) -> None:
-                    frame_log(frames, t, "sim", "tx")
-                    deferred.flush()
+                    with stop.deferred():  # the log is written whole: a signal waits for it
+                        frame_log(frames, t, "sim", "tx")
+                        deferred.flush()
 
                 send_pose = not faults.link_down("pose", so.t)
+                with stop.interruptible():  # only the wait for the answer: a signal ends it at once
+                    if realtime:
+                        until = wall0 + (k + 1) * scenario.control_period / scenario.speed
+                        got = transport.exchange_realtime(so, out_frames, send_pose, until, while_waiting)
+                    else:
+                        got = transport.exchange(so, out_frames, send_pose, while_waiting)
                 if realtime:
-                    until = wall0 + (k + 1) * scenario.control_period / scenario.speed
-                    got = transport.exchange_realtime(so, out_frames, send_pose, until, while_waiting)
-                else:
-                    got = transport.exchange(so, out_frames, send_pose, while_waiting)
+                    got = _guard_realtime(guard, got, so, rec, frame_log)
                 got = to_drives(k, so.t, got)
                 frame_log(got, so.t, "controller", "rx")
                 sim.incoming(k, got, decode)
@@ -743,16 +847,25 @@ def _run_scenario(scenario: Scenario, *, out_dir, in_process, gcs, record, progr
                 if bar is not None and k % 200 == 0:
                     bar(k)
             k = steps
+            stalls = getattr(transport, "stalls", 0)
+            if realtime and (stalls or sum(guard.counts.values())):
+                exit_reason = "completed_with_faults"  # see /events: the run went on, but not cleanly
         finally:
             if bar is not None:
                 bar(k, done=True)
     except KeyboardInterrupt:
-        exit_reason, error = "interrupted", f"interrupted by the user at sim time {k * scenario.control_period:.3f} s"
+        by = signal.Signals(stop.signum).name if stop.signum else "the user"
+        exit_reason, error = "interrupted", f"interrupted by {by} at sim time {k * scenario.control_period:.3f} s"
+    except RunFailedError as e:  # e.g. the bus's broker vanished: a failed run, with its log and its report
+        exit_reason = "bus_lost" if isinstance(e, BrokerLostError) else "failed"
+        error = f"{e} (at sim time {k * scenario.control_period:.3f} s)"
     except RunError as e:
         exit_reason, error = e.reason, str(e)
-        if sim is not None and e.reason in ("controller_died", "controller_hung"):
+        if sim is not None and e.frames:
+            frame_log(e.frames, sim.time(k), "controller", "rx")  # the offending frames too, never applied
+        if sim is not None and e.reason in SAFE_STOP_REASONS:
             rec("/events", sim.time(k), {"t": sim.time(k), "kind": "fault", "detail": error})
-            k = _safe_stop(sim, k, scenario, rec)
+            k = _safe_stop(sim, k, scenario, rec, zero_now=e.reason not in ("controller_died", "controller_hung"))
     except Exception as e:  # a bus that does not open, a bad setting found late: the log says so, then it goes up
         exit_reason, error = "error", f"{type(e).__name__}: {e}"
         raise
@@ -771,19 +884,101 @@ def _run_scenario(scenario: Scenario, *, out_dir, in_process, gcs, record, progr
         counts: dict[str, int] = {}
         deferred.flush()
         if recorder is not None:
-            if error and exit_reason not in ("controller_died", "controller_hung"):
+            if error and exit_reason not in SAFE_STOP_REASONS:
                 recorder.write("/events", sim_time, {"t": sim_time, "kind": "fault", "detail": error})
             recorder.write("/run/summary", sim_time, {"real_time_factor": sim_time / wall if wall > 0 else 0.0, "steps": k,
                                            "wall_time_s": wall, "sim_time_s": sim_time, "exit_reason": exit_reason,
-                                           "frames_sent": frame_log.sent, "frames_received": frame_log.received})
+                                           "frames_sent": frame_log.sent, "frames_received": frame_log.received,
+                                           "stalls": getattr(transport, "stalls", 0),
+                                           "telemetry_dropped": deferred.dropped_late,
+                                           **(sim.guard.count_record() if sim is not None else {})})
             counts = recorder.counts()
             recorder.close()
-    result = RunResult(out, mcap_path, k, sim_time, wall, exit_reason, error, counts)
+        stop.restore()
+    result = RunResult(out, mcap_path, k, sim_time, wall, exit_reason, error, counts, signum=stop.signum)
     if report and mcap_path is not None:
         from logs.report import write_report
 
         write_report([mcap_path], out)
     return result
+
+
+class _Stop:
+    """SIGINT and SIGTERM during a run: noted, and acted on between steps.
+
+    The plant's step and the log's writes are never cut in the middle: the
+    run ends at the next step boundary (each step's cost is bounded: see
+    plant.h_max), with the log closed holding every step taken. Only where the
+    runner waits (the controller's start, its answer) does a signal end the
+    wait at once. A second signal ends the run wherever it is. Installed only
+    in the main thread (where Python runs signal handlers).
+    """
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._interruptible = False
+        self._old: dict[int, Any] = {}
+
+    def install(self) -> "_Stop":
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._old[s] = signal.signal(s, self._handler)
+        return self
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old.clear()
+
+    def _handler(self, signum, frame) -> None:
+        again = self.signum is not None
+        self.signum = self.signum or signum
+        if self._interruptible or again:
+            raise KeyboardInterrupt
+
+    def check(self) -> None:
+        if self.signum is not None:
+            raise KeyboardInterrupt
+
+    @contextlib.contextmanager
+    def interruptible(self):
+        self.check()
+        self._interruptible = True
+        try:
+            yield
+        finally:
+            self._interruptible = False
+
+    @contextlib.contextmanager
+    def deferred(self):
+        was, self._interruptible = self._interruptible, False
+        try:
+            yield
+        finally:
+            self._interruptible = was
+        if was:
+            self.check()
+
+
+def _guard_realtime(guard: BusGuard, got: list[can.Message], so: StepOut, rec: Record,
+                    frame_log: _FrameLog) -> list[can.Message]:
+    """Real time never stops for a bus fault: count it, record each kind once, and keep
+    the frames that showed it from the drives (they are still logged, as ``foreign``)."""
+    kept, dropped = [], []
+    for msg in got:
+        fault = guard.check(msg, so.step)
+        if fault is None:
+            kept.append(msg)
+            continue
+        dropped.append(msg)
+        if guard.counts[fault.kind] == 1:
+            rec("/events", so.t, {"t": so.t, "kind": "fault", "detail": f"{fault.kind.replace('_', ' ')}: "
+                                  f"{fault.detail} (counted in /drive/status from now on)"})
+    if dropped:
+        frame_log(dropped, so.t, "controller", "rx")
+    return kept
 
 
 def _pass_frames(k: int, t: float, frames: list[can.Message]) -> list[can.Message]:
@@ -800,25 +995,43 @@ class _Deferred:
 
     def __init__(self, write: Record | None):
         self._write = write
-        self._held: list[tuple[str, float, dict]] = []
+        self._held: list[tuple[str, float, dict, bool]] = []
+        self._last: dict[str, float] = {}
+        self.dropped_late = 0
 
     def record(self, topic: str, t: float, msg: dict) -> None:
         if self._write is not None:
-            self._held.append((topic, t, msg))
+            self._held.append((topic, t, msg, False))
+
+    def record_late(self, topic: str, t: float, msg: dict) -> None:
+        """A record of the controller's, which may come after this process recorded a later
+        time on its topic (the run stopped at a fault meanwhile): then it is dropped, counted."""
+        if self._write is not None:
+            self._held.append((topic, t, msg, True))
 
     def flush(self) -> None:
         if self._held:
             write, held, self._held = self._write, self._held, []
-            for topic, t, msg in held:
+            last = self._last
+            for topic, t, msg, late in held:
+                if late and t < last.get(topic, -math.inf):
+                    self.dropped_late += 1
+                    continue
+                last[topic] = t
                 write(topic, t, msg)
 
 
-def _safe_stop(sim: SimSide, k: int, scenario: Scenario, rec: Record) -> int:
-    """Step the plant with no command for SAFE_STOP_S: the drives time out and zero the torque."""
+def _safe_stop(sim: SimSide, k: int, scenario: Scenario, rec: Record, *, zero_now: bool = False) -> int:
+    """Step the plant with no command for SAFE_STOP_S: the drives time out and zero the torque.
+
+    zero_now: the held command is not trusted (another node commanded the wheels): zero at once."""
     n = max(1, round(SAFE_STOP_S / scenario.control_period))
     end = min(scenario.steps, k + n)
+    if zero_now:
+        sim.drives.stop()
     rec("/events", sim.time(k), {"t": sim.time(k), "kind": "safe_stop",
-                                 "detail": f"no controller: drives time out after {scenario.drive_timeout} s"})
+                                 "detail": "commands not trusted: torque zeroed at once" if zero_now else
+                                 f"no controller: drives time out after {scenario.drive_timeout} s"})
     for j in range(k, end):
         sim.outgoing(j)
         sim.incoming(j, [])

@@ -31,17 +31,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from ddmr_errors import UserError
 from hil.faults import Faults, parse_faults
 
 DEFAULT_BUS = "socket:"  # the project's own bus on a fresh per-run channel
 
 
-class ScenarioError(ValueError):
+class ScenarioError(UserError, ValueError):
     """A scenario that cannot run: names the file, the key and the value."""
 
     def __init__(self, file: str | Path | None, key: str, value: Any, reason: str):
-        self.file, self.key, self.value, self.reason = str(file) if file else "<scenario>", key, value, reason
-        super().__init__(f"{self.file}: {key} = {value!r}: {reason}")
+        file = str(file) if file else "<scenario>"
+        self.reason = reason
+        super().__init__(f"{file}: {key} = {value!r}: {reason}", file=file, key=key, value=value)
 
 
 @dataclass(frozen=True)
@@ -146,6 +148,9 @@ def read_toml(p: Path, error: type[ScenarioError] = ScenarioError) -> tuple[str,
         raise error(p, "<file>", str(p), "no such file") from None
     except OSError as e:
         raise error(p, "<file>", str(p), f"cannot read: {e.strerror}") from None
+    except UnicodeDecodeError as e:  # a binary file, or text in another encoding: TOML is UTF-8
+        raise error(p, "<file>", str(p), f"not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset {e.start}); "
+                    "TOML files are UTF-8") from None
     try:
         return text, tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -156,6 +161,9 @@ def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file; ScenarioError names what is wrong."""
     p = Path(path)
     text, data = read_toml(p)
+    if not data:  # not "all defaults": an empty (or truncated, or wrong) file is a mistake, not a 120 s circle
+        raise ScenarioError(p, "run.duration", None, "missing: the file is empty (no table, no key); give at least "
+                            "[run] duration = <s> (see scenarios/circle.toml)")
     return parse_scenario(data, path=str(p), text=text)
 
 
@@ -262,6 +270,20 @@ def _positive(key: str, value: float, err) -> None:
         raise err(key, value, "must be > 0")
 
 
+def _check_h_max(sc: Scenario, err) -> None:
+    """Bound the FMU's internal steps per control period: a tiny h_max would hold the run in one doStep."""
+    from plant_fmu.plant import MAX_INTERNAL_STEPS
+
+    h_max = sc.plant.get("h_max")
+    if h_max is None or not h_max > 0:
+        return  # the FMU names a non-positive h_max itself
+    n = sc.control_period / h_max  # may be inf for a subnormal h_max
+    if not math.ceil(min(n, 1e300) - 1e-9) <= MAX_INTERNAL_STEPS:
+        raise err("plant.h_max", h_max, f"needs {n:.3g} internal RK4 steps per control period of "
+                  f"{sc.control_period:g} s; at most {MAX_INTERNAL_STEPS}: h_max >= "
+                  f"{sc.control_period / MAX_INTERNAL_STEPS:g} s")
+
+
 def _check_bus(key: str, spec: str, err) -> None:
     if spec == DEFAULT_BUS:
         return
@@ -324,6 +346,7 @@ def _check_with_libraries(sc: Scenario, err) -> None:
         if k not in PARAMETERS or k in ("x0", "y0", "psi0", "v0", "w0"):
             raise err(f"plant.{k}", v, "unknown plant parameter; known: "
                       + ", ".join(n for n in PARAMETERS if n not in ("x0", "y0", "psi0", "v0", "w0")))
+    _check_h_max(sc, err)
     for i, ev in enumerate(sc.events):
         for k, v in ev.set.items():
             if k not in tunable:

@@ -22,6 +22,7 @@ import can
 import numpy as np
 
 from controller import make_trajectory
+from hil.bus_guard import BusGuard
 from hil.drives import VirtualDrives
 from hil.frames import TORQUE_ID, Decoded, FrameCodec
 from hil.node import Pose
@@ -56,8 +57,10 @@ class SimSide:
         self.d = float(params.get("L", PARAMETERS["L"].default)) / 2.0
         tau_max = float(params.get("tau_max", PARAMETERS["tau_max"].default))
         self.tau_max = tau_max
-        self.drives = VirtualDrives(timeout=scenario.drive_timeout, tau_max=tau_max)
         self.codec = codec or FrameCodec()
+        self.guard = BusGuard(self.codec)  # the bus faults the runner finds, counted in /drive/status
+        self.drives = VirtualDrives(timeout=scenario.drive_timeout, tau_max=tau_max, period=scenario.control_period,
+                                    step_modulo=self.codec.step_modulo)
         self.rng = np.random.default_rng(int(scenario.noise["seed"]))
         self.disturbance_on = bool(scenario.disturbance["on"])
         self._events = list(scenario.events)
@@ -122,7 +125,7 @@ class SimSide:
             if msg.arbitration_id == TORQUE_ID:
                 dec = decode(msg)
                 if dec is not None:
-                    self.drives.on_command(dec, t)
+                    self.drives.on_command(dec, t, k)
 
     def advance(self, k: int) -> None:
         t = self.time(k)
@@ -140,5 +143,5 @@ class SimSide:
             "xi_L": xi, "xi_R": xi, **self._scales})
         p, _, _ = self.trajectory.sample(t)
         self.record("/reference", t, {"t": t, "x_ref": float(p[0]), "y_ref": float(p[1])})
-        self.record("/drive/status", t, self.drives.status.as_record(t))
+        self.record("/drive/status", t, {**self.drives.status.as_record(t), **self.guard.count_record()})
         self._out = self.plant.step(self.dt, tau_L, tau_R, xi_L=xi, xi_R=xi)

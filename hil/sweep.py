@@ -73,6 +73,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Sequence
 
+from ddmr_errors import UserError
+from hil.outdir import make_out_dir
 from hil.scenario import ScenarioError, read_toml
 from logs.metrics import metric_value
 
@@ -99,8 +101,13 @@ __all__ = ["FORMAT", "METRIC_COLUMNS", "Quantity", "Sample", "SweepError", "Swee
            "add_parser", "load_sweep", "make_samples", "parse_sweep", "run", "run_sample", "run_sweep"]
 
 
-class SweepError(ScenarioError):
+class SweepError(UserError, ValueError):
     """A sweep file (or output folder) that cannot run: names the file, the key and the value."""
+
+    def __init__(self, file: str | Path | None, key: str, value: Any, reason: str):
+        file = str(file) if file else "<sweep>"
+        self.reason = reason
+        super().__init__(f"{file}: {key} = {value!r}: {reason}", file=file, key=key, value=value)
 
 
 @dataclass(frozen=True)
@@ -522,7 +529,7 @@ class _LocalWorkers:
             self.pool.shutdown(wait=True, cancel_futures=True)
 
 
-class DaskConnectError(ValueError):
+class DaskConnectError(UserError, ValueError):
     """The Dask scheduler given with --dask cannot be reached."""
 
 
@@ -940,7 +947,7 @@ def run(args) -> int:
         raise SweepError(args.sweep, "--workers", args.workers, "give --workers or --dask, not both")
     if args.limit is not None and args.limit < 0:
         raise SweepError(args.sweep, "--limit", args.limit, "must be >= 0")
-    out = Path(args.out) if args.out else Path("out") / f"sweep-{spec.name}"
+    out = make_out_dir(Path(args.out) if args.out else Path("out") / f"sweep-{spec.name}", "-o")
     if any(q.key.startswith("controller.") for q in spec.quantities) and set(spec.controllers) - {spec.base_controller}:
         print(f"note: controller.* quantities set {spec.base_controller}'s settings; "
               f"{', '.join(sorted(set(spec.controllers) - {spec.base_controller}))} take only those they share",

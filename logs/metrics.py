@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from .reader import LogError, Run
-from .topics import (CAN_PREFIX, CAN_RAW, CONTROLLER_STATE, DRIVE_STATUS, EVENTS, LOG_TIME_COLUMN,
+from .topics import (BUS_DROPS, CAN_PREFIX, CAN_RAW, CONTROLLER_STATE, DRIVE_STATUS, EVENTS, LOG_TIME_COLUMN,
                      MAVLINK_PREFIX, PLANT_STATE, REFERENCE, RUN_SUMMARY)
 
 __all__ = ["METRIC_DOCS", "compute_metrics", "position_error", "reference_jumps", "steady_mask",
@@ -89,8 +89,13 @@ METRIC_DOCS: list[tuple[str, str, str]] = [
     ("bus.frames_total", "1", "sum of bus.frames_per_id"),
     ("bus.frames_rx_per_id", "1", "the same counting direction rx (frames as received)"),
     ("bus.crc_failures, counter_gaps, duplicates, timeouts", "1", "last value of the running counts in /drive/status"),
+    ("bus.stale_frames, foreign_frames, conflicting_commands, foreign_syncs", "1",
+     "the same: frames too old to apply; frames of the controller's ids from another node, second different "
+     "commands for one step, Sync/WheelFeedback from another sim side (counted in real time; lockstep stops)"),
     ("bus.timeout_fraction", "1", "fraction of /drive/status steps with timeout != 0"),
     ("bus.cmd_age_max", "s", "max /drive/status cmd_age"),
+    ("bus.rx_dropped", "1", "CAN frames the kernel dropped at a SocketCAN receiver (full queue), summed over "
+     "/bus/drops (each also a bus_drop event); 0 on the socket: bus, which cannot drop"),
     ("bus.decoded_messages", "1", "messages per decoded CAN topic /can/<Name>"),
     ("mavlink_messages", "1", "messages per /mavlink/<MSGNAME> topic"),
     ("adaptive_final", "-", "last value of every KA_hat_*, KB_hat_* field of /controller/state"),
@@ -306,6 +311,11 @@ def _fraction(table: Mapping[str, np.ndarray] | None, name: str) -> float | None
     return float(np.mean(np.nan_to_num(col) != 0))
 
 
+# running counts of /drive/status reported as their last value (older logs lack the newer ones: None)
+_STATUS_COUNTS = ("crc_failures", "counter_gaps", "duplicates", "timeouts", "stale_frames", "foreign_frames",
+                  "conflicting_commands", "foreign_syncs")
+
+
 def _bus(run: Run) -> dict[str, Any]:
     bus: dict[str, Any] = {"frames_per_id": {}, "frames_rx_per_id": {}, "frames_total": 0}
     if run.has(CAN_RAW):
@@ -324,13 +334,13 @@ def _bus(run: Run) -> dict[str, Any]:
                 values, counts = np.unique(ids[sel & np.isfinite(ids)].astype(np.int64), return_counts=True)
                 bus[key] = {f"0x{int(v):03X}": int(c) for v, c in zip(values, counts)}
             bus["frames_total"] = int(np.sum(tx))
-    for name in ("crc_failures", "counter_gaps", "duplicates", "timeouts"):
+    for name in _STATUS_COUNTS:
         bus[name] = None
     bus["timeout_fraction"] = None
     bus["cmd_age_max"] = None
     if run.has(DRIVE_STATUS):
         status = run.table(DRIVE_STATUS)
-        for name in ("crc_failures", "counter_gaps", "duplicates", "timeouts"):
+        for name in _STATUS_COUNTS:
             col = _float(status, name)
             if col is not None and col.size:
                 bus[name] = _num(col[-1])
@@ -340,6 +350,10 @@ def _bus(run: Run) -> dict[str, Any]:
         age = _float(status, "cmd_age")
         if age is not None and age.size and np.isfinite(age).any():
             bus["cmd_age_max"] = _num(np.nanmax(age))
+    # frames a SocketCAN receiver's kernel queue dropped (hil.canbus.socketcan_rx): 0 when no
+    # node logged a drop (the socket: bus cannot drop: its broker holds a sender back instead)
+    drops = run.table(BUS_DROPS).get("dropped") if run.has(BUS_DROPS) else None
+    bus["rx_dropped"] = 0 if drops is None else int(np.nansum(np.asarray(drops, dtype=np.float64)))
     counts = run.counts()
     bus["decoded_messages"] = {topic[len(CAN_PREFIX):]: n for topic, n in counts.items()
                                if topic.startswith(CAN_PREFIX) and topic != CAN_RAW}
@@ -404,6 +418,8 @@ def compute_metrics(run: Run, *, transient_s: float = 10.0, recovery_band_m: flo
         "transient_s": float(transient_s),
         "recovery_band_m": float(recovery_band_m),
         "controller": run.metadata.get("run", {}).get("controller"),
+        # the D^alpha implementation (hil.runner; None in a file recorded before it was written)
+        "fractional_operator": run.metadata.get("run", {}).get("fractional_operator"),
         "samples": int(e.size),
         "position_rmse_m": _num(_rms(e)),
         "position_max_m": _num(e.max()) if e.size else None,
