@@ -11,7 +11,7 @@ trajectories compute the pairs and ``sample`` wraps them in arrays; a
 trajectory that only defines ``sample`` gets ``sample_xy`` from it.
 
 Sizes are not given by the paper; the defaults are the project's
-(model-notes, section 6): a circle of radius 2 m at 0.15 rad/s about the
+(docs/model.md, section 6): a circle of radius 2 m at 0.15 rad/s about the
 origin, started from (2.2, -0.2) heading +y (:data:`DEFAULT_START_POSE`).
 """
 from __future__ import annotations

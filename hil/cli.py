@@ -16,9 +16,9 @@ import sys
 from pathlib import Path
 
 from ddmr_errors import EXIT_RUN_FAILED, UserError
+from hil import GCS_DEFAULT, STANDALONE_BUS
 
 COMMAND_MODULES = ("hil.replay", "hil.paper", "hil.sweep")
-GCS_DEFAULT = "udpout:127.0.0.1:14550"
 DEFAULT_SCENARIO = "circle.toml"  # of the scenarios shipped with the package (hil.resources)
 
 BUS_HELP = ("CAN bus: socket:PATH|NAME (default; the project's own Unix-socket bus, a fresh channel per run), "
@@ -45,13 +45,15 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--gcs", default=GCS_DEFAULT, help=f"ground-station MAVLink link of the controller "
                      f"(default {GCS_DEFAULT}, where QGroundControl and MAVProxy listen), or none")
     run.add_argument("--no-report", action="store_true", help="do not write report.html next to the log")
+    run.add_argument("--foxglove", nargs="?", const="", metavar="[HOST:]PORT", help="serve the run live to "
+                     "Foxglove (WebSocket, the log's topics) on 127.0.0.1:8765, or the given port / host:port")
 
     ctl = sub.add_parser("controller", help="the controller process alone (for a real robot or another sim)",
                          description="Answer every Sync on the bus with a TorqueCommand; MAVLink ground rover toward ground stations.")
     ctl.add_argument("--scenario", help="file whose [controller], [trajectory] and control period to use "
                      "(default: the shipped circle scenario)")
     ctl.add_argument("--controller", help="controller name instead of the scenario's")
-    ctl.add_argument("--bus", default="socket:ddmr0", help=BUS_HELP + " (default socket:ddmr0)")
+    ctl.add_argument("--bus", default=STANDALONE_BUS, help=BUS_HELP + f" (default {STANDALONE_BUS})")
     ctl.add_argument("--bus-option", action="append", metavar="KEY=VALUE", help=BUS_OPTION_HELP)
     ctl.add_argument("--pose", default="udpin:127.0.0.1:14560", help="MAVLink link the pose (ODOMETRY) arrives on")
     ctl.add_argument("--gcs", default=GCS_DEFAULT, help=f"ground-station link (default {GCS_DEFAULT}), or none")
@@ -66,7 +68,7 @@ def _parser() -> argparse.ArgumentParser:
     plant = sub.add_parser("plant", help="the sim side alone, for a controller written elsewhere",
                            description="Step the plant FMU in lockstep with an external controller on the bus.")
     plant.add_argument("scenario")
-    plant.add_argument("--bus", default="socket:ddmr0", help=BUS_HELP + " (default socket:ddmr0)")
+    plant.add_argument("--bus", default=STANDALONE_BUS, help=BUS_HELP + f" (default {STANDALONE_BUS})")
     plant.add_argument("--bus-option", action="append", metavar="KEY=VALUE", help=BUS_OPTION_HELP)
     plant.add_argument("--pose", default="udpout:127.0.0.1:14560", help="where to send the pose (ODOMETRY)")
     plant.add_argument("--mode", choices=("lockstep", "realtime"))
@@ -261,10 +263,26 @@ def _plant(args) -> int:
     return 0
 
 
+def _foxglove_live(spec: str | None):
+    """The live Foxglove server --foxglove asks for (None without it); its address on stderr."""
+    if spec is None:
+        return None
+    from hil.foxglove_live import FoxgloveLive, parse_address
+
+    host, port = parse_address(spec)
+    live = FoxgloveLive(host, port)
+    print(f"foxglove: live on {live.url()} (Foxglove: Open connection -> Foxglove WebSocket)", file=sys.stderr)
+    return live
+
+
 def _run(args) -> int:
     from hil.runner import run_scenario
     from hil.scenario import load_scenario
 
+    if getattr(args, "foxglove", None) is not None:  # a bad address is said before anything starts
+        from hil.foxglove_live import parse_address
+
+        parse_address(args.foxglove)
     if args.command == "demo":
         sc = load_scenario(_shipped_scenario())
         out = Path(args.out) / sc.name
@@ -274,14 +292,27 @@ def _run(args) -> int:
                                                           duration=args.duration)
         out = Path(args.out) if args.out else Path("out") / sc.name
         gcs, in_process, report = args.gcs, args.in_process, not args.no_report
+        if in_process and sc.mode == "realtime":
+            from hil.scenario import ScenarioError
+
+            # called in-process, the controller answers at once: there is nothing to pace, and the
+            # log would say realtime of a lockstep run
+            raise ScenarioError(sc.path, "run.mode", sc.mode, "--in-process runs lockstep only; drop "
+                                "--in-process to run in real time with the controller as its own process")
     print(f"running {sc.path}: {sc.controller_name} on "
           f"{'the controller called in-process' if in_process else sc.bus}, {sc.duration:g} s at "
           f"{1 / sc.control_period:g} Hz, {sc.mode}", file=sys.stderr)
-    res = run_scenario(sc, out_dir=out, in_process=in_process, gcs=gcs, progress=True, report=report)
+    live = _foxglove_live(getattr(args, "foxglove", None))
+    try:
+        res = run_scenario(sc, out_dir=out, in_process=in_process, gcs=gcs, progress=True, report=report,
+                           sinks=[live] if live is not None else [])
+    finally:
+        if live is not None:
+            live.close()
     print(f"{res.steps} steps, {res.sim_time:.2f} s of sim time in {res.wall_time:.2f} s "
           f"({res.real_time_factor:.1f}x real time)")
     print(f"log: {res.mcap_path}")
-    if report:
+    if report and (out / "report.html").is_file():
         print(f"report: {out / 'report.html'}")
     if res.exit_reason == "interrupted":
         return _interrupted(res)

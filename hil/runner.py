@@ -33,7 +33,7 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import can
 import orjson
@@ -46,6 +46,7 @@ from hil.faults import FrameInjector, link_changes, process_actions
 from hil.frames import SYNC_ID, TORQUE_ID, Decoded, FrameCodec, dbc_sha256
 from hil.node import ControllerNode, Pose, build_controller
 from hil.outdir import lock_out_dir
+from hil.pacing import Lateness
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import SimSide, StepOut
 from logs.topics import BUS_DROPS
@@ -695,8 +696,11 @@ def _fractional_operator(scenario: Scenario) -> str:
 def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_process: bool = False,
                  gcs: str | None = None, record: bool = True, progress: bool = False,
                  report: bool = False, mode: str | None = None, external_pose_url: str | None = None,
-                 cpu: str | int | None = None, probe: RunProbe | None = None) -> RunResult:
+                 cpu: str | int | None = None, probe: RunProbe | None = None,
+                 sinks: Sequence[Any] = ()) -> RunResult:
     """Run one scenario; writes out_dir/run.mcap (and report.html with report=True).
+
+    sinks: live copies of the log (logs.recorder.Recorder's sinks, e.g. hil.foxglove_live.FoxgloveLive).
 
     external_pose_url: drive a controller started elsewhere (``ddmr-hil plant``) on the
     scenario's bus instead of spawning one; the pose is sent to that MAVLink URL.
@@ -714,7 +718,7 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
         try:
             return _run_scenario(scenario, out_dir=out_dir, in_process=in_process, gcs=gcs, record=record,
                                  progress=progress, report=report, mode=mode, external_pose_url=external_pose_url,
-                                 cpu=cpu, probe=probe)
+                                 cpu=cpu, probe=probe, sinks=sinks)
         finally:
             if probe is not None:
                 probe.unwrap()
@@ -725,8 +729,9 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
 
 def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process: bool, gcs: str | None, record: bool,
                   progress: bool, report: bool, mode: str | None, external_pose_url: str | None,
-                  cpu: str | int | None, probe: RunProbe | None) -> RunResult:
+                  cpu: str | int | None, probe: RunProbe | None, sinks: Sequence[Any] = ()) -> RunResult:
     from logs.recorder import Recorder
+    from logs.scene import FoxgloveTopics
 
     mode = mode or scenario.mode
     out = Path(out_dir) if out_dir is not None else None
@@ -741,14 +746,15 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                     "noise": scenario.noise, "disturbance": scenario.disturbance, "control_period": scenario.control_period,
                     "duration": scenario.duration, "drive_timeout": scenario.drive_timeout}
         recorder = Recorder(mcap_path, attachments={"scenario.toml": scenario.text,
-                                                    "settings.json": json.dumps(settings, indent=2)})
-    deferred = _Deferred(recorder.write if recorder is not None else None)
+                                                    "settings.json": json.dumps(settings, indent=2)}, sinks=sinks)
+    deferred = _Deferred(FoxgloveTopics(recorder) if recorder is not None else None)  # + Foxglove's 3D topics
     rec: Record = deferred.record
 
     sim = None
     transport = None
     looping = False
     pinned = _Pinned(None)
+    lateness: Lateness | None = None  # real time only
     stop = _Stop().install()
     k = 0
     t0 = time.perf_counter()
@@ -808,6 +814,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         steps = scenario.steps
         bar = _progress(progress, steps, scenario.name)
         wall0 = time.monotonic()
+        lateness = Lateness(wall0, scenario.control_period / scenario.speed) if realtime else None
         t_prev = -1.0
         _mark("first_step")
         try:
@@ -835,6 +842,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                 with stop.interruptible():  # only the wait for the answer: a signal ends it at once
                     if realtime:
                         until = wall0 + (k + 1) * scenario.control_period / scenario.speed
+                        lateness.mark(k, time.monotonic())
                         got = transport.exchange_realtime(so, out_frames, send_pose, until, while_waiting)
                     else:
                         got = transport.exchange(so, out_frames, send_pose, while_waiting)
@@ -891,15 +899,23 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                                            "frames_sent": frame_log.sent, "frames_received": frame_log.received,
                                            "stalls": getattr(transport, "stalls", 0),
                                            "telemetry_dropped": deferred.dropped_late,
+                                           **(lateness.summary() if lateness is not None else {}),
                                            **(sim.guard.count_record() if sim is not None else {})})
             counts = recorder.counts()
             recorder.close()
         stop.restore()
     result = RunResult(out, mcap_path, k, sim_time, wall, exit_reason, error, counts, signum=stop.signum)
     if report and mcap_path is not None:
+        from logs.reader import LogError
         from logs.report import write_report
 
-        write_report([mcap_path], out)
+        try:
+            write_report([mcap_path], out)
+        except LogError as e:
+            if result.ok:
+                raise
+            # a run that failed before its first step has nothing to plot: the failure is the news
+            result.error = f"{result.error}; no report: {e}"
     return result
 
 

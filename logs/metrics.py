@@ -40,8 +40,8 @@ from .reader import LogError, Run
 from .topics import (BUS_DROPS, CAN_PREFIX, CAN_RAW, CONTROLLER_STATE, DRIVE_STATUS, EVENTS, LOG_TIME_COLUMN,
                      MAVLINK_PREFIX, PLANT_STATE, REFERENCE, RUN_SUMMARY)
 
-__all__ = ["METRIC_DOCS", "compute_metrics", "position_error", "reference_jumps", "steady_mask",
-           "write_metrics_json"]
+__all__ = ["METRIC_DOCS", "USED_FIELDS", "compute_metrics", "position_error", "reference_jumps", "steady_mask",
+           "used_table", "write_metrics_json"]
 
 METRICS_FORMAT = "ddmr-hil-metrics/1"
 # A reference jump: one step of the reference point longer than both of these.
@@ -54,6 +54,8 @@ METRIC_DOCS: list[tuple[str, str, str]] = [
     ("position_max_m", "m", "max e_k over the whole run"),
     ("position_mean_m", "m", "mean e_k over the whole run"),
     ("position_final_m", "m", "e at the last recorded step"),
+    ("fractional_operator", "", "the D^alpha implementation the run's controller used (controller.fractional: "
+                                "gl-soe, gl-full, gl-short, oustaloup), from the log's metadata; None without one"),
     ("reference_jumps", "s", "sim times at which the reference point jumps (see the steady-state convention)"),
     ("position_rmse_ss_m", "m", "sqrt(mean(e_k^2)) in the steady state: t - t0 >= transient_s, and "
                                 "t - t_jump >= min(transient_s, half the time to the next jump) after each "
@@ -81,6 +83,12 @@ METRIC_DOCS: list[tuple[str, str, str]] = [
      "rmse_m, max_m, mean_m, duration_s of e in [previous event or t0 + transient_s, t_event) and "
      "[t_event, next later event or end)"),
     ("real_time_factor", "1", "sim time / wall time, from /run/summary (estimated from wall_time fields if absent)"),
+    ("realtime.lateness_p50_s, lateness_p99_s, lateness_p999_s, lateness_max_s", "s",
+     "real-time runs: how late each step went out against its wall-clock slot (wall0 + k period / speed), "
+     "measured by the sim side just before the send (hil/pacing.py); exact percentiles over every step; "
+     "None in lockstep"),
+    ("realtime.missed_deadlines", "1", "real-time runs: steps whose lateness reached a whole slot (period / speed)"),
+    ("realtime.steps", "1", "real-time runs: steps the lateness was measured on"),
     ("steps", "1", "control steps, from /run/summary (the /plant/state row count if absent)"),
     ("sim_time_s", "s", "simulated duration, from /run/summary (last - first /plant/state t if absent)"),
     ("wall_time_s", "s", "wall-clock duration, from /run/summary"),
@@ -111,6 +119,29 @@ def _doc_table() -> str:
 
 
 __doc__ = (__doc__ or "") + "\n" + _doc_table() + "\n"
+
+
+# running counts of /drive/status reported as their last value (older logs lack the newer ones: None)
+_STATUS_COUNTS = ("crc_failures", "counter_gaps", "duplicates", "timeouts", "stale_frames", "foreign_frames",
+                  "conflicting_commands", "foreign_syncs")
+
+
+# The fields metrics and reports read, per topic (a trailing "*" is a prefix): a table holds only
+# these, so memory is what the figures and plots use, not every field of every message.
+USED_FIELDS: dict[str, tuple[str, ...]] = {
+    PLANT_STATE: ("t", "x", "y", "v", "w", "tau_L", "tau_R", "wall_time"),
+    CONTROLLER_STATE: ("t", "x_ref", "y_ref", "v_ref", "w_ref", "tau_L", "tau_R", "saturated", "fault",
+                       "KA_hat_*", "KB_hat_*"),
+    REFERENCE: ("t", "x_ref", "y_ref"),
+    EVENTS: ("t", "kind", "detail"),
+    CAN_RAW: ("arbitration_id", "direction"),
+    DRIVE_STATUS: (*_STATUS_COUNTS, "timeout", "cmd_age"),
+}
+
+
+def used_table(run: Run, topic: str) -> dict[str, np.ndarray]:
+    """run.table(topic) with only the USED_FIELDS of the topic (all fields for other topics)."""
+    return run.table(topic, USED_FIELDS.get(topic))
 
 
 def _num(x: Any) -> float | None:
@@ -186,10 +217,10 @@ def steady_mask(t: np.ndarray, t0: float, transient_s: float, jumps: list[float]
 
 def _error_and_reference(run: Run) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     run.require(PLANT_STATE)
-    plant = run.table(PLANT_STATE)
+    plant = used_table(run, PLANT_STATE)
     source = None
     for topic in (REFERENCE, CONTROLLER_STATE):
-        if run.has(topic) and {"x_ref", "y_ref"} <= set(run.table(topic)):
+        if run.has(topic) and {"x_ref", "y_ref"} <= set(used_table(run, topic)):
             source = topic
             break
     if source is None:
@@ -198,7 +229,7 @@ def _error_and_reference(run: Run) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     for name in ("x", "y"):
         if name not in plant:
             raise LogError(f"{run.path}: {PLANT_STATE} has no field {name!r}")
-    ref = run.table(source)
+    ref = used_table(run, source)
     t = _time(plant)
     i, j = _match(t, _time(ref))
     x, y = _float(plant, "x")[i], _float(plant, "y")[i]
@@ -243,7 +274,7 @@ def _recovery_time(t: np.ndarray, e: np.ndarray, t_event: float, t_end: float, b
 def _events(run: Run, t: np.ndarray, e: np.ndarray, transient_s: float, band: float) -> list[dict]:
     if not run.has(EVENTS) or t.size == 0:
         return []
-    table = run.table(EVENTS)
+    table = used_table(run, EVENTS)
     te = _time(table)
     kinds = table.get("kind", np.array([None] * te.size, dtype=object))
     details = table.get("detail", np.array([None] * te.size, dtype=object))
@@ -275,7 +306,7 @@ def _velocity_rmse(run: Run, plant: Mapping[str, np.ndarray], steady_at) -> tupl
     steady: dict[str, float | None] = {"v": None, "w": None}
     if not run.has(CONTROLLER_STATE):
         return whole, steady
-    ctrl = run.table(CONTROLLER_STATE)
+    ctrl = used_table(run, CONTROLLER_STATE)
     t = _time(plant)
     i, j = _match(t, _time(ctrl))
     for name in ("v", "w"):
@@ -311,15 +342,10 @@ def _fraction(table: Mapping[str, np.ndarray] | None, name: str) -> float | None
     return float(np.mean(np.nan_to_num(col) != 0))
 
 
-# running counts of /drive/status reported as their last value (older logs lack the newer ones: None)
-_STATUS_COUNTS = ("crc_failures", "counter_gaps", "duplicates", "timeouts", "stale_frames", "foreign_frames",
-                  "conflicting_commands", "foreign_syncs")
-
-
 def _bus(run: Run) -> dict[str, Any]:
     bus: dict[str, Any] = {"frames_per_id": {}, "frames_rx_per_id": {}, "frames_total": 0}
     if run.has(CAN_RAW):
-        raw = run.table(CAN_RAW)
+        raw = used_table(run, CAN_RAW)
         ids = raw.get("arbitration_id")
         if ids is not None and ids.size:
             ids = np.asarray(ids, dtype=np.float64)
@@ -339,7 +365,7 @@ def _bus(run: Run) -> dict[str, Any]:
     bus["timeout_fraction"] = None
     bus["cmd_age_max"] = None
     if run.has(DRIVE_STATUS):
-        status = run.table(DRIVE_STATUS)
+        status = used_table(run, DRIVE_STATUS)
         for name in _STATUS_COUNTS:
             col = _float(status, name)
             if col is not None and col.size:
@@ -364,7 +390,7 @@ def _summary(run: Run, plant: Mapping[str, np.ndarray]) -> dict[str, Any]:
     t = _time(plant)
     out: dict[str, Any] = {"real_time_factor": None, "steps": int(t.size),
                            "sim_time_s": _num(t[-1] - t[0]) if t.size else None,
-                           "wall_time_s": None, "exit_reason": None, "summary_recorded": False}
+                           "wall_time_s": None, "exit_reason": None, "summary_recorded": False, "realtime": None}
     if run.has(RUN_SUMMARY) and run.counts()[RUN_SUMMARY]:
         rows = run.messages(RUN_SUMMARY)
         last = rows[-1]
@@ -376,6 +402,10 @@ def _summary(run: Run, plant: Mapping[str, np.ndarray]) -> dict[str, Any]:
             out["steps"] = int(last["steps"])
         if "exit_reason" in last:
             out["exit_reason"] = None if last["exit_reason"] is None else str(last["exit_reason"])
+        if last.get("lateness_steps"):
+            lateness = {f"lateness_{p}_s": _num(last.get(f"lateness_{p}_s")) for p in ("p50", "p99", "p999", "max")}
+            out["realtime"] = {"steps": int(last["lateness_steps"]), "missed_deadlines": int(last["missed_deadlines"]),
+                               **lateness}
     if out["real_time_factor"] is None:
         wall = _float(plant, "wall_time")
         if wall is not None and wall.size > 1 and np.isfinite(wall[[0, -1]]).all() and wall[-1] > wall[0]:
@@ -397,8 +427,8 @@ def compute_metrics(run: Run, *, transient_s: float = 10.0, recovery_band_m: flo
     if not (isinstance(recovery_band_m, (int, float)) and math.isfinite(recovery_band_m) and recovery_band_m > 0):
         raise ValueError(f"recovery_band_m must be a finite number > 0 (m), got {recovery_band_m!r}")
     t, e, x_ref, y_ref = _error_and_reference(run)
-    plant = run.table(PLANT_STATE)
-    ctrl = run.table(CONTROLLER_STATE) if run.has(CONTROLLER_STATE) else None
+    plant = used_table(run, PLANT_STATE)
+    ctrl = used_table(run, CONTROLLER_STATE) if run.has(CONTROLLER_STATE) else None
     t_plant = _time(plant)
     t0 = float(t_plant[0]) if t_plant.size else 0.0
     jumps = reference_jumps(t, x_ref, y_ref)
