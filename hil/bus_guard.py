@@ -54,6 +54,9 @@ def sender_of(msg: can.Message):
 class BusGuard:
     def __init__(self, codec: FrameCodec):
         self.codec = codec
+        #: how a received frame is decoded: the runner sets its per-step decode here, so that
+        #: each frame is decoded once for the guard, the frame log and the drives
+        self.decode = codec.decode
         dbc = codec.db
         self.controller_ids = frozenset(m.frame_id for m in dbc.messages if "CONTROLLER" in m.senders)
         self.sim_ids = frozenset(m.frame_id for m in dbc.messages if {"SIM", "DRIVES"} & set(m.senders))
@@ -100,7 +103,7 @@ class BusGuard:
         if fid in self.sim_ids:
             if (fid, bytes(msg.data)) in self._sent:
                 return None  # our own frame, echoed by the bus
-            dec = self.codec.decode(msg)
+            dec = self.decode(msg)
             name = dec.name if dec is not None else f"0x{fid:03X}"
             return self._fault(FOREIGN_SYNC, f"a {name} frame from {sender or 'another node'}: another sim side "
                                              "(or a replay) is on this channel")
@@ -112,7 +115,7 @@ class BusGuard:
             return self._fault(FOREIGN_SENDER, f"TorqueCommand from {sender}, not from {who}")
         if fid != TORQUE_ID:
             return None
-        dec = self.codec.decode(msg)
+        dec = self.decode(msg)
         if dec is None or not dec.crc_ok:
             return None  # the drives count it
         if sender is not None and self.controller_node is None:

@@ -43,7 +43,7 @@ from hil import package_version
 from hil.bus_guard import CONFLICTING_COMMAND, FOREIGN_SENDER, FOREIGN_SYNC, BusGuard
 from hil.canbus.unix_socket import BrokerLostError
 from hil.faults import FrameInjector, link_changes, process_actions
-from hil.frames import COUNTER_MODULO, SYNC_ID, TORQUE_ID, FrameCodec, dbc_sha256
+from hil.frames import SYNC_ID, TORQUE_ID, Decoded, FrameCodec, dbc_sha256
 from hil.node import ControllerNode, Pose, build_controller
 from hil.outdir import lock_out_dir
 from hil.pacing import Lateness
@@ -58,6 +58,172 @@ START_TIMEOUT_S = 60.0  # wall s a controller may take to come up (or, external,
 # step went out (CAN keeps no history for late joiners): step 0 is sent again this often
 # until it is answered, for up to the start timeout.
 FIRST_STEP_RESEND_S = 0.5
+
+
+TIMING_ENV = "DDMR_HIL_TIMING_FILE"  # if set: wall clock of the first and after the last step, appended
+
+
+def _mark(event: str) -> None:
+    """One line "event unix_time" to $DDMR_HIL_TIMING_FILE (the bench's start-up and exit
+    measure of the whole command); nothing when the variable is unset."""
+    path = os.environ.get(TIMING_ENV)
+    if path:
+        with open(path, "a") as f:
+            f.write(f"{event} {time.time():.6f}\n")
+
+
+CPU_ENV = "DDMR_HIL_CPU"  # lockstep CPU pinning: "auto" (default), "off", or a CPU number
+
+
+def _current_cpu() -> int | None:
+    """The CPU this process last ran on (/proc/self/stat field 39), or None."""
+    try:
+        stat = Path("/proc/self/stat").read_text()
+        return int(stat.rsplit(")", 1)[1].split()[36])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def choose_cpu(setting: str | int | None) -> int | None:
+    """The one CPU a lockstep run's processes share, or None for no pinning.
+
+    In lockstep the sim side, the controller process and the bus broker run one after
+    another; on one CPU a hand-over is a wake-up on the same core (a socketpair round trip
+    ~4 us here) instead of a cross-core one (~120 us). setting: None (the DDMR_HIL_CPU
+    variable, default "auto"), "auto" (the CPU this process runs on now, so parallel runs
+    of a pool spread as the scheduler placed them), "off" / "none", or a CPU number.
+    """
+    if setting is None:
+        setting = os.environ.get(CPU_ENV, "auto") or "auto"
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    text = str(setting).strip().lower()
+    if text in ("off", "none", "no", "false"):
+        return None
+    allowed = sorted(os.sched_getaffinity(0))
+    if text == "auto":
+        cpu = _current_cpu()
+        return cpu if cpu in allowed else allowed[os.getpid() % len(allowed)]
+    try:
+        cpu = int(text)
+    except ValueError:
+        raise ValueError(f"{CPU_ENV}={setting!r}: must be auto, off or a CPU number") from None
+    if cpu not in allowed:
+        raise ValueError(f"{CPU_ENV}={setting!r}: CPU {cpu} is not one this process may use "
+                         f"({', '.join(map(str, allowed))})")
+    return cpu
+
+
+class _Pinned:
+    """This process (its stepping thread), the controller process and the bus broker on one
+    CPU once all are up (they start in parallel, on every CPU); this thread's previous mask
+    back at the end (a sweep or test process runs on). A controller process started later
+    (a restart fault) inherits the mask."""
+
+    def __init__(self, cpu: int | None):
+        self.cpu = cpu
+        self._before: set[int] | None = None
+
+    def apply(self, pids: list[int]) -> None:
+        if self.cpu is None:
+            return
+        self._before = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {self.cpu})
+        for pid in pids:
+            try:
+                os.sched_setaffinity(pid, {self.cpu})
+            except OSError:  # gone already: the run will say so
+                pass
+
+    def describe(self) -> str:
+        return "off" if self.cpu is None else str(self.cpu)
+
+    def restore(self) -> None:
+        if self._before is not None:
+            try:
+                os.sched_setaffinity(0, self._before)
+            except OSError:
+                pass
+            self._before = None
+
+
+class RunProbe:
+    """A profiler's hook into a run (``run_scenario(probe=...)``); every method is a no-op.
+
+    The runner names the callables that make up each part of a step (probe_points) and
+    hands each to ``wrap`` before the run builds its objects; the parts that exist only
+    once the transport is up (the bus, the pose sender, the FMU's doStep) follow after its
+    start. A point whose name the code no longer has is an error here, not a part that
+    silently drops out of a profile (tests/test_runner_probe.py resolves every point).
+    """
+
+    def wrap(self, owner: Any, attr: str, part: str, *, absorb: bool = False, cpu: bool = False) -> None:
+        """Time owner.attr (a class's own method, a module's function or an instance's
+        attribute) as part of `part`; absorb: charge everything under the call to it; cpu:
+        also measure this process's CPU inside the call."""
+
+    def loop_started(self, transport: Any) -> None:
+        """The transport is up: the first step comes next (start-up ends here)."""
+
+    def loop_ended(self, transport: Any) -> None:
+        """The last step is done; the transport is about to close."""
+
+    def unwrap(self) -> None:
+        """The run is over: put back what wrap replaced."""
+
+
+def probe_points(in_process: bool) -> list[tuple[Any, str, str, dict[str, bool]]]:
+    """(owner, attribute, part, options) of every callable of a step's parts.
+
+    Parts: fmu, can_codec, sim_side, pose_codec, controller_node, controller_law, recording,
+    frame_log, runner_glue, telemetry, and startup (absorbing: what the run does before its
+    first step). bench/bench_stack.py documents what each covers.
+    """
+    import controller.base as cbase
+    import hil.faults as faults
+    from hil.mavlink.pose_link import PoseCodec
+    from logs.recorder import Recorder
+    from plant_fmu.plant import Plant
+
+    this = sys.modules[__name__]
+    absorb = {"absorb": True}
+    pts: list[tuple[Any, str, str, dict[str, bool]]] = [(Plant, "step", "fmu", {}), (Plant, "outputs", "fmu", {})]
+    pts += [(FrameCodec, n, "can_codec", {}) for n in ("encode", "decode", "sync", "torque_command", "wheel_feedback")]
+    pts += [(SimSide, n, "sim_side", {}) for n in ("outgoing", "incoming", "advance")]
+    pts += [(SimSide, "__init__", "startup", absorb), (InProcessTransport, "__init__", "startup", absorb),
+            (InProcessTransport, "start", "startup", absorb), (ProcessTransport, "start", "startup", absorb)]
+    pts += [(PoseCodec, n, "pose_codec", {}) for n in ("encode", "decode")]
+    if not in_process:  # the pose decoded only for the log
+        pts.append((this, "_record_pose", "recording", absorb))
+    pts += [(_Deferred, n, "recording", {}) for n in ("record", "flush")]  # held until the wait
+    pts += [(ControllerNode, n, "controller_node", {}) for n in ("on_frame", "step", "step_at", "sync_time",
+                                                                   "state_record")]
+    pts += [(cbase.Controller, "step", "controller_law", {}), (Recorder, "write", "recording", {}),
+            (_FrameLog, "__call__", "frame_log", absorb), (faults.FrameInjector, "__call__", "runner_glue", {}),
+            (InProcessTransport, "exchange", "runner_glue", {}), (ProcessTransport, "exchange", "runner_glue", {}),
+            (ProcessTransport, "_send", "runner_glue", {}), (ProcessTransport, "_drain_telemetry", "telemetry", {})]
+    return pts
+
+
+def _instance_points(sim: SimSide, transport: Any) -> list[tuple[Any, str, str, dict[str, bool]]]:
+    """The parts that exist once the run is up: the FMU's doStep, the bus, the pose sender."""
+    pts: list[tuple[Any, str, str, dict[str, bool]]] = [(sim.plant, "_do_step", "fmu_dostep", {})]
+    if isinstance(transport, ProcessTransport):
+        cpu = {"cpu": True}
+        pts.append((transport.bus, "send", "bus_send", cpu))
+        if hasattr(transport.bus, "send_many"):  # the socket bus: a step's frames in one record
+            pts.append((transport.bus, "send_many", "bus_send", cpu))
+        pts += [(transport.bus, "recv", "bus_wait", cpu), (transport.pose_tx, "send", "pose_send", cpu)]
+    return pts
+
+
+def _install(probe: RunProbe, points) -> None:
+    for owner, attr, part, opts in points:
+        has = attr in vars(owner) if isinstance(owner, type) else hasattr(owner, attr)
+        if not has:
+            raise RuntimeError(f"probe point {getattr(owner, '__name__', type(owner).__name__)}.{attr} "
+                               "does not exist (renamed?): update hil.runner.probe_points")
+        probe.wrap(owner, attr, part, **opts)
 
 
 class RunError(RuntimeError):
@@ -96,11 +262,36 @@ class RunResult:
         return self.sim_time / self.wall_time if self.wall_time > 0 else float("inf")
 
 
+class _Decodes:
+    """Each frame of a step decoded once: the frame log, the runner's answer check, the
+    drives and the in-process controller read the same Decoded.
+
+    Keyed by the message object (a fault injector's corrupted copy is a new object, so it
+    decodes anew); forgotten at the next step.
+    """
+
+    def __init__(self, codec: FrameCodec):
+        self._decode = codec.decode
+        self._memo: dict[int, tuple[can.Message, Decoded | None]] = {}
+
+    def __call__(self, msg: can.Message) -> Decoded | None:
+        hit = self._memo.get(id(msg))
+        if hit is not None and hit[0] is msg:
+            return hit[1]
+        dec = self._decode(msg)
+        self._memo[id(msg)] = (msg, dec)
+        return dec
+
+    def next_step(self) -> None:
+        self._memo.clear()
+
+
 class _FrameLog:
     """Records each CAN frame raw and DBC-decoded, as its receiver got it."""
 
-    def __init__(self, record: Record | None, codec: FrameCodec, guard: BusGuard | None = None):
-        self.record, self.codec, self.guard = record, codec, guard
+    def __init__(self, record: Record | None, decode: Callable[[can.Message], Decoded | None],
+                 guard: BusGuard | None = None):
+        self.record, self.decode, self.guard = record, decode, guard
         self.sent = 0
         self.received = 0
 
@@ -122,7 +313,7 @@ class _FrameLog:
                 "data": bytes(msg.data).hex(), "sender": guard.label(msg, sender) if guard else sender,
                 "sender_pid": node.pid if node is not None else 0,
                 "sender_node": node.node_id if node is not None else 0, "direction": direction})
-            dec = self.codec.decode(msg)
+            dec = self.decode(msg)
             if dec is not None:
                 self.record(f"/can/{dec.name}", t, {"t": t, **{k: float(v) for k, v in dec.signals.items()},
                                                       "crc_ok": int(dec.crc_ok), "direction": direction})
@@ -137,16 +328,17 @@ def _record_pose(record: Record, codec, t: float, buf: bytes) -> Pose:
     return Pose(p.t, p.x, p.y, p.psi, p.v, p.w)
 
 
-def _expected_answers(codec: FrameCodec, frames: list[can.Message], newest: int | None) -> tuple[list[int], int | None]:
+def _expected_answers(decode: Callable[[can.Message], Decoded | None], frames: list[can.Message],
+                      newest: int | None, step_modulo: int) -> tuple[list[int], int | None]:
     """Step echoes of the TorqueCommands that answer the Syncs among frames, and the newest
     step sent. A Sync older than one sent before (a delayed frame) gets no answer: the
-    controller ignores Syncs from the past."""
+    controller ignores Syncs from the past. decode: the runner's (each frame decoded once)."""
     out = []
     for m in frames:
         if m.arbitration_id == SYNC_ID:
-            step = int(codec.decode(m).signals["step"])
+            step = int(decode(m).signals["step"])
             if newest is None or step > newest or step == 0:
-                out.append(step % codec.step_modulo)
+                out.append(step % step_modulo)
                 newest = step
     return out, newest
 
@@ -161,7 +353,7 @@ class InProcessTransport:
 
         self.sc = scenario
         self.pose_codec = PoseCodec()
-        self.codec = FrameCodec()
+        self.decode: Callable[[can.Message], Decoded | None] = FrameCodec().decode  # the runner's, per step
         self.record = record
         self.node: ControllerNode | None = None
         self._pose: Pose | None = None
@@ -188,7 +380,7 @@ class InProcessTransport:
             self._pose = _record_pose(self.record, self.pose_codec, so.t, buf)
         answers = []
         for m in frames:
-            dec = self.codec.decode(m)
+            dec = self.decode(m)
             if dec is None:
                 continue
             cmd = self.node.on_frame(dec, self._pose_for)
@@ -237,19 +429,24 @@ class ProcessTransport:
         self.pose_tx = None
         self._tele_fd: int | None = None
         self._answered = False  # the controller has answered a step of this run
+        self._launched = False  # launch() spawned the process; start() waits for it
         self._newest_sent: int | None = None  # the newest step whose Sync went out
         self.stalls = 0  # stall events the controller reported (real time)
         self._buf = b""
-        self.codec = FrameCodec()
+        codec = FrameCodec()
+        self.decode: Callable[[can.Message], Decoded | None] = codec.decode  # the runner's, per step
+        self.step_modulo = codec.step_modulo
         self.pose_codec = PoseCodec()
         self._drops = None
         self._t_last = 0.0
         self.end_time = 0.0  # set by run_scenario before close(): the sim time the run ended at
 
     # -- start-up and process faults ----------------------------------------
-    def start(self) -> None:
+    def launch(self) -> None:
+        """Open the bus and spawn the controller process without waiting for it: its start-up
+        (interpreter, imports, bus join) overlaps the runner's own (FMU load, recorder).
+        start() then waits for its /ready line."""
         from hil.canbus.spec import open_bus
-        from hil.mavlink import PoseSender
 
         if self.bus is None:
             from hil.canbus.socketcan_rx import DropWatch
@@ -257,11 +454,7 @@ class ProcessTransport:
             # the sim role is exclusive on a channel: a second plant is refused here (ChannelBusyError)
             self.bus = open_bus(self.bus_spec, node_name="sim", claim=True)
             self._drops = DropWatch(self.bus, "sim")  # frames a SocketCAN receive queue dropped
-        if self.external_pose_url is not None:
-            if self.guard is not None:
-                self.guard.controller_started(None)
-            self.name = f"external controller on {self.bus_spec}"
-            self.pose_tx = PoseSender(self.external_pose_url)
+        if self.external_pose_url is not None or self.proc is not None:
             return
         r, w = os.pipe()
         # DDMR_HIL_PROFILE_CONTROLLER=FILE runs the controller process under cProfile
@@ -270,10 +463,22 @@ class ProcessTransport:
                "--scenario", str(self.scenario_path), "--bus", self.bus_spec, "--pose", "udpin:127.0.0.1:0",
                "--gcs", self.gcs or "none", "--arm", "--telemetry-fd", str(w)]
         self.proc = subprocess.Popen(cmd, pass_fds=(w,), stdin=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        if self.guard is not None:
-            self.guard.controller_started(self.proc.pid)
         os.close(w)
         self._tele_fd, self._buf = r, b""
+        self._launched = True
+
+    def start(self) -> None:
+        from hil.mavlink import PoseSender
+
+        if not self._launched:
+            self.launch()
+        self._launched = False  # a restart (fault) launches again
+        if self.guard is not None:  # set after launch(): the runner's guard exists once the sim side does
+            self.guard.controller_started(self.proc.pid if self.proc is not None else None)
+        if self.external_pose_url is not None:
+            self.name = f"external controller on {self.bus_spec}"
+            self.pose_tx = PoseSender(self.external_pose_url)
+            return
         ready = self._read_record(self.start_timeout, waiting_for="start-up")
         if ready["topic"] != "/ready":
             raise RunError(f"controller process sent {ready['topic']} before /ready")
@@ -309,7 +514,7 @@ class ProcessTransport:
         self._send(so, frames, send_pose)
         while_waiting()  # the sim side's bookkeeping overlaps the controller's step
         self._check_drops(so.t)
-        expected, self._newest_sent = _expected_answers(self.codec, frames, self._newest_sent)
+        expected, self._newest_sent = _expected_answers(self.decode, frames, self._newest_sent, self.step_modulo)
         got: list[can.Message] = []
         first = self.external_pose_url is not None and not self._answered and bool(expected)
         wait = self.start_timeout if first else self.sc.answer_timeout
@@ -330,7 +535,8 @@ class ProcessTransport:
                 if fault is not None:
                     raise RunError(f"{fault.kind.replace('_', ' ')}: {fault.detail}", sim_time=so.t,
                                    reason=fault.kind, frames=got)
-                if msg.arbitration_id == TORQUE_ID and self.codec.decode(msg).signals["step"] == expected[0]:
+                if msg.arbitration_id == TORQUE_ID and (dec := self.decode(msg)) is not None \
+                        and dec.signals["step"] == expected[0]:
                     expected.pop(0)
                     self._answered = True
                     self._drain_telemetry(so.t, states=1)
@@ -495,6 +701,7 @@ def _fractional_operator(scenario: Scenario) -> str:
 def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_process: bool = False,
                  gcs: str | None = None, record: bool = True, progress: bool = False,
                  report: bool = False, mode: str | None = None, external_pose_url: str | None = None,
+                 cpu: str | int | None = None, probe: RunProbe | None = None,
                  sinks: Sequence[Any] = ()) -> RunResult:
     """Run one scenario; writes out_dir/run.mcap (and report.html with report=True).
 
@@ -502,14 +709,24 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
 
     external_pose_url: drive a controller started elsewhere (``ddmr-hil plant``) on the
     scenario's bus instead of spawning one; the pose is sent to that MAVLink URL.
+    cpu: a lockstep run with a controller process puts this process, the bus broker and
+    the controller process on one CPU (see choose_cpu; None: the DDMR_HIL_CPU variable,
+    default auto; "off": no pinning); recorded in the run metadata as cpu_affinity.
+    probe: a profiler's hook (RunProbe): the parts of a step to time, the loop's start and end.
     out_dir is made, and locked while the run writes it: a second run given the same
     folder meanwhile is refused (OutDirError, exit 2) instead of writing over the first.
     """
     lock = lock_out_dir(out_dir) if out_dir is not None else None
     try:
-        return _run_scenario(scenario, out_dir=out_dir, in_process=in_process, gcs=gcs, record=record,
-                             progress=progress, report=report, mode=mode, external_pose_url=external_pose_url,
-                             sinks=sinks)
+        if probe is not None:
+            _install(probe, probe_points(in_process))
+        try:
+            return _run_scenario(scenario, out_dir=out_dir, in_process=in_process, gcs=gcs, record=record,
+                                 progress=progress, report=report, mode=mode, external_pose_url=external_pose_url,
+                                 cpu=cpu, probe=probe, sinks=sinks)
+        finally:
+            if probe is not None:
+                probe.unwrap()
     finally:
         if lock is not None:
             lock.release()
@@ -517,7 +734,7 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
 
 def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process: bool, gcs: str | None, record: bool,
                   progress: bool, report: bool, mode: str | None, external_pose_url: str | None,
-                  sinks: Sequence[Any] = ()) -> RunResult:
+                  cpu: str | int | None, probe: RunProbe | None, sinks: Sequence[Any] = ()) -> RunResult:
     from logs.recorder import Recorder
     from logs.scene import FoxgloveTopics
 
@@ -540,6 +757,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
 
     sim = None
     transport = None
+    looping = False
+    pinned = _Pinned(None)
     lateness: Lateness | None = None  # real time only
     stop = _Stop().install()
     k = 0
@@ -547,12 +766,25 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     exit_reason = "completed"
     error: str | None = None
     codec = FrameCodec()
-    frame_log = _FrameLog(rec if recorder is not None else None, codec)
+    decode = _Decodes(codec)
+    frame_log = _FrameLog(rec if recorder is not None else None, decode)
     faults = scenario.faults
-    to_controller = FrameInjector(faults, rec, "to_controller")
-    to_drives = FrameInjector(faults, rec, "to_drives")
+    if faults.frames:
+        to_controller = FrameInjector(faults, rec, "to_controller")
+        to_drives = FrameInjector(faults, rec, "to_drives")
+    else:  # no frame faults: the frames pass as they are (no per-step pass through an idle injector)
+        to_controller = to_drives = _pass_frames
     try:
-        sim = SimSide(scenario, rec)
+        if not in_process and external_pose_url is None and mode != "realtime":
+            pinned = _Pinned(choose_cpu(cpu))
+        if not in_process and external_pose_url is None:
+            # the controller process starts while this one loads the FMU
+            spath = (out / "scenario.toml") if out is not None else Path(tempfile.mkstemp(suffix=".toml")[1])
+            # the controller waits for each step's pose in lockstep only: it must know the mode run here
+            spath.write_text(scenario.text if mode == scenario.mode else scenario.with_overrides(mode=mode).text)
+            transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath)
+            transport.launch()
+        sim = SimSide(scenario, rec, codec=codec)
         if recorder is not None:
             recorder.add_metadata("scenario", {"path": str(scenario.path), "name": scenario.name, "toml": scenario.text})
             recorder.add_metadata("run", {"version": package_version(), "controller": scenario.controller_name,
@@ -560,31 +792,40 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                                           "bus": "in-process" if in_process else bus, "mode": mode,
                                           "transport": transport_name, "fmu_sha256": sim.plant.fmu_sha256,
                                           "dbc_sha256": dbc_sha256(), "schema_version": "1",
-                                          "control_period": repr(scenario.control_period)})
+                                          "control_period": repr(scenario.control_period),
+                                          "cpu_affinity": pinned.describe()})
         guard = frame_log.guard = sim.guard
+        guard.decode = decode  # the guard reads the step's frames decoded once, as the rest does
         if in_process:
             transport = InProcessTransport(scenario, rec)
         elif external_pose_url is not None:
             transport = ProcessTransport(scenario, rec, bus=bus, gcs=None, scenario_path=None,
                                          external_pose_url=external_pose_url, guard=guard,
                                          record_late=deferred.record_late)
-        else:
-            spath = (out / "scenario.toml") if out is not None else Path(tempfile.mkstemp(suffix=".toml")[1])
-            # the controller waits for each step's pose in lockstep only: it must know the mode run here
-            spath.write_text(scenario.text if mode == scenario.mode else scenario.with_overrides(mode=mode).text)
-            transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath, guard=guard,
-                                         record_late=deferred.record_late)
+        else:  # launched above
+            transport.guard, transport.record_late = guard, deferred.record_late
         realtime = mode == "realtime" and transport.exchange_realtime is not None
+        transport.decode = decode
         with stop.interruptible():  # waiting for the controller to start: a signal ends it at once
             transport.start()
+        if pinned.cpu is not None:
+            # the broker too when it is this run's own (the default bus: a fresh channel)
+            own_broker = getattr(transport.bus, "broker_pid", None) if scenario.bus == DEFAULT_BUS else None
+            pinned.apply([p for p in (getattr(transport.proc, "pid", None), own_broker) if p])
+        if probe is not None:
+            _install(probe, _instance_points(sim, transport))
+            probe.loop_started(transport)
+        looping = True
         steps = scenario.steps
         bar = _progress(progress, steps, scenario.name)
         wall0 = time.monotonic()
         lateness = Lateness(wall0, scenario.control_period / scenario.speed) if realtime else None
         t_prev = -1.0
+        _mark("first_step")
         try:
             for k in range(steps):
                 stop.check()  # a signal during the last step ends the run here, between steps
+                decode.next_step()
                 so = sim.outgoing(k)
                 for action in process_actions(faults, t_prev, so.t):
                     rec("/events", so.t, {"t": so.t, "kind": "injected", "detail": f"controller {action}"})
@@ -614,7 +855,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                     got = _guard_realtime(guard, got, so, rec, frame_log)
                 got = to_drives(k, so.t, got)
                 frame_log(got, so.t, "controller", "rx")
-                sim.incoming(k, got)
+                sim.incoming(k, got, decode)
                 sim.advance(k)
                 if bar is not None and k % 200 == 0:
                     bar(k)
@@ -643,9 +884,14 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         raise
     finally:
         wall = time.perf_counter() - t0
+        if looping:
+            _mark("last_step")
+        if probe is not None and transport is not None and looping:
+            probe.loop_ended(transport)
         if transport is not None:
             transport.end_time = k * scenario.control_period  # the last drop counts are logged at the end
             transport.close()
+        pinned.restore()
         if sim is not None:
             sim.close()
         sim_time = k * scenario.control_period
@@ -755,6 +1001,10 @@ def _guard_realtime(guard: BusGuard, got: list[can.Message], so: StepOut, rec: R
     if dropped:
         frame_log(dropped, so.t, "controller", "rx")
     return kept
+
+
+def _pass_frames(k: int, t: float, frames: list[can.Message]) -> list[can.Message]:
+    return frames
 
 
 class _Deferred:
