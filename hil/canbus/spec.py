@@ -142,12 +142,12 @@ def parse_bus_spec(spec: str) -> BusSpec:
     """Parse ``SCHEME:WHERE[?KEY=VALUE&...]`` (see the module's table); raise :class:`BusSpecError`
     naming the problem."""
     if not isinstance(spec, str):
-        raise BusSpecError(f"bus spec must be a string like {DEFAULT_BUS!r}, got {spec!r}")
+        raise BusSpecError(f"bus spec must be a string like {STANDALONE_BUS!r}, got {spec!r}")
     scheme, sep, rest = spec.strip().partition(":")
     known = ", ".join(f"{s}:" for s in SCHEMES)
     if not sep:
         raise _err(spec, f"no scheme; write SCHEME:WHERE with a scheme of {known} or INTERFACE:CHANNEL for "
-                         f"a python-can interface (e.g. {DEFAULT_BUS!r}, 'pcan:PCAN_USBBUS1')")
+                         f"a python-can interface (e.g. {STANDALONE_BUS!r}, 'pcan:PCAN_USBBUS1')")
     options: dict[str, Any] = {}
     if scheme != "remote" and "?" in rest:
         rest, _, query = rest.partition("?")
