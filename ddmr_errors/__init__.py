@@ -21,7 +21,7 @@ EXIT_RUN_FAILED, EXIT_BAD_INPUT = 1, 2
 
 _UNSET: Any = object()
 
-__all__ = ["EXIT_BAD_INPUT", "EXIT_RUN_FAILED", "RunFailedError", "UserError", "one_line"]
+__all__ = ["EXIT_BAD_INPUT", "EXIT_RUN_FAILED", "FileKeyError", "RunFailedError", "UserError", "one_line"]
 
 
 def one_line(text: str) -> str:
@@ -57,3 +57,18 @@ class RunFailedError(UserError):
     """A run that started and failed for a reason outside the code (its log and report are written)."""
 
     exit_status = EXIT_RUN_FAILED
+
+
+class FileKeyError(UserError, ValueError):
+    """A key of an input file with a bad value: ``FILE: KEY = VALUE: REASON``, bad input.
+
+    The shared shape of the scenario, sweep and tuning files' errors; a subclass names
+    the file kind it stands in for when no path is known (``unnamed``).
+    """
+
+    unnamed = "<input>"
+
+    def __init__(self, file: Any, key: str, value: Any, reason: str):
+        file = str(file) if file else self.unnamed
+        self.reason = reason
+        super().__init__(f"{file}: {key} = {value!r}: {reason}", file=file, key=key, value=value)

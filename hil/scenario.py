@@ -31,19 +31,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from ddmr_errors import UserError
+from ddmr_errors import FileKeyError
 from hil.faults import Faults, parse_faults
 
 DEFAULT_BUS = "socket:"  # the project's own bus on a fresh per-run channel
 
 
-class ScenarioError(UserError, ValueError):
+class ScenarioError(FileKeyError):
     """A scenario that cannot run: names the file, the key and the value."""
 
-    def __init__(self, file: str | Path | None, key: str, value: Any, reason: str):
-        file = str(file) if file else "<scenario>"
-        self.reason = reason
-        super().__init__(f"{file}: {key} = {value!r}: {reason}", file=file, key=key, value=value)
+    unnamed = "<scenario>"
 
 
 @dataclass(frozen=True)

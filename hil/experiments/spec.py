@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
-from ddmr_errors import UserError
+from ddmr_errors import FileKeyError
 from hil.scenario import ScenarioError, read_toml
 
 from .sampling import sample_data
@@ -35,13 +35,10 @@ __all__ = ["FORMAT", "METRIC_COLUMNS", "Quantity", "Sample", "SweepError", "Swee
            "add_parser", "load_sweep", "make_samples", "parse_sweep", "run", "run_sample", "run_sweep"]
 
 
-class SweepError(UserError, ValueError):
+class SweepError(FileKeyError):
     """A sweep file (or output folder) that cannot run: names the file, the key and the value."""
 
-    def __init__(self, file: str | Path | None, key: str, value: Any, reason: str):
-        file = str(file) if file else "<sweep>"
-        self.reason = reason
-        super().__init__(f"{file}: {key} = {value!r}: {reason}", file=file, key=key, value=value)
+    unnamed = "<sweep>"
 
 
 @dataclass(frozen=True)

@@ -69,7 +69,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from ddmr_errors import UserError
+from ddmr_errors import FileKeyError
 from hil.scenario import ScenarioError, read_toml
 
 from .pool import Pool, make_pool
@@ -91,13 +91,10 @@ __all__ = ["FORMAT", "Gain", "TuneError", "TuneOutcome", "TuneSpec", "TrainingSc
            "evaluate", "load_gains", "load_tune", "parse_tune", "run_tune"]
 
 
-class TuneError(UserError, ValueError):
+class TuneError(FileKeyError):
     """A tuning file (or output folder) that cannot run: names the file, the key and the value."""
 
-    def __init__(self, file: str | Path | None, key: str, value: Any, reason: str):
-        file = str(file) if file else "<tune>"
-        self.reason = reason
-        super().__init__(f"{file}: {key} = {value!r}: {reason}", file=file, key=key, value=value)
+    unnamed = "<tune>"
 
 
 @dataclass(frozen=True)
