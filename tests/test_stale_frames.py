@@ -273,6 +273,14 @@ def test_lockstep_with_the_pose_link_delayed_80_ms_is_bit_identical(tmp_path):
         assert np.array_equal(a[name], b[name]), name
 
 
+def _cmdline(pid: int) -> bytes:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read()
+    except OSError:  # gone meanwhile
+        return b""
+
+
 def test_a_real_time_run_with_a_stall_does_not_end_as_plain_completed(tmp_path):
     import os
     import signal
@@ -287,6 +295,8 @@ def test_a_real_time_run_with_a_stall_does_not_end_as_plain_completed(tmp_path):
         while time.monotonic() < deadline:
             kids = [int(c) for task in os.listdir("/proc/self/task")
                     for c in open(f"/proc/self/task/{task}/children").read().split()]
+            # the controller process, not the bus broker (also a child of this process)
+            kids = [k for k in kids if b"controller" in _cmdline(k)]
             mcap = tmp_path / "rt" / "run.mcap"
             if kids and mcap.exists() and mcap.stat().st_size > 50_000:
                 os.kill(kids[0], signal.SIGSTOP)
