@@ -49,7 +49,7 @@ from hil.outdir import lock_out_dir
 from hil.pacing import Lateness
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import SimSide, StepOut
-from logs.topics import BUS_DROPS
+from logs.topics import BUS_DROPS, SCHEMA_VERSION
 
 Record = Callable[[str, float, dict], None]
 SAFE_STOP_S = 1.0  # s of sim time recorded after a controller failure
@@ -760,6 +760,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     looping = False
     pinned = _Pinned(None)
     lateness: Lateness | None = None  # real time only
+    tmp_scenario: Path | None = None
     stop = _Stop().install()
     k = 0
     t0 = time.perf_counter()
@@ -779,7 +780,12 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
             pinned = _Pinned(choose_cpu(cpu))
         if not in_process and external_pose_url is None:
             # the controller process starts while this one loads the FMU
-            spath = (out / "scenario.toml") if out is not None else Path(tempfile.mkstemp(suffix=".toml")[1])
+            if out is not None:
+                spath = out / "scenario.toml"
+            else:  # a file the controller process reads; removed when the run ends
+                fd, name = tempfile.mkstemp(suffix=".toml")
+                os.close(fd)
+                spath = tmp_scenario = Path(name)
             # the controller waits for each step's pose in lockstep only: it must know the mode run here
             spath.write_text(scenario.text if mode == scenario.mode else scenario.with_overrides(mode=mode).text)
             transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath)
@@ -791,7 +797,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                                           "fractional_operator": _fractional_operator(scenario),
                                           "bus": "in-process" if in_process else bus, "mode": mode,
                                           "transport": transport_name, "fmu_sha256": sim.plant.fmu_sha256,
-                                          "dbc_sha256": dbc_sha256(), "schema_version": "1",
+                                          "dbc_sha256": dbc_sha256(), "schema_version": str(SCHEMA_VERSION),
                                           "control_period": repr(scenario.control_period),
                                           "cpu_affinity": pinned.describe()})
         guard = frame_log.guard = sim.guard
@@ -891,6 +897,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         if transport is not None:
             transport.end_time = k * scenario.control_period  # the last drop counts are logged at the end
             transport.close()
+        if tmp_scenario is not None:
+            tmp_scenario.unlink(missing_ok=True)
         pinned.restore()
         if sim is not None:
             sim.close()

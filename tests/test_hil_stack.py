@@ -245,3 +245,15 @@ def test_sigkill_of_the_runner_leaves_a_readable_log_and_no_processes(tmp_path):
     while Path(f"/proc/{ctrl}").exists() and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not Path(f"/proc/{ctrl}").exists() or "Z" in Path(f"/proc/{ctrl}/stat").read_text().split()[2]
+
+
+def test_a_run_without_a_folder_leaves_no_file_and_no_descriptor(tmp_path, monkeypatch):
+    # the controller's scenario file was a mkstemp whose descriptor and file were never closed or removed
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    fds = set(os.listdir("/proc/self/fd"))
+    r = run_scenario(circle(0.2), record=False)
+    assert r.ok, r.error
+    assert list(tmp_path.iterdir()) == []
+    assert set(os.listdir("/proc/self/fd")) <= fds
