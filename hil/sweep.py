@@ -66,7 +66,7 @@ import sys
 from pathlib import Path
 
 from hil.experiments.ledger import KeptLogs as _Logs, Ledger as _Ledger  # noqa: F401
-from hil.experiments.pool import DaskCluster as _DaskCluster, DaskConnectError
+from hil.experiments.pool import DaskCluster as _DaskCluster, DaskConnectError, add_pool_options
 from hil.experiments.sampling import Sample, make_samples
 from hil.experiments.spec import FORMAT, Quantity, SweepError, SweepSpec, load_sweep, parse_sweep
 from hil.experiments.sweep import SweepOutcome, run_sample, run_sweep
@@ -88,10 +88,7 @@ def add_parser(subparsers) -> None:
                                           "interrupted sweep.")
     p.add_argument("sweep", help="sweep TOML file (see sweeps/ and hil/sweep.py)")
     p.add_argument("-o", "--out", metavar="DIR", default=None, help="output folder (default out/sweep-<name>)")
-    p.add_argument("--workers", type=int, metavar="N", default=None,
-                   help="local worker processes (default: the CPU count); 0 runs in this process")
-    p.add_argument("--dask", metavar="ADDRESS", default=None,
-                   help="run on a Dask cluster, e.g. tcp://127.0.0.1:8786 (its workers must see the output folder)")
+    add_pool_options(p)
     p.add_argument("--keep-logs", action="store_true", help="keep every run's MCAP (default: the worst ones)")
     p.add_argument("--limit", type=int, metavar="N", default=None, help="do at most N runs now (the rest on the next call)")
     p.add_argument("--retry-failed", action="store_true", help="run again the runs recorded as failed")

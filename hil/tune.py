@@ -10,7 +10,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from hil.experiments.pool import DaskConnectError
+from hil.experiments.pool import DaskConnectError, add_pool_options
 from hil.experiments.tuning import TuneError, load_tune, run_tune
 from hil.outdir import make_out_dir
 
@@ -25,10 +25,7 @@ def add_parser(subparsers) -> None:
                                           "Run the same command again to continue an interrupted tuning.")
     p.add_argument("tune", help="tuning TOML file (see tuning/ and hil/experiments/tuning.py)")
     p.add_argument("-o", "--out", metavar="DIR", default=None, help="output folder (default out/tune-<name>)")
-    p.add_argument("--workers", type=int, metavar="N", default=None,
-                   help="local worker processes (default: the CPU count); 0 runs in this process")
-    p.add_argument("--dask", metavar="ADDRESS", default=None,
-                   help="run on a Dask cluster, e.g. tcp://127.0.0.1:8786 (its workers must see the output folder)")
+    add_pool_options(p)
     p.add_argument("--no-report", action="store_true", help="do not write report.html")
     p.set_defaults(handler=run)
 

@@ -18,6 +18,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from test_canbus_socketcan import _vcan0_missing  # noqa: E402
 from hil.canbus.spec import STANDALONE_BUS, SCHEMES, BusSpec, BusSpecError, open_bus, parse_bus_spec  # noqa: E402
 from hil.canbus.unix_socket import UnixSocketBus  # noqa: E402
 
@@ -169,20 +170,7 @@ def test_open_udp_multicast_inside_a_private_network_namespace():
     assert out["own"] is True
 
 
-def _vcan0_usable() -> str | None:
-    if not hasattr(socket, "AF_CAN"):
-        return "this Python has no socket.AF_CAN"
-    try:
-        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-    except OSError as e:
-        return f"the kernel has no AF_CAN (SocketCAN): {e}"
-    try:
-        s.bind(("vcan0",))
-    except OSError as e:
-        return f"no vcan0 interface (modprobe vcan; ip link add vcan0 type vcan; ip link set vcan0 up): {e}"
-    finally:
-        s.close()
-    return None
+_vcan0_usable = _vcan0_missing  # one probe for every SocketCAN test
 
 
 @pytest.mark.socketcan

@@ -181,6 +181,15 @@ class DaskCluster(Pool):
         self.client = None
 
 
+def add_pool_options(parser) -> None:
+    """The command-line options that choose the pool: --workers N, --dask ADDRESS (sweep, tune)."""
+    parser.add_argument("--workers", type=int, metavar="N", default=None,
+                        help="local worker processes (default: the CPU count); 0 runs in this process")
+    parser.add_argument("--dask", metavar="ADDRESS", default=None,
+                        help="run on a Dask cluster, e.g. tcp://127.0.0.1:8786 (its workers must see the output "
+                             "folder)")
+
+
 def make_pool(*, workers: int | None = None, dask: Any = None, tasks: int | None = None,
               fn: Callable[[dict], dict] = run_task, prefix: str = "ddmr") -> Pool:
     """dask (an address or a distributed.Client) wins; workers == 0: this process; otherwise local
