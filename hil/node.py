@@ -141,8 +141,10 @@ class ControllerNode:
         self._pending_fb = None
         us = int(frame.signals["sim_time_us"])
         last = self._last_answer
-        if last is not None and k != 0 and last[0] == k and last[1] % (1 << 32) == us:
-            return last[2]  # the same Sync again: the same answer, the controller does not step twice
+        if last is not None and last[0] == k and last[1] % (1 << 32) == us:
+            # the same Sync again (a plant resends step 0 until a controller answers): the same
+            # answer, the controller does not step twice. A new run's step 0 follows later steps.
+            return last[2]
         t = self.sync_time(frame)
         if t is None:
             if self._on_state_change:

@@ -110,6 +110,25 @@ def test_a_repeated_sync_gets_the_same_answer_without_a_second_step():
     assert bytes(again.data) == bytes(first.data) and n.health.backwards_syncs == 0
 
 
+def test_step_0_sent_again_gets_the_first_answer_even_after_arming():
+    # a plant resends step 0 until a controller answers; a ground station armed the controller
+    # between the two copies: a new answer would be a second, different command for step 0
+    n = _node()
+    n.armed = False
+    pose = lambda t: Pose(t, 2.2, -0.2, 1.5707963)  # noqa: E731
+    n.on_frame(_fb(0), pose)
+    first = n.on_frame(_sync(0, 0), pose)
+    n.armed = True
+    again = n.on_frame(_sync(0, 0), pose)
+    assert bytes(again.data) == bytes(first.data)
+    for k in (1, 2):  # the run goes on; a later step 0 is a new run, answered afresh (and armed)
+        n.on_frame(_fb(k), pose)
+        n.on_frame(_sync(k, k * 10_000), pose)
+    n.on_frame(_fb(0), pose)
+    fresh = codec.decode(n.on_frame(_sync(0, 0), pose))
+    assert fresh.signals["enable"] == 1 and codec.decode(first).signals["enable"] == 0
+
+
 # ---- item 4: after a stall the controller answers only the newest Sync ----------------
 def test_a_stalled_controller_answers_only_the_newest_sync_and_reports_the_stall(tmp_path):
     import json
