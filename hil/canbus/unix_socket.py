@@ -674,8 +674,9 @@ class UnixSocketBus(can.BusABC):
             self._sock.close()
         except OSError:
             pass
-        if broker_lost:  # its broker was killed: leave no stale socket file behind
-            _remove_if_stale(self.path)
+        # a killed broker leaves its socket file: whichever node leaves last removes it (a probe
+        # connect; the broker may have died unnoticed by this node, e.g. while another saw it)
+        _remove_if_stale(self.path)
 
     def _leave_cleanly(self, timeout: float = LEAVE_TIMEOUT_S) -> None:
         """Half-close, then read (and drop) what the broker still sends until it closes its end.
