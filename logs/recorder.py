@@ -399,14 +399,7 @@ class Recorder:
                 data = self._encode(message).encode()
             if b"null" in data:
                 self._count_nonfinite(topic, message)
-        writer = self._writer
-        writer.add_message(channel.id, log_ns, data, publish_ns, channel.seq)
-        if channel.live is not None:
-            channel.live(data, log_ns)
-        channel.seq += 1
-        channel.last_ns = log_ns
-        if writer.pending_bytes >= self._chunk_size:
-            self.flush()
+        self._append(channel, log_ns, data, publish_ns)
 
     def write_encoded(self, topic: str, sim_time: float, data: bytes, *, schema_name: str, schema_data: bytes,
                       schema_encoding: str = "protobuf", message_encoding: str = "protobuf") -> None:
@@ -428,8 +421,12 @@ class Recorder:
         if log_ns < channel.last_ns:
             raise ValueError(f"topic {topic!r}: sim_time {sim_time!r} s is before the previous message's "
                              f"{channel.last_ns / 1e9!r} s (log time is sim time and must not decrease)")
+        self._append(channel, log_ns, data, log_ns)
+
+    def _append(self, channel: _Channel, log_ns: int, data: bytes, publish_ns: int) -> None:
+        """One encoded message onto its channel: the file, the live sinks, the chunk flush."""
         writer = self._writer
-        writer.add_message(channel.id, log_ns, data, log_ns, channel.seq)
+        writer.add_message(channel.id, log_ns, data, publish_ns, channel.seq)
         if channel.live is not None:
             channel.live(data, log_ns)
         channel.seq += 1

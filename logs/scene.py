@@ -26,6 +26,7 @@ import struct
 from collections.abc import Callable, Mapping
 from typing import Any
 
+from .protorow import _varint
 from .topics import (FOXGLOVE_REFERENCE_POSE, FOXGLOVE_ROBOT_POSE, FOXGLOVE_SCENE, FOXGLOVE_TF, PLANT_STATE,
                      REFERENCE, ROBOT_FRAME, WORLD_FRAME)
 
@@ -42,15 +43,6 @@ def schema_of(cls) -> tuple[str, str, bytes]:
     """(name, encoding, FileDescriptorSet bytes) of a foxglove-sdk message class."""
     s = cls.get_schema()
     return s.name, s.encoding, bytes(s.data)
-
-
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while n > 0x7F:
-        out.append((n & 0x7F) | 0x80)
-        n >>= 7
-    out.append(n)
-    return bytes(out)
 
 
 def _field(number: int, wire: int) -> int:

@@ -309,25 +309,8 @@ class PoseReceiver:
             self._pump_struct()
             return
         for m in self._ep._drain():
-            if m.get_type() != "ODOMETRY":
-                continue
-            src = (m.get_srcSystem(), m.get_srcComponent())
-            if self._from_sysid is not None and src[0] != self._from_sysid:
-                continue
-            seq = m.get_seq()
-            if src in self._last_seq:
-                gap = (seq - self._last_seq[src] - 1) % 256
-                if gap < 128:  # a larger "gap" is a duplicate or reordered frame, not a loss
-                    self.lost += gap
-            self._last_seq[src] = seq
-            try:
-                pose = decode_pose(m)
-            except ValueError:
-                self._ep.messages_rejected["pose_frame"] += 1
-                continue
-            self.poses_received += 1
-            self._last_message, self._last_raw = m, None
-            self._queue.append(pose)
+            if m.get_type() == "ODOMETRY":
+                self._take(m, (m.get_srcSystem(), m.get_srcComponent()), m.get_seq(), None, None)
 
     def _pump_struct(self) -> None:
         ep = self._ep
