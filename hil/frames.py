@@ -209,6 +209,60 @@ class _GeneratedCodec:
         self.encode, self.decode = env["encode"], env["decode"]
 
 
+def _native_layout(native, m, crc: str | None):
+    """The compiled codec (hil/wire_native.c's FrameLayout) of a message the generator writes,
+    from the same DBC layout; None for a conversion or range it does not code exactly (then
+    the generated Python codec runs). Call after _GeneratedCodec accepted m."""
+    from cantools.database.conversion import IdentityConversion, LinearConversion
+
+    sigs = []
+    for sig in m.signals:
+        conv, is_crc = sig.conversion, sig.name == crc
+        if type(conv) is IdentityConversion and not conv.is_float:
+            linear, scale, offset = False, 1.0, 0.0
+        elif type(conv) is LinearConversion and not conv.is_float:
+            linear, scale, offset = True, float(conv.scale), float(conv.offset)
+        else:
+            return None
+        lo, hi = (0.0, 0.0) if is_crc else (sig.minimum, sig.maximum)
+        if lo is None or hi is None:  # unbounded: Python's big ints, not doubles
+            return None
+        sigs.append((sig.name, _shift_of(sig, m.length), sig.length, sig.is_signed, linear, scale, offset,
+                     float(lo), float(hi), is_crc))
+    try:
+        return native.FrameLayout(m.frame_id, m.length, any(s.byte_order == "big_endian" for s in m.signals),
+                                  crc is not None, sigs)
+    except ValueError:  # beyond what doubles hold exactly
+        return None
+
+
+class _NativeCodec:
+    """The generated codec's interface on the compiled FrameLayout (same bytes, same values).
+
+    encode(**signals) maps keywords to the layout's positional order; anything the layout
+    does not take (an unknown name, None, a value neither int nor float) goes to the
+    generated Python codec, which codes it or says what is wrong, as without the native path.
+    """
+
+    def __init__(self, layout, py: _GeneratedCodec, m, crc: str | None):
+        self.layout, self.py, self.source = layout, py, py.source
+        self.decode = layout.decode
+        self.encode_values = layout.encode  # positional, DBC order, the CRC left out
+        # a signal not given: 0 clipped, or, if 0 is outside its range, raw 0 (None), as py's defaults
+        self._defaults = tuple((s.name, None if (s.minimum is not None and s.minimum > 0)
+                                or (s.maximum is not None and s.maximum < 0) else 0)
+                               for s in m.signals if s.name != crc)
+        self._names = frozenset(n for n, _ in self._defaults)
+
+    def encode(self, **values: float) -> bytes:
+        if values.keys() <= self._names and None not in values.values():
+            try:
+                return self.layout.encode(*[values.get(n, d) for n, d in self._defaults])
+            except TypeError:  # a value type only Python's arithmetic takes (a numpy scalar)
+                pass
+        return self.py.encode(**values)
+
+
 class _CantoolsCodec:
     """The reference path: cantools' encode and decode, with the same clipping and CRC."""
 
@@ -265,6 +319,10 @@ class FrameCodec:
                 raise ValueError(f"{CODEC_ENV}={choice!r}: must be one of {', '.join(CODECS)}")
             reference = choice == "cantools"
         self.reference = reference
+        from hil import wire_native
+        native = None if reference else wire_native.module()
+        #: "cantools", "native" (hil/wire_native.c) or "generated" (Python): the frame codec that runs
+        self.path = "cantools" if reference else "generated" if native is None else "native"
         self.db = load_dbc(dbc_path)
         self.sync_msg = self.db.get_message_by_frame_id(SYNC_ID)
         self.torque_msg = self.db.get_message_by_frame_id(TORQUE_ID)
@@ -280,16 +338,34 @@ class FrameCodec:
             crc = self.e2e[m.frame_id].crc if m.frame_id in self.e2e else None
             if crc is not None:
                 self._crc_names[m.frame_id] = crc
-            c: _GeneratedCodec | _CantoolsCodec
+            c: _GeneratedCodec | _NativeCodec | _CantoolsCodec
             try:
                 c = _CantoolsCodec(m, crc=crc) if reference else _GeneratedCodec(m, crc=crc)
             except ValueError:  # a layout the generator does not write: cantools
                 c = _CantoolsCodec(m, crc=crc)
+            if native is not None and isinstance(c, _GeneratedCodec):
+                layout = _native_layout(native, m, crc)
+                if layout is not None:
+                    c = _NativeCodec(layout, c, m, crc)
             self.codecs[m.frame_id] = c
             self._decoders[m.frame_id] = (m.name, m.length, c.decode)
         self._enc_sync = self.codecs[SYNC_ID].encode
         self._enc_torque = self.codecs[TORQUE_ID].encode
         self._enc_feedback = self.codecs[FEEDBACK_ID].encode
+        # the compiled codecs, called positionally, where the DBC's signal order is the one
+        # these methods pass (else None: the keyword path above)
+        self._nat_sync, self._nat_torque, self._nat_feedback = (
+            self._positional(i, order) for i, order in (
+                (SYNC_ID, ("step", "sim_time_us")),
+                (TORQUE_ID, ("tau_L", "tau_R", "enable", "ctrl_fault", "step")),
+                (FEEDBACK_ID, ("omega_L", "omega_R", "counter", "fault_timeout", "fault_disabled",
+                               "fault_bad_command", "fault_saturated"))))
+
+    def _positional(self, frame_id: int, order: tuple[str, ...]):
+        c = self.codecs[frame_id]
+        if isinstance(c, _NativeCodec) and tuple(n for n, _ in c._defaults) == order:
+            return c.encode_values
+        return None
 
     def encode(self, frame_id: int, values: dict[str, float]) -> bytes:
         """The data bytes of one frame from its signal values (clipped to the DBC range; the
@@ -300,18 +376,28 @@ class FrameCodec:
         return self.codecs[frame_id].encode(**values)
 
     def sync(self, step: int, t: float) -> can.Message:
-        data = self._enc_sync(step=step, sim_time_us=int(round(t * 1e6)) % (1 << 32))
+        if self._nat_sync is not None:
+            data = self._nat_sync(step, int(round(t * 1e6)) % (1 << 32))
+        else:
+            data = self._enc_sync(step=step, sim_time_us=int(round(t * 1e6)) % (1 << 32))
         return can.Message(arbitration_id=SYNC_ID, data=data, is_extended_id=False)
 
     def torque_command(self, tau_L: float, tau_R: float, *, enable: bool, step: int,
                        ctrl_fault: bool = False) -> can.Message:
         """The TorqueCommand answering the Sync of ``step`` (carried mod :attr:`step_modulo`)."""
+        if self._nat_torque is not None:
+            data = self._nat_torque(tau_L, tau_R, int(enable), int(ctrl_fault), step % self.step_modulo)
+            return can.Message(arbitration_id=TORQUE_ID, data=data, is_extended_id=False)
         data = self._enc_torque(tau_L=tau_L, tau_R=tau_R, enable=int(enable), ctrl_fault=int(ctrl_fault),
                                 step=step % self.step_modulo)
         return can.Message(arbitration_id=TORQUE_ID, data=data, is_extended_id=False)
 
     def wheel_feedback(self, omega_L: float, omega_R: float, *, counter: int, fault_timeout=False,
                        fault_disabled=False, fault_bad_command=False, fault_saturated=False) -> can.Message:
+        if self._nat_feedback is not None:
+            data = self._nat_feedback(omega_L, omega_R, counter % COUNTER_MODULO, int(fault_timeout),
+                                      int(fault_disabled), int(fault_bad_command), int(fault_saturated))
+            return can.Message(arbitration_id=FEEDBACK_ID, data=data, is_extended_id=False)
         data = self._enc_feedback(omega_L=omega_L, omega_R=omega_R, counter=counter % COUNTER_MODULO,
                                   fault_timeout=int(fault_timeout), fault_disabled=int(fault_disabled),
                                   fault_bad_command=int(fault_bad_command), fault_saturated=int(fault_saturated))

@@ -45,7 +45,7 @@ import time
 from typing import Any, NamedTuple
 
 from .transport import MavlinkEndpoint, check_finite, mavlink2
-from .wire import MessageWire, struct_codec_enabled
+from .wire import MessageWire, native_wire, struct_codec_enabled
 
 __all__ = ["PoseSample", "encode_pose", "decode_pose", "pose_message", "wrap_angle",
            "PoseSender", "PoseReceiver"]
@@ -58,6 +58,24 @@ ODOMETRY_WIRE = MessageWire(mavlink2.MAVLink_odometry_message)
 _FRAME_LOCAL_NED, _FRAME_BODY_FRD = mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD
 _MOCAP = mavlink2.MAV_ESTIMATOR_TYPE_MOCAP
 _NAN20 = (0.0,) * 20
+_NATIVE_WIRES: dict[int, Any] = {}  # id of the native module -> its ODOMETRY framing
+_POSE_FNS: dict[int, tuple[Any, Any]] = {}  # id of a native framing -> its module's (pose_pack, pose_unpack)
+
+
+def odometry_wire() -> Any:
+    """The ODOMETRY framing the struct path uses now: compiled (hil/wire_native.c) when
+    DDMR_HIL_NATIVE selects it, else ODOMETRY_WIRE; the same bytes either way."""
+    from hil import wire_native
+
+    mod = wire_native.module()
+    if mod is None:
+        return ODOMETRY_WIRE
+    w = _NATIVE_WIRES.get(id(mod))
+    if w is None:
+        w = _NATIVE_WIRES[id(mod)] = native_wire(mavlink2.MAVLink_odometry_message) or ODOMETRY_WIRE
+        if w is not ODOMETRY_WIRE:
+            _POSE_FNS[id(w)] = (mod.pose_pack, mod.pose_unpack)
+    return w
 
 
 class PoseSample(NamedTuple):
@@ -88,22 +106,32 @@ def _checked(t: float, x: float, y: float, psi: float, v: float, w: float):
 
 
 def pack_pose(seq: int, sysid: int, compid: int, t: float, x: float, y: float, psi: float,
-              v: float, w: float) -> bytes:
-    """The unsigned ODOMETRY frame of a pose with struct: the bytes pymavlink packs."""
+              v: float, w: float, wire: Any = ODOMETRY_WIRE) -> bytes:
+    """The unsigned ODOMETRY frame of a pose with struct (or ``wire``, e.g. odometry_wire()):
+    the bytes pymavlink packs."""
+    if wire is not ODOMETRY_WIRE:  # compiled: the mapping below in C, None for what Python must say
+        buf = _POSE_FNS[id(wire)][0](wire, seq, sysid, compid, t, x, y, psi, v, w, _FRAME_LOCAL_NED,
+                                     _FRAME_BODY_FRD, _MOCAP, 100)
+        if buf is not None:
+            return buf
     time_usec, x, y, q, v, w = _checked(t, x, y, psi, v, w)
     # wire order: time_usec, x, y, z, q[4], vx, vy, vz, rollspeed, pitchspeed, yawspeed,
     # pose_covariance[21], velocity_covariance[21], frame_id, child_frame_id, reset_counter,
     # estimator_type, quality (see the module doc for the mapping)
-    return ODOMETRY_WIRE.pack(seq, sysid, compid, time_usec, y, x, 0.0, q[0], q[1], q[2], q[3],
+    return wire.pack(seq, sysid, compid, time_usec, y, x, 0.0, q[0], q[1], q[2], q[3],
                               v, 0.0, 0.0, 0.0, 0.0, -w, math.nan, *_NAN20, math.nan, *_NAN20,
                               _FRAME_LOCAL_NED, _FRAME_BODY_FRD, 0, _MOCAP, 100)
 
 
-def unpack_pose(buf: bytes) -> tuple[tuple[int, int, int], PoseSample] | None:
+def unpack_pose(buf: bytes, wire: Any = ODOMETRY_WIRE) -> tuple[tuple[int, int, int], PoseSample] | None:
     """((seq, sysid, compid), pose) of an unsigned ODOMETRY frame with struct, or None for
     anything else (another message, signed, bad CRC): then pymavlink decodes it.
     Raises ValueError, as decode_pose does, for an ODOMETRY in other frames."""
-    got = ODOMETRY_WIRE.unpack(buf)
+    if wire is not ODOMETRY_WIRE:  # compiled; False: other frames or non-finite fields, Python's below
+        got = _POSE_FNS[id(wire)][1](wire, buf, _FRAME_LOCAL_NED, _FRAME_BODY_FRD, PoseSample)
+        if got is not False:
+            return got
+    got = wire.unpack(buf)
     if got is None:
         return None
     return got[0], _pose_of_fields(got[1])
@@ -137,7 +165,7 @@ def encode_pose(mav: mavlink2.MAVLink, t: float, x: float, y: float, psi: float,
     Advances ``mav.seq`` as ``MAVLink.send`` does.
     """
     if not mav.signing.sign_outgoing and struct_codec_enabled():
-        buf = pack_pose(mav.seq, mav.srcSystem, mav.srcComponent, t, x, y, psi, v, w)
+        buf = pack_pose(mav.seq, mav.srcSystem, mav.srcComponent, t, x, y, psi, v, w, odometry_wire())
     else:
         buf = pose_message(mav, t, x, y, psi, v, w).pack(mav)
     mav.seq = (mav.seq + 1) % 256
@@ -185,6 +213,7 @@ class PoseSender:
         self._ep = MavlinkEndpoint(url, sysid=sysid, compid=compid, allow_remote=allow_remote,
                                    signing_key=signing_key)
         self._struct = struct_codec_enabled()
+        self._wire = odometry_wire()
 
     def send(self, t: float, x: float, y: float, psi: float, v: float, w: float) -> bytes:
         """Send the pose for sim time t; return the frame's bytes."""
@@ -192,7 +221,7 @@ class PoseSender:
         if ep.signing_enabled or ep._hooks or not self._struct:
             return ep._send(pose_message(ep.mav, t, x, y, psi, v, w))
         mav = ep.mav
-        buf = pack_pose(mav.seq, mav.srcSystem, mav.srcComponent, t, x, y, psi, v, w)
+        buf = pack_pose(mav.seq, mav.srcSystem, mav.srcComponent, t, x, y, psi, v, w, self._wire)
         ep._write_raw(buf, "ODOMETRY")
         return buf
 
@@ -252,6 +281,8 @@ class PoseReceiver:
         self._fast = (self._ep.scheme.startswith("udp") and not self._ep.signing_enabled and sock is not None
                       and struct_codec_enabled())
         self._sock = sock
+        self._wire = odometry_wire()
+        self._pose_unpack = _POSE_FNS[id(self._wire)][1] if self._wire is not ODOMETRY_WIRE else None
 
     @property
     def last_message(self) -> Any:
@@ -315,7 +346,14 @@ class PoseReceiver:
     def _pump_struct(self) -> None:
         ep = self._ep
         for data in ep._read_datagrams():
-            got = ODOMETRY_WIRE.unpack(data)
+            if self._wire is not ODOMETRY_WIRE:  # compiled: the pose decoded in C
+                got = self._pose_unpack(self._wire, data, _FRAME_LOCAL_NED, _FRAME_BODY_FRD, PoseSample)
+                if got:
+                    (seq, sysid, compid), pose = got
+                    ep.messages_received["ODOMETRY"] += 1
+                    self._take(None, (sysid, compid), seq, None, data, pose)
+                    continue
+            got = self._wire.unpack(data)
             if got is None:  # not an unsigned ODOMETRY: pymavlink decodes, counts and says what
                 for m in ep._decode_all(data):
                     ep._count_rx(m)
@@ -326,8 +364,10 @@ class PoseReceiver:
             ep.messages_received["ODOMETRY"] += 1
             self._take(None, (sysid, compid), seq, fields, data)
 
-    def _take(self, m: Any, src: tuple[int, int], seq: int, fields: tuple | None, raw: bytes | None) -> None:
-        """One ODOMETRY received (m: pymavlink's message, or its fields and raw from struct)."""
+    def _take(self, m: Any, src: tuple[int, int], seq: int, fields: tuple | None, raw: bytes | None,
+              pose: PoseSample | None = None) -> None:
+        """One ODOMETRY received (m: pymavlink's message, or its fields and raw from struct, or
+        its pose decoded by the compiled path and raw)."""
         if self._from_sysid is not None and src[0] != self._from_sysid:
             return
         if src in self._last_seq:
@@ -336,7 +376,8 @@ class PoseReceiver:
                 self.lost += gap
         self._last_seq[src] = seq
         try:
-            pose = decode_pose(m) if fields is None else _pose_of_fields(fields)
+            if pose is None:
+                pose = decode_pose(m) if fields is None else _pose_of_fields(fields)
         except ValueError:
             self._ep.messages_rejected["pose_frame"] += 1
             return
@@ -365,18 +406,19 @@ class PoseCodec:
         self._tx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._rx = mavlink2.MAVLink(None)
         self._struct = struct_codec_enabled()
+        self._wire = odometry_wire()
 
     def encode(self, t: float, x: float, y: float, psi: float, v: float, w: float) -> bytes:
         if self._struct:
             mav = self._tx
-            buf = pack_pose(mav.seq, mav.srcSystem, mav.srcComponent, t, x, y, psi, v, w)
+            buf = pack_pose(mav.seq, mav.srcSystem, mav.srcComponent, t, x, y, psi, v, w, self._wire)
             mav.seq = (mav.seq + 1) % 256
             return buf
         return encode_pose(self._tx, t, x, y, psi, v, w)
 
     def decode(self, buf: bytes) -> PoseSample:
         if self._struct:
-            got = unpack_pose(buf)
+            got = unpack_pose(buf, self._wire)
             if got is not None:
                 return got[1]
         # one whole frame: MAVLink.decode unpacks it (CRC checked) without the byte-wise parser

@@ -15,6 +15,10 @@ says what it is. tests/test_mavlink_pose.py holds the two paths byte for byte on
 random inputs: sequence numbers, ids, trailing-zero truncation, NaN fields.
 
 DDMR_HIL_MAVLINK_CODEC=pymavlink turns the struct path off everywhere (the plain path).
+
+:func:`native_wire` is the same framing compiled (hil/wire_native.c's MessageWire, built
+from the same struct format, id and CRC_EXTRA), selected by DDMR_HIL_NATIVE (see
+hil/wire_native.py); tests/test_wire_native.py holds it to this class and to pymavlink.
 """
 from __future__ import annotations
 
@@ -89,3 +93,17 @@ class MessageWire:
         if plen < self.size:
             payload += bytes(self.size - plen)  # the truncated zeros back
         return (buf[4], buf[5], buf[6]), self.payload.unpack(payload)
+
+
+def native_wire(msg_class: Any) -> Any | None:
+    """The compiled framing of msg_class (pack/unpack as MessageWire's), or None: the native
+    path is off or not built (DDMR_HIL_NATIVE), or the format has fields it does not frame."""
+    from hil import wire_native
+
+    mod = wire_native.module()
+    if mod is None:
+        return None
+    try:
+        return mod.MessageWire(msg_class.id, msg_class.crc_extra, msg_class.unpacker.format)
+    except ValueError:  # e.g. char arrays ('s'): the struct path frames them
+        return None

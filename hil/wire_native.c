@@ -1,0 +1,859 @@
+/* hil._wire_native: the per-step wire codecs in C (see hil/wire_native.py).
+ *
+ * FrameLayout: one DBC message's encode/decode, with the layout given by Python at load
+ * time (hil/frames.py derives it from the DBC, as for its generated codec), so the DBC
+ * stays the one source. The arithmetic is the generated codec's (and so cantools'):
+ *   encode: v = min(max(v, lo), hi); raw = round((v - offset) / scale) (round half even:
+ *           nearbyint in the default rounding mode on the same double); bits = raw & mask
+ *   decode: r = bits (sign-extended if signed); value = r * scale + offset (an int for an
+ *           identity conversion)
+ * Python refuses (and keeps its own codec for) a layout where these doubles are not exact:
+ * a range beyond +-2^53, raw values beyond +-2^62, a frame of more than 8 bytes.
+ *
+ * MessageWire: MAVLink 2 framing of one message type from its struct format (pymavlink's
+ * wire order): payload packed little endian, trailing zeros cut (one kept), X.25 CRC
+ * with crc_extra. Errors are struct's (struct.error, OverflowError for a float32 overflow).
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+static uint8_t crc8_table[256];
+static PyObject *struct_error; /* struct.error */
+
+static void crc8_init(void)
+{
+    for (int b = 0; b < 256; b++) {
+        unsigned c = (unsigned)b;
+        for (int i = 0; i < 8; i++)
+            c = (c & 0x80) ? ((c << 1) ^ 0x1D) & 0xFF : (c << 1) & 0xFF;
+        crc8_table[b] = (uint8_t)c;
+    }
+}
+
+/* CRC-8/SAE-J1850 state after the frame id (2 bytes little endian), before the data */
+static unsigned crc8_of_id(unsigned frame_id)
+{
+    unsigned c = 0xFF;
+    c = crc8_table[c ^ (frame_id & 0xFF)];
+    c = crc8_table[c ^ ((frame_id >> 8) & 0xFF)];
+    return c;
+}
+
+static unsigned crc8_data(unsigned c, const uint8_t *d, Py_ssize_t n)
+{
+    for (Py_ssize_t i = 0; i < n; i++)
+        c = crc8_table[c ^ d[i]];
+    return c ^ 0xFF;
+}
+
+static PyObject *py_crc8(PyObject *self, PyObject *args)
+{
+    unsigned frame_id;
+    Py_buffer b;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "Iy*", &frame_id, &b))
+        return NULL;
+    unsigned c = crc8_data(crc8_of_id(frame_id), b.buf, b.len < 7 ? b.len : 7);
+    PyBuffer_Release(&b);
+    return PyLong_FromUnsignedLong(c);
+}
+
+/* ------------------------------------------------------------------ FrameLayout */
+
+#define TWO53 9007199254740992.0
+
+typedef struct {
+    PyObject *name; /* interned str */
+    int shift, length, is_signed, linear, is_crc;
+    double scale, offset, lo, hi;
+    uint64_t mask;
+} Signal;
+
+typedef struct {
+    PyObject_HEAD
+    unsigned frame_id;
+    int nbytes, big, with_crc, nsig, nargs;
+    unsigned crc_init;
+    Signal *sig;
+} FrameLayout;
+
+static void layout_dealloc(FrameLayout *self)
+{
+    if (self->sig) {
+        for (int i = 0; i < self->nsig; i++)
+            Py_XDECREF(self->sig[i].name);
+        PyMem_Free(self->sig);
+    }
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+/* FrameLayout(frame_id, nbytes, big_endian, with_crc, signals): signals a sequence of
+ * (name, shift, length, signed, linear, scale, offset, lo, hi, is_crc) in DBC order */
+static int layout_init(FrameLayout *self, PyObject *args, PyObject *kw)
+{
+    unsigned frame_id;
+    int nbytes, big, with_crc;
+    PyObject *sigs;
+    (void)kw;
+    if (!PyArg_ParseTuple(args, "IippO", &frame_id, &nbytes, &big, &with_crc, &sigs))
+        return -1;
+    if (nbytes < 1 || nbytes > 8 || (with_crc && nbytes != 8)) {
+        PyErr_Format(PyExc_ValueError, "FrameLayout: %d bytes (1..8; 8 with a CRC)", nbytes);
+        return -1;
+    }
+    PyObject *seq = PySequence_Fast(sigs, "FrameLayout: signals must be a sequence");
+    if (!seq)
+        return -1;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(seq);
+    self->sig = PyMem_Calloc(n ? (size_t)n : 1, sizeof(Signal));
+    if (!self->sig) {
+        Py_DECREF(seq);
+        PyErr_NoMemory();
+        return -1;
+    }
+    self->nsig = 0;
+    self->nargs = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        Signal *s = &self->sig[i];
+        PyObject *name;
+        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(seq, i), "Uiippdddd" "p;FrameLayout: a signal is "
+                              "(name, shift, length, signed, linear, scale, offset, lo, hi, is_crc)",
+                              &name, &s->shift, &s->length, &s->is_signed, &s->linear, &s->scale, &s->offset,
+                              &s->lo, &s->hi, &s->is_crc)) {
+            Py_DECREF(seq);
+            return -1;
+        }
+        Py_INCREF(name);
+        PyUnicode_InternInPlace(&name);
+        s->name = name;
+        self->nsig++;
+        if (s->length < 1 || s->length > 52 || s->shift < 0 || s->shift + s->length > nbytes * 8
+            || !(fabs(s->lo) <= TWO53) || !(fabs(s->hi) <= TWO53)) {
+            PyErr_Format(PyExc_ValueError, "FrameLayout: signal %U: layout or range not exact in doubles", name);
+            Py_DECREF(seq);
+            return -1;
+        }
+        if (s->linear) {  /* the raw values of the range must be exact int64s */
+            double a = (s->lo - s->offset) / s->scale, b = (s->hi - s->offset) / s->scale;
+            if (!(fabs(a) < 4.6e18) || !(fabs(b) < 4.6e18)) {
+                PyErr_Format(PyExc_ValueError, "FrameLayout: signal %U: raw range beyond int64", name);
+                Py_DECREF(seq);
+                return -1;
+            }
+        }
+        s->mask = ((uint64_t)1 << s->length) - 1;
+        if (!s->is_crc)
+            self->nargs++;
+    }
+    Py_DECREF(seq);
+    self->frame_id = frame_id;
+    self->nbytes = nbytes;
+    self->big = big;
+    self->with_crc = with_crc;
+    self->crc_init = crc8_of_id(frame_id);
+    return 0;
+}
+
+/* The raw integer of one value (None: 0, a signal not given); -1 with an exception set */
+static int raw_of(const Signal *s, PyObject *v, int64_t *out)
+{
+    double x;
+    if (v == Py_None) {
+        *out = 0;
+        return 0;
+    }
+    if (PyFloat_Check(v)) {
+        x = PyFloat_AS_DOUBLE(v);
+    } else if (PyLong_Check(v)) {
+        int ovf;
+        long long iv = PyLong_AsLongLongAndOverflow(v, &ovf);
+        if (iv == -1 && PyErr_Occurred())
+            return -1;
+        if (ovf || iv > (long long)TWO53 || iv < -(long long)TWO53) {
+            /* beyond +-2^53, so beyond the range (|lo|, |hi| <= 2^53): saturates */
+            x = (ovf < 0 || iv < 0) ? s->lo : s->hi;
+            if (x < s->lo) x = s->lo;
+            if (s->hi < x) x = s->hi;
+            goto convert;
+        }
+        x = (double)iv;  /* exact */
+        if (!s->linear) {  /* Python compares the int exactly; so does this (|iv| <= 2^53) */
+            if (s->lo > x) x = s->lo;
+            if (s->hi < x) x = s->hi;
+            *out = (int64_t)x;
+            return 0;
+        }
+    } else {
+        PyErr_Format(PyExc_TypeError, "%U: a float or int, not %.100s", s->name, Py_TYPE(v)->tp_name);
+        return -1;
+    }
+    /* min(max(v, lo), hi) as Python: NaN passes through both */
+    if (s->lo > x) x = s->lo;
+    if (s->hi < x) x = s->hi;
+convert:
+    if (s->linear)
+        x = (x - s->offset) / s->scale;
+    if (isnan(x)) {
+        PyErr_SetString(PyExc_ValueError, "cannot convert float NaN to integer");
+        return -1;
+    }
+    *out = (int64_t)nearbyint(x);
+    return 0;
+}
+
+static void pack_bytes(const FrameLayout *self, uint64_t raw, uint8_t *d)
+{
+    int n = self->nbytes;
+    for (int i = 0; i < n; i++)
+        d[self->big ? n - 1 - i : i] = (uint8_t)(raw >> (8 * i));
+    if (self->with_crc)
+        d[7] = (uint8_t)crc8_data(self->crc_init, d, 7);
+}
+
+/* encode(*values): values of the signals but the CRC, in DBC order -> bytes */
+static PyObject *layout_encode(FrameLayout *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != self->nargs) {
+        PyErr_Format(PyExc_TypeError, "encode takes %d values (one per signal but the CRC), got %zd",
+                     self->nargs, nargs);
+        return NULL;
+    }
+    uint64_t raw = 0;
+    Py_ssize_t a = 0;
+    for (int i = 0; i < self->nsig; i++) {
+        const Signal *s = &self->sig[i];
+        if (s->is_crc)
+            continue;
+        int64_t r;
+        if (raw_of(s, args[a++], &r) < 0)
+            return NULL;
+        raw |= ((uint64_t)r & s->mask) << s->shift;
+    }
+    uint8_t d[8];
+    pack_bytes(self, raw, d);
+    return PyBytes_FromStringAndSize((const char *)d, self->nbytes);
+}
+
+static int layout_raw(FrameLayout *self, PyObject *data, uint64_t *raw, int *crc_ok)
+{
+    Py_buffer b;
+    if (PyObject_GetBuffer(data, &b, PyBUF_SIMPLE) < 0)
+        return -1;
+    if (b.len != self->nbytes) {
+        PyErr_Format(PyExc_ValueError, "decode: %zd bytes, the frame has %d", b.len, self->nbytes);
+        PyBuffer_Release(&b);
+        return -1;
+    }
+    const uint8_t *d = b.buf;
+    uint64_t r = 0;
+    for (int i = 0; i < self->nbytes; i++)
+        r |= (uint64_t)d[self->big ? self->nbytes - 1 - i : i] << (8 * i);
+    *crc_ok = self->with_crc ? crc8_data(self->crc_init, d, 7) == d[7] : 1;
+    PyBuffer_Release(&b);
+    *raw = r;
+    return 0;
+}
+
+static PyObject *value_of(const Signal *s, uint64_t raw)
+{
+    int64_t r = (int64_t)((raw >> s->shift) & s->mask);
+    if (s->is_signed) {
+        int64_t sign = (int64_t)1 << (s->length - 1);
+        r = (r ^ sign) - sign;
+    }
+    if (s->linear && !s->is_crc)
+        return PyFloat_FromDouble((double)r * s->scale + s->offset);
+    return PyLong_FromLongLong(r);
+}
+
+/* decode(data) -> ({signal: value}, crc_ok) as the generated codec's decode */
+static PyObject *layout_decode(FrameLayout *self, PyObject *data)
+{
+    uint64_t raw;
+    int crc_ok;
+    if (layout_raw(self, data, &raw, &crc_ok) < 0)
+        return NULL;
+    PyObject *out = PyDict_New();
+    if (!out)
+        return NULL;
+    for (int i = 0; i < self->nsig; i++) {
+        PyObject *v = value_of(&self->sig[i], raw);
+        if (!v || PyDict_SetItem(out, self->sig[i].name, v) < 0) {
+            Py_XDECREF(v);
+            Py_DECREF(out);
+            return NULL;
+        }
+        Py_DECREF(v);
+    }
+    return Py_BuildValue("(NO)", out, crc_ok ? Py_True : Py_False);
+}
+
+/* decode_values(data) -> ((values in DBC order), crc_ok) */
+static PyObject *layout_decode_values(FrameLayout *self, PyObject *data)
+{
+    uint64_t raw;
+    int crc_ok;
+    if (layout_raw(self, data, &raw, &crc_ok) < 0)
+        return NULL;
+    PyObject *out = PyTuple_New(self->nsig);
+    if (!out)
+        return NULL;
+    for (int i = 0; i < self->nsig; i++) {
+        PyObject *v = value_of(&self->sig[i], raw);
+        if (!v) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(out, i, v);
+    }
+    return Py_BuildValue("(NO)", out, crc_ok ? Py_True : Py_False);
+}
+
+static PyObject *layout_names(FrameLayout *self, void *closure)
+{
+    (void)closure;
+    PyObject *t = PyTuple_New(self->nsig);
+    if (!t)
+        return NULL;
+    for (int i = 0; i < self->nsig; i++) {
+        Py_INCREF(self->sig[i].name);
+        PyTuple_SET_ITEM(t, i, self->sig[i].name);
+    }
+    return t;
+}
+
+static PyMethodDef layout_methods[] = {
+    {"encode", (PyCFunction)(void (*)(void))layout_encode, METH_FASTCALL,
+     "encode(*values) -> bytes: the signals but the CRC, in DBC order (None: not given, raw 0)"},
+    {"decode", (PyCFunction)layout_decode, METH_O, "decode(data) -> ({signal: value}, crc_ok)"},
+    {"decode_values", (PyCFunction)layout_decode_values, METH_O,
+     "decode_values(data) -> ((values in DBC order), crc_ok)"},
+    {NULL, NULL, 0, NULL}
+};
+
+static PyGetSetDef layout_getset[] = {
+    {"names", (getter)layout_names, NULL, "the signal names in DBC order", NULL},
+    {NULL, NULL, NULL, NULL, NULL}
+};
+
+static PyTypeObject FrameLayoutType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "hil._wire_native.FrameLayout",
+    .tp_basicsize = sizeof(FrameLayout),
+    .tp_dealloc = (destructor)layout_dealloc,
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "FrameLayout(frame_id, nbytes, big_endian, with_crc, signals): one DBC message's codec",
+    .tp_methods = layout_methods,
+    .tp_getset = layout_getset,
+    .tp_init = (initproc)layout_init,
+    .tp_new = PyType_GenericNew,
+};
+
+/* ------------------------------------------------------------------ MessageWire */
+
+#define MAV_MAX_PAYLOAD 255
+#define MAV_MAX_FIELDS 512
+
+typedef struct {
+    PyObject_HEAD
+    uint32_t msg_id;
+    uint8_t crc_extra;
+    int size, nvalues;
+    char *types; /* one struct code per value, wire order */
+    int is_odometry; /* the struct format of ODOMETRY (id 331): pose_pack/pose_unpack take it */
+} MessageWire;
+
+#define ODOMETRY_FORMAT "<Qfff4fffffff21f21fBBBBb"
+
+static void wire_dealloc(MessageWire *self)
+{
+    PyMem_Free(self->types);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static int code_size(char c)
+{
+    switch (c) {
+    case 'B': case 'b': return 1;
+    case 'H': case 'h': return 2;
+    case 'I': case 'i': case 'f': return 4;
+    case 'Q': case 'q': case 'd': return 8;
+    default: return 0;
+    }
+}
+
+/* MessageWire(msg_id, crc_extra, struct_format): format '<' then [count]code, code in BbHhIiQqfd */
+static int wire_init(MessageWire *self, PyObject *args, PyObject *kw)
+{
+    unsigned msg_id, crc_extra;
+    const char *fmt;
+    (void)kw;
+    if (!PyArg_ParseTuple(args, "IIs", &msg_id, &crc_extra, &fmt))
+        return -1;
+    if (msg_id > 0xFFFFFF || crc_extra > 255 || fmt[0] != '<') {
+        PyErr_Format(PyExc_ValueError, "MessageWire: id %u, crc_extra %u, format %s", msg_id, crc_extra, fmt);
+        return -1;
+    }
+    char codes[MAV_MAX_FIELDS];
+    int nv = 0, size = 0;
+    for (const char *p = fmt + 1; *p;) {
+        long count = 1;
+        if (*p >= '0' && *p <= '9') {
+            count = 0;
+            while (*p >= '0' && *p <= '9' && count < 100000)
+                count = count * 10 + (*p++ - '0');
+        }
+        int cs = code_size(*p);
+        if (!cs || nv + count > MAV_MAX_FIELDS) {
+            PyErr_Format(PyExc_ValueError, "MessageWire: format %s: only counts and BbHhIiQqfd are framed", fmt);
+            return -1;
+        }
+        for (long i = 0; i < count; i++)
+            codes[nv++] = *p;
+        size += cs * (int)count;
+        p++;
+    }
+    if (size < 1 || size > MAV_MAX_PAYLOAD) {
+        PyErr_Format(PyExc_ValueError, "MessageWire: payload of %d bytes", size);
+        return -1;
+    }
+    PyMem_Free(self->types);
+    self->types = PyMem_Malloc((size_t)nv);
+    if (!self->types) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    memcpy(self->types, codes, (size_t)nv);
+    self->msg_id = msg_id;
+    self->crc_extra = (uint8_t)crc_extra;
+    self->size = size;
+    self->nvalues = nv;
+    self->is_odometry = msg_id == 331 && strcmp(fmt, ODOMETRY_FORMAT) == 0;
+    return 0;
+}
+
+static inline uint16_t x25_byte(uint16_t crc, uint8_t b)
+{
+    uint8_t tmp = b ^ (uint8_t)(crc & 0xFF);
+    tmp ^= (uint8_t)(tmp << 4);
+    return (uint16_t)((crc >> 8) ^ ((uint16_t)tmp << 8) ^ ((uint16_t)tmp << 3) ^ (tmp >> 4));
+}
+
+static uint16_t x25(const uint8_t *d, Py_ssize_t n, uint8_t extra)
+{
+    uint16_t crc = 0xFFFF;
+    for (Py_ssize_t i = 0; i < n; i++)
+        crc = x25_byte(crc, d[i]);
+    return x25_byte(crc, extra);
+}
+
+static void put_le(uint8_t *d, uint64_t v, int n)
+{
+    for (int i = 0; i < n; i++)
+        d[i] = (uint8_t)(v >> (8 * i));
+}
+
+static uint64_t get_le(const uint8_t *d, int n)
+{
+    uint64_t v = 0;
+    for (int i = 0; i < n; i++)
+        v |= (uint64_t)d[i] << (8 * i);
+    return v;
+}
+
+/* An integer for struct code c into *out, struct's errors otherwise */
+static int pack_int(char c, PyObject *v, uint64_t *out)
+{
+    if (!PyLong_Check(v)) {
+        PyObject *idx = PyNumber_Check(v) && Py_TYPE(v)->tp_as_number->nb_index ? PyNumber_Index(v) : NULL;
+        if (!idx) {
+            PyErr_Clear();
+            PyErr_SetString(struct_error, "required argument is not an integer");
+            return -1;
+        }
+        int r = pack_int(c, idx, out);
+        Py_DECREF(idx);
+        return r;
+    }
+    if (c == 'Q') {
+        unsigned long long u = PyLong_AsUnsignedLongLong(v);
+        if (u == (unsigned long long)-1 && PyErr_Occurred()) {
+            PyErr_Clear();
+            PyErr_SetString(struct_error, "argument out of range");
+            return -1;
+        }
+        *out = u;
+        return 0;
+    }
+    int ovf;
+    long long x = PyLong_AsLongLongAndOverflow(v, &ovf);
+    if (x == -1 && PyErr_Occurred())
+        return -1;
+    long long lo, hi;
+    switch (c) {
+    case 'B': lo = 0; hi = 255; break;
+    case 'b': lo = -128; hi = 127; break;
+    case 'H': lo = 0; hi = 65535; break;
+    case 'h': lo = -32768; hi = 32767; break;
+    case 'I': lo = 0; hi = 4294967295LL; break;
+    case 'i': lo = -2147483648LL; hi = 2147483647LL; break;
+    default: lo = LLONG_MIN; hi = LLONG_MAX; break; /* q */
+    }
+    if (ovf || x < lo || x > hi) {
+        PyErr_Format(struct_error, "'%c' format requires %lld <= number <= %lld", c, lo, hi);
+        return -1;
+    }
+    *out = (uint64_t)x;
+    return 0;
+}
+
+/* The frame around the payload at buf + 10 (self->size bytes): header, truncation, CRC */
+static PyObject *frame_payload(const MessageWire *self, uint8_t seq, uint8_t sysid, uint8_t compid, uint8_t *buf)
+{
+    uint8_t *pl = buf + 10;
+    int plen = self->size;
+    while (plen > 1 && pl[plen - 1] == 0)  /* MAVLink 2: trailing zeros cut, one byte kept */
+        plen--;
+    buf[0] = 0xFD;
+    buf[1] = (uint8_t)plen;
+    buf[2] = 0;
+    buf[3] = 0;
+    buf[4] = seq;
+    buf[5] = sysid;
+    buf[6] = compid;
+    put_le(buf + 7, self->msg_id, 3);
+    uint16_t crc = x25(buf + 1, 9 + plen, self->crc_extra);
+    put_le(buf + 10 + plen, crc, 2);
+    return PyBytes_FromStringAndSize((const char *)buf, 12 + plen);
+}
+
+/* pack(seq, sysid, compid, *values) -> the unsigned MAVLink 2 frame (values in wire order) */
+static PyObject *wire_pack(MessageWire *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != self->nvalues + 3) {
+        PyErr_Format(struct_error, "pack expected %d items for packing (got %zd)", self->nvalues,
+                     nargs < 3 ? 0 : nargs - 3);
+        return NULL;
+    }
+    uint8_t buf[10 + MAV_MAX_PAYLOAD + 2];
+    uint8_t *pl = buf + 10;
+    uint64_t hv[3];
+    for (int i = 0; i < 3; i++)
+        if (pack_int('B', args[i], &hv[i]) < 0)
+            return NULL;
+    int off = 0;
+    for (int i = 0; i < self->nvalues; i++) {
+        char c = self->types[i];
+        PyObject *v = args[3 + i];
+        int cs = code_size(c);
+        if (c == 'f' || c == 'd') {
+            double x = PyFloat_AsDouble(v);
+            if (x == -1.0 && PyErr_Occurred()) {
+                if (PyErr_ExceptionMatches(PyExc_TypeError)) {
+                    PyErr_Clear();
+                    PyErr_SetString(struct_error, "required argument is not a float");
+                }
+                return NULL;
+            }
+            if (c == 'f') {
+                float y = (float)x;
+                if (isinf(y) && !isinf(x)) {
+                    PyErr_SetString(PyExc_OverflowError, "float too large to pack with f format");
+                    return NULL;
+                }
+                uint32_t u;
+                memcpy(&u, &y, 4);
+                put_le(pl + off, u, 4);
+            } else {
+                uint64_t u;
+                memcpy(&u, &x, 8);
+                put_le(pl + off, u, 8);
+            }
+        } else {
+            uint64_t u;
+            if (pack_int(c, v, &u) < 0)
+                return NULL;
+            put_le(pl + off, u, cs);
+        }
+        off += cs;
+    }
+    return frame_payload(self, (uint8_t)hv[0], (uint8_t)hv[1], (uint8_t)hv[2], buf);
+}
+
+/* The payload (zeros restored) of an unsigned frame of this message into pl; 0 if it is not one */
+static int frame_of(const MessageWire *self, const uint8_t *d, Py_ssize_t n, uint8_t *pl)
+{
+    if (n < 12 || d[0] != 0xFD || d[2] || n != 12 + d[1] || get_le(d + 7, 3) != self->msg_id
+        || d[1] > self->size)
+        return 0;
+    int plen = d[1];
+    if (x25(d + 1, 9 + plen, self->crc_extra) != get_le(d + 10 + plen, 2))
+        return 0;
+    memcpy(pl, d + 10, (size_t)plen);
+    memset(pl + plen, 0, (size_t)(self->size - plen));  /* the truncated zeros back */
+    return 1;
+}
+
+/* unpack(buf) -> ((seq, sysid, compid), values) of an unsigned frame of this message, else None */
+static PyObject *wire_unpack(MessageWire *self, PyObject *data)
+{
+    Py_buffer b;
+    if (PyObject_GetBuffer(data, &b, PyBUF_SIMPLE) < 0)
+        return NULL;
+    const uint8_t *d = b.buf;
+    Py_ssize_t n = b.len;
+    PyObject *result = NULL;
+    uint8_t pl[MAV_MAX_PAYLOAD];
+    if (!frame_of(self, d, n, pl))
+        goto none;
+    PyObject *vals = PyTuple_New(self->nvalues);
+    if (!vals)
+        goto done;
+    int off = 0;
+    for (int i = 0; i < self->nvalues; i++) {
+        char c = self->types[i];
+        int cs = code_size(c);
+        uint64_t u = get_le(pl + off, cs);
+        PyObject *v;
+        switch (c) {
+        case 'f': { uint32_t w = (uint32_t)u; float f; memcpy(&f, &w, 4); v = PyFloat_FromDouble(f); break; }
+        case 'd': { double x; memcpy(&x, &u, 8); v = PyFloat_FromDouble(x); break; }
+        case 'b': v = PyLong_FromLong((int8_t)u); break;
+        case 'h': v = PyLong_FromLong((int16_t)u); break;
+        case 'i': v = PyLong_FromLong((int32_t)u); break;
+        case 'q': v = PyLong_FromLongLong((int64_t)u); break;
+        default: v = PyLong_FromUnsignedLongLong(u); break;
+        }
+        if (!v) {
+            Py_DECREF(vals);
+            goto done;
+        }
+        PyTuple_SET_ITEM(vals, i, v);
+        off += cs;
+    }
+    result = Py_BuildValue("((iii)N)", d[4], d[5], d[6], vals);
+    goto done;
+none:
+    result = Py_NewRef(Py_None);
+done:
+    PyBuffer_Release(&b);
+    return result;
+}
+
+static PyObject *wire_get_size(MessageWire *self, void *closure)
+{
+    (void)closure;
+    return PyLong_FromLong(self->size);
+}
+
+static PyMethodDef wire_methods[] = {
+    {"pack", (PyCFunction)(void (*)(void))wire_pack, METH_FASTCALL,
+     "pack(seq, sysid, compid, *values) -> bytes: the unsigned frame (values in wire order)"},
+    {"unpack", (PyCFunction)wire_unpack, METH_O,
+     "unpack(buf) -> ((seq, sysid, compid), values) or None for anything but an unsigned frame of this message"},
+    {NULL, NULL, 0, NULL}
+};
+
+static PyGetSetDef wire_getset[] = {
+    {"size", (getter)wire_get_size, NULL, "the untruncated payload size", NULL},
+    {NULL, NULL, NULL, NULL, NULL}
+};
+
+static PyTypeObject MessageWireType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "hil._wire_native.MessageWire",
+    .tp_basicsize = sizeof(MessageWire),
+    .tp_dealloc = (destructor)wire_dealloc,
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "MessageWire(msg_id, crc_extra, struct_format): MAVLink 2 framing of one message type",
+    .tp_methods = wire_methods,
+    .tp_getset = wire_getset,
+    .tp_init = (initproc)wire_init,
+    .tp_new = PyType_GenericNew,
+};
+
+/* ------------------------------------------------------------------ the pose as ODOMETRY */
+
+/* hil/mavlink/pose_link.py's mapping (see its module doc) on finite doubles only: anything
+ * else returns None/False and pose_link's Python path raises or decodes it, so the errors
+ * and the non-finite cases stay Python's. The math is libm's, as Python's math module's. */
+
+#define ODO_PAYLOAD 233
+
+static int as_double(PyObject *v, double *out)
+{
+    if (PyFloat_Check(v))
+        *out = PyFloat_AS_DOUBLE(v);
+    else if (PyLong_Check(v)) {
+        *out = PyLong_AsDouble(v);
+        if (*out == -1.0 && PyErr_Occurred()) {
+            PyErr_Clear();
+            return 0;
+        }
+    } else
+        return 0;
+    return isfinite(*out);
+}
+
+static double wrap_angle(double a)  /* pose_link.wrap_angle: a wrapped to (-pi, pi] */
+{
+    double r = remainder(a, 2.0 * M_PI);
+    return r <= -M_PI ? r + 2.0 * M_PI : r;
+}
+
+static int put_f32(uint8_t *d, double x)
+{
+    float y = (float)x;
+    if (isinf(y))  /* finite x too large for float32: struct's OverflowError, from Python */
+        return 0;
+    uint32_t u;
+    memcpy(&u, &y, 4);
+    put_le(d, u, 4);
+    return 1;
+}
+
+/* pose_pack(wire, seq, sysid, compid, t, x, y, psi, v, w, frame_id, child_frame_id,
+ *           estimator_type, quality) -> the ODOMETRY frame pack_pose makes, or None */
+static PyObject *py_pose_pack(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)mod;
+    if (nargs != 14 || !PyObject_TypeCheck(args[0], &MessageWireType)
+        || !((MessageWire *)args[0])->is_odometry) {
+        PyErr_SetString(PyExc_TypeError, "pose_pack(ODOMETRY wire, seq, sysid, compid, t, x, y, psi, v, w, "
+                        "frame_id, child_frame_id, estimator_type, quality)");
+        return NULL;
+    }
+    MessageWire *wire = (MessageWire *)args[0];
+    double t, x, y, psi, v, w;
+    if (!as_double(args[4], &t) || !as_double(args[5], &x) || !as_double(args[6], &y)
+        || !as_double(args[7], &psi) || !as_double(args[8], &v) || !as_double(args[9], &w))
+        Py_RETURN_NONE;
+    double us = t * 1e6;
+    if (!(t >= 0) || !(us < 18446744073709551616.0))
+        Py_RETURN_NONE;
+    uint64_t ids[3], consts[4];  /* after the values, as Python checks them */
+    for (int i = 0; i < 3; i++)
+        if (pack_int('B', args[1 + i], &ids[i]) < 0)
+            return NULL;
+    for (int i = 0; i < 4; i++)
+        if (pack_int(i == 3 ? 'b' : 'B', args[10 + i], &consts[i]) < 0)
+            return NULL;
+    double yaw = wrap_angle(M_PI / 2 - psi);
+    uint8_t buf[10 + ODO_PAYLOAD + 2];
+    uint8_t *pl = buf + 10;
+    memset(pl, 0, ODO_PAYLOAD);
+    put_le(pl, (uint64_t)nearbyint(us), 8);
+    const float nanf_ = (float)NAN;
+    uint32_t nanbits;
+    memcpy(&nanbits, &nanf_, 4);
+    if (!put_f32(pl + 8, y) || !put_f32(pl + 12, x) || !put_f32(pl + 20, cos(yaw / 2))
+        || !put_f32(pl + 32, sin(yaw / 2)) || !put_f32(pl + 36, v) || !put_f32(pl + 56, -w))
+        Py_RETURN_NONE;
+    /* z, q1, q2, vy, vz, rollspeed, pitchspeed, the covariances but [0] of each: 0.0 (zero bytes) */
+    put_le(pl + 60, nanbits, 4);   /* pose_covariance[0]: unknown */
+    put_le(pl + 144, nanbits, 4);  /* velocity_covariance[0] */
+    pl[228] = (uint8_t)consts[0];
+    pl[229] = (uint8_t)consts[1];
+    pl[230] = 0;                    /* reset_counter */
+    pl[231] = (uint8_t)consts[2];
+    pl[232] = (uint8_t)consts[3];
+    return frame_payload(wire, (uint8_t)ids[0], (uint8_t)ids[1], (uint8_t)ids[2], buf);
+}
+
+static double get_f32(const uint8_t *d)
+{
+    uint32_t u = (uint32_t)get_le(d, 4);
+    float f;
+    memcpy(&f, &u, 4);
+    return f;
+}
+
+/* pose_unpack(wire, buf, frame_id, child_frame_id, make) -> ((seq, sysid, compid),
+ * make(t, x, y, psi, v, w)); None for anything but an unsigned ODOMETRY frame; False for one in
+ * other frames or with non-finite fields (pose_link's Python path says what it is) */
+static PyObject *py_pose_unpack(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)mod;
+    if (nargs != 5 || !PyObject_TypeCheck(args[0], &MessageWireType)
+        || !((MessageWire *)args[0])->is_odometry) {
+        PyErr_SetString(PyExc_TypeError, "pose_unpack(ODOMETRY wire, buf, frame_id, child_frame_id, make)");
+        return NULL;
+    }
+    MessageWire *wire = (MessageWire *)args[0];
+    long frame_id = PyLong_AsLong(args[2]), child = PyLong_AsLong(args[3]);
+    if (PyErr_Occurred())
+        return NULL;
+    Py_buffer b;
+    if (PyObject_GetBuffer(args[1], &b, PyBUF_SIMPLE) < 0)
+        return NULL;
+    uint8_t pl[MAV_MAX_PAYLOAD], ids[3];
+    int ok = frame_of(wire, b.buf, b.len, pl);
+    if (ok)
+        memcpy(ids, (const uint8_t *)b.buf + 4, 3);
+    PyBuffer_Release(&b);
+    if (!ok)
+        Py_RETURN_NONE;
+    if (pl[228] != frame_id || pl[229] != child)
+        Py_RETURN_FALSE;
+    double nx = get_f32(pl + 8), ey = get_f32(pl + 12), q0 = get_f32(pl + 20), q1 = get_f32(pl + 24),
+           q2 = get_f32(pl + 28), q3 = get_f32(pl + 32), vx = get_f32(pl + 36), yawspeed = get_f32(pl + 56);
+    if (!isfinite(nx) || !isfinite(ey) || !isfinite(q0) || !isfinite(q1) || !isfinite(q2) || !isfinite(q3)
+        || !isfinite(vx) || !isfinite(yawspeed))
+        Py_RETURN_FALSE;
+    double yaw = atan2(2.0 * (q0 * q3 + q1 * q2), 1.0 - 2.0 * (q2 * q2 + q3 * q3));
+    PyObject *vals[6] = {
+        PyFloat_FromDouble((double)get_le(pl, 8) / 1e6), PyFloat_FromDouble(ey), PyFloat_FromDouble(nx),
+        PyFloat_FromDouble(wrap_angle(M_PI / 2 - yaw)), PyFloat_FromDouble(vx), PyFloat_FromDouble(-yawspeed)};
+    PyObject *pose = NULL;
+    if (vals[0] && vals[1] && vals[2] && vals[3] && vals[4] && vals[5])
+        pose = PyObject_Vectorcall(args[4], vals, 6, NULL);
+    for (int i = 0; i < 6; i++)
+        Py_XDECREF(vals[i]);
+    if (!pose)
+        return NULL;
+    return Py_BuildValue("((iii)N)", ids[0], ids[1], ids[2], pose);
+}
+
+/* ------------------------------------------------------------------ module */
+
+static PyMethodDef module_methods[] = {
+    {"pose_pack", (PyCFunction)(void (*)(void))py_pose_pack, METH_FASTCALL,
+     "pose_pack(wire, seq, sysid, compid, t, x, y, psi, v, w, frame_id, child_frame_id, estimator_type, quality)"},
+    {"pose_unpack", (PyCFunction)(void (*)(void))py_pose_unpack, METH_FASTCALL,
+     "pose_unpack(wire, buf, frame_id, child_frame_id, make) -> ((seq, sysid, compid), pose) | None | False"},
+    {"crc8", py_crc8, METH_VARARGS, "crc8(frame_id, data): CRC-8/SAE-J1850 over the id (2 bytes LE) and data[:7]"},
+    {NULL, NULL, 0, NULL}
+};
+
+static struct PyModuleDef module_def = {
+    PyModuleDef_HEAD_INIT, "_wire_native", "The per-step wire codecs in C (hil/wire_native.py).", -1,
+    module_methods, NULL, NULL, NULL, NULL
+};
+
+PyMODINIT_FUNC PyInit__wire_native(void)
+{
+    crc8_init();
+    if (PyType_Ready(&FrameLayoutType) < 0 || PyType_Ready(&MessageWireType) < 0)
+        return NULL;
+    PyObject *structmod = PyImport_ImportModule("struct");
+    if (!structmod)
+        return NULL;
+    struct_error = PyObject_GetAttrString(structmod, "error");
+    Py_DECREF(structmod);
+    if (!struct_error)
+        return NULL;
+    PyObject *m = PyModule_Create(&module_def);
+    if (!m)
+        return NULL;
+    Py_INCREF(&FrameLayoutType);
+    Py_INCREF(&MessageWireType);
+    if (PyModule_AddObject(m, "FrameLayout", (PyObject *)&FrameLayoutType) < 0
+        || PyModule_AddObject(m, "MessageWire", (PyObject *)&MessageWireType) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

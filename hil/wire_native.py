@@ -1,0 +1,74 @@
+"""The per-step wire codecs compiled: CAN frame layouts and MAVLink framing in C.
+
+    python -m hil.wire_native      # build (``make setup`` does); prints which path is active
+
+``wire_native.c`` is compiled by :mod:`ddmr_build` into the per-user cache as the
+extension module ``hil._wire_native``. It holds no layout of its own: hil/frames.py
+hands it each DBC message's layout (the one its generated codec is written from) and
+hil/mavlink/wire.py pymavlink's struct format of ODOMETRY, at load time, so the DBC and
+the MAVLink dialect stay the one source.
+
+``DDMR_HIL_NATIVE`` selects (read by ddmr_build): ``auto`` (default) the compiled codecs
+if built, else the pure-Python ones; ``on`` compiles them if needed and fails without a
+compiler; ``off`` the pure-Python path. Both paths give the same bytes and values bit
+for bit (tests/test_wire_native.py runs random values through both, and a whole
+lockstep run each way). :func:`path` says which one a codec built now would use; the
+runner records it in the run metadata (``wire_codec``).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from types import ModuleType
+
+SOURCE = Path(__file__).resolve().with_name("wire_native.c")
+MODULE = "hil._wire_native"
+ENV = "DDMR_HIL_NATIVE"
+
+_cache: dict[str, ModuleType | None] = {}
+
+
+def module(*, build: bool = False) -> ModuleType | None:
+    """hil._wire_native as DDMR_HIL_NATIVE selects it, or None for the pure-Python path.
+
+    Raises ddmr_build.BuildError when DDMR_HIL_NATIVE=on and it cannot be built.
+    """
+    try:
+        import ddmr_build
+    except ImportError:  # no builder in this checkout: the pure-Python path
+        return None
+    mode = ddmr_build.native_mode()
+    if mode in _cache and not (build and _cache[mode] is None):
+        return _cache[mode]
+    mod = ddmr_build.native_module(MODULE, [SOURCE], build=build)
+    _cache[mode] = mod
+    return mod
+
+
+def path() -> str:
+    """"native" or "python": the wire codecs a FrameCodec or PoseCodec made now runs."""
+    return "python" if module() is None else "native"
+
+
+def build() -> ModuleType | None:
+    """Compile (if not cached) and load; None when DDMR_HIL_NATIVE=off or no builder."""
+    return module(build=True)
+
+
+def main() -> int:
+    try:
+        import ddmr_build
+    except ImportError:
+        print("wire codecs: python (no ddmr_build)")
+        return 0
+    try:
+        mod = build()
+    except ddmr_build.BuildError as e:
+        print(f"wire codecs: cannot build {SOURCE.name}: {e}")
+        return 1
+    mode = ddmr_build.native_mode()
+    print(f"wire codecs: {'native (' + mod.__file__ + ')' if mod else 'python'} ({ENV}={mode})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
