@@ -213,15 +213,20 @@ def _native_layout(native, m, crc: str | None):
     """The compiled codec (hil/wire_native.c's FrameLayout) of a message the generator writes,
     from the same DBC layout; None for a conversion or range it does not code exactly (then
     the generated Python codec runs). Call after _GeneratedCodec accepted m."""
-    from cantools.database.conversion import IdentityConversion, LinearConversion
+    from cantools.database.conversion import IdentityConversion, LinearConversion, LinearIntegerConversion
 
     sigs = []
     for sig in m.signals:
         conv, is_crc = sig.conversion, sig.name == crc
+        # linear: 0 identity; 1 a float value; 2 cantools' integer scale and offset, an int value. Its
+        # scaled_to_raw (divmod, then a division) is round((value - offset) / scale) on doubles
+        # wherever the C side takes the layout (|value - offset| <= 2^53)
         if type(conv) is IdentityConversion and not conv.is_float:
-            linear, scale, offset = False, 1.0, 0.0
+            linear, scale, offset = 0, 1.0, 0.0
         elif type(conv) is LinearConversion and not conv.is_float:
-            linear, scale, offset = True, float(conv.scale), float(conv.offset)
+            linear, scale, offset = 1, float(conv.scale), float(conv.offset)
+        elif type(conv) is LinearIntegerConversion and conv.scale:
+            linear, scale, offset = 2, float(conv.scale), float(conv.offset)
         else:
             return None
         lo, hi = (0.0, 0.0) if is_crc else (sig.minimum, sig.maximum)
@@ -248,7 +253,7 @@ class _NativeCodec:
         self.layout, self.py, self.source = layout, py, py.source
         self.decode = layout.decode
         self.encode_values = layout.encode  # positional, DBC order, the CRC left out
-        # a signal not given: 0 clipped, or, if 0 is outside its range, raw 0 (None), as py's defaults
+        # a signal not given: 0 clipped, or, if 0 is outside its range, 0 unclipped (None), as py's defaults
         self._defaults = tuple((s.name, None if (s.minimum is not None and s.minimum > 0)
                                 or (s.maximum is not None and s.maximum < 0) else 0)
                                for s in m.signals if s.name != crc)
@@ -309,10 +314,13 @@ class FrameCodec:
     """Encode and decode the robot's frames by name, from the DBC.
 
     reference=True (or DDMR_HIL_CAN_CODEC=cantools) codes through cantools; the default
-    runs the codecs generated from the DBC. Both give the same bytes and values.
+    runs the codecs generated from the DBC: compiled (hil/wire_native.c) when DDMR_HIL_NATIVE
+    selects them (see hil/wire_native.py), else the generated Python. native=True or False
+    chooses here instead (True compiles if needed; ddmr_build.BuildError if it cannot).
+    All give the same bytes and values; :attr:`path` says which runs.
     """
 
-    def __init__(self, dbc_path: Path = DBC_PATH, *, reference: bool | None = None):
+    def __init__(self, dbc_path: Path = DBC_PATH, *, reference: bool | None = None, native: bool | None = None):
         if reference is None:
             choice = os.environ.get(CODEC_ENV, "generated") or "generated"
             if choice not in CODECS:
@@ -320,7 +328,7 @@ class FrameCodec:
             reference = choice == "cantools"
         self.reference = reference
         from hil import wire_native
-        native = None if reference else wire_native.module()
+        native = None if reference or native is False else wire_native.required() if native else wire_native.module()
         #: "cantools", "native" (hil/wire_native.c) or "generated" (Python): the frame codec that runs
         self.path = "cantools" if reference else "generated" if native is None else "native"
         self.db = load_dbc(dbc_path)

@@ -67,7 +67,8 @@ static PyObject *py_crc8(PyObject *self, PyObject *args)
 
 typedef struct {
     PyObject *name; /* interned str */
-    int shift, length, is_signed, linear, is_crc;
+    int shift, length, is_signed, is_crc;
+    int linear; /* 0: identity; 1: raw * scale + offset, a float; 2: the same with int scale and offset, an int */
     double scale, offset, lo, hi;
     uint64_t mask;
 } Signal;
@@ -119,7 +120,7 @@ static int layout_init(FrameLayout *self, PyObject *args, PyObject *kw)
     for (Py_ssize_t i = 0; i < n; i++) {
         Signal *s = &self->sig[i];
         PyObject *name;
-        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(seq, i), "Uiippdddd" "p;FrameLayout: a signal is "
+        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(seq, i), "Uiipidddd" "p;FrameLayout: a signal is "
                               "(name, shift, length, signed, linear, scale, offset, lo, hi, is_crc)",
                               &name, &s->shift, &s->length, &s->is_signed, &s->linear, &s->scale, &s->offset,
                               &s->lo, &s->hi, &s->is_crc)) {
@@ -138,7 +139,12 @@ static int layout_init(FrameLayout *self, PyObject *args, PyObject *kw)
         }
         if (s->linear) {  /* the raw values of the range must be exact int64s */
             double a = (s->lo - s->offset) / s->scale, b = (s->hi - s->offset) / s->scale;
-            if (!(fabs(a) < 4.6e18) || !(fabs(b) < 4.6e18)) {
+            /* integer conversion: value - offset exact in doubles, any raw value's int in int64 */
+            int int_ok = s->linear != 2 || (fabs(s->lo - s->offset) <= TWO53 && fabs(s->hi - s->offset) <= TWO53
+                                            && fabs(s->scale) * TWO53 + fabs(s->offset) < 4.6e18);
+            double z = (0.0 - s->offset) / s->scale;  /* the raw value of 0, not given */
+            if (s->linear < 0 || s->linear > 2 || !(fabs(a) < 4.6e18) || !(fabs(b) < 4.6e18) || !(fabs(z) < 4.6e18)
+                || !int_ok) {
                 PyErr_Format(PyExc_ValueError, "FrameLayout: signal %U: raw range beyond int64", name);
                 Py_DECREF(seq);
                 return -1;
@@ -157,13 +163,14 @@ static int layout_init(FrameLayout *self, PyObject *args, PyObject *kw)
     return 0;
 }
 
-/* The raw integer of one value (None: 0, a signal not given); -1 with an exception set */
+/* The raw integer of one value (None: a signal not given, the value 0 unclipped, as the
+ * generated codec's default for a signal whose range leaves 0 out); -1 with an exception set */
 static int raw_of(const Signal *s, PyObject *v, int64_t *out)
 {
     double x;
     if (v == Py_None) {
-        *out = 0;
-        return 0;
+        x = 0.0;
+        goto convert;
     }
     if (PyFloat_Check(v)) {
         x = PyFloat_AS_DOUBLE(v);
@@ -174,7 +181,7 @@ static int raw_of(const Signal *s, PyObject *v, int64_t *out)
             return -1;
         if (ovf || iv > (long long)TWO53 || iv < -(long long)TWO53) {
             /* beyond +-2^53, so beyond the range (|lo|, |hi| <= 2^53): saturates */
-            x = (ovf < 0 || iv < 0) ? s->lo : s->hi;
+            x = (ovf ? ovf < 0 : iv < 0) ? s->lo : s->hi;
             if (x < s->lo) x = s->lo;
             if (s->hi < x) x = s->hi;
             goto convert;
@@ -264,6 +271,8 @@ static PyObject *value_of(const Signal *s, uint64_t raw)
         int64_t sign = (int64_t)1 << (s->length - 1);
         r = (r ^ sign) - sign;
     }
+    if (s->linear == 2 && !s->is_crc)  /* cantools' LinearIntegerConversion: ints stay ints */
+        return PyLong_FromLongLong(r * (int64_t)s->scale + (int64_t)s->offset);
     if (s->linear && !s->is_crc)
         return PyFloat_FromDouble((double)r * s->scale + s->offset);
     return PyLong_FromLongLong(r);
@@ -327,7 +336,7 @@ static PyObject *layout_names(FrameLayout *self, void *closure)
 
 static PyMethodDef layout_methods[] = {
     {"encode", (PyCFunction)(void (*)(void))layout_encode, METH_FASTCALL,
-     "encode(*values) -> bytes: the signals but the CRC, in DBC order (None: not given, raw 0)"},
+     "encode(*values) -> bytes: the signals but the CRC, in DBC order (None: not given, 0 unclipped)"},
     {"decode", (PyCFunction)layout_decode, METH_O, "decode(data) -> ({signal: value}, crc_ok)"},
     {"decode_values", (PyCFunction)layout_decode_values, METH_O,
      "decode_values(data) -> ((values in DBC order), crc_ok)"},

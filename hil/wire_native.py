@@ -44,6 +44,15 @@ def module(*, build: bool = False) -> ModuleType | None:
     return mod
 
 
+def required() -> ModuleType:
+    """hil._wire_native compiled if needed (a codec made with native=True); raises
+    ddmr_build.BuildError if it cannot be built, RuntimeError under DDMR_HIL_NATIVE=off."""
+    mod = module(build=True)
+    if mod is None:
+        raise RuntimeError(f"native wire codecs asked for, but {ENV}=off or no ddmr_build")
+    return mod
+
+
 def path() -> str:
     """"native" or "python": the wire codecs a FrameCodec or PoseCodec made now runs."""
     return "python" if module() is None else "native"

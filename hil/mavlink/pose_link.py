@@ -62,12 +62,15 @@ _NATIVE_WIRES: dict[int, Any] = {}  # id of the native module -> its ODOMETRY fr
 _POSE_FNS: dict[int, tuple[Any, Any]] = {}  # id of a native framing -> its module's (pose_pack, pose_unpack)
 
 
-def odometry_wire() -> Any:
+def odometry_wire(native: bool | None = None) -> Any:
     """The ODOMETRY framing the struct path uses now: compiled (hil/wire_native.c) when
-    DDMR_HIL_NATIVE selects it, else ODOMETRY_WIRE; the same bytes either way."""
+    DDMR_HIL_NATIVE selects it (or native=True: compiled if needed), else ODOMETRY_WIRE;
+    the same bytes either way."""
     from hil import wire_native
 
-    mod = wire_native.module()
+    if native is False:
+        return ODOMETRY_WIRE
+    mod = wire_native.required() if native else wire_native.module()
     if mod is None:
         return ODOMETRY_WIRE
     w = _NATIVE_WIRES.get(id(mod))
@@ -400,13 +403,17 @@ class PoseCodec:
 
     The runner's in-process mode passes every pose through this, so the
     controller sees exactly the float32-rounded values a separate process gets.
+    native: as FrameCodec's (None: DDMR_HIL_NATIVE decides); :attr:`path` says which runs.
     """
 
-    def __init__(self, sysid: int = 1, compid: int = mavlink2.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY):
+    def __init__(self, sysid: int = 1, compid: int = mavlink2.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, *,
+                 native: bool | None = None):
         self._tx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._rx = mavlink2.MAVLink(None)
         self._struct = struct_codec_enabled()
-        self._wire = odometry_wire()
+        self._wire = odometry_wire(native)
+        #: "pymavlink", "native" (hil/wire_native.c) or "struct" (Python): the pose codec that runs
+        self.path = "pymavlink" if not self._struct else "struct" if self._wire is ODOMETRY_WIRE else "native"
 
     def encode(self, t: float, x: float, y: float, psi: float, v: float, w: float) -> bytes:
         if self._struct:
