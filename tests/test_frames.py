@@ -6,7 +6,7 @@ from hypothesis import given, settings, strategies as st
 
 from hil.frames import DBC_PATH, FEEDBACK_ID, SYNC_ID, TORQUE_ID, FrameCodec, answered_step, counter_delta, crc8
 
-codec = FrameCodec()
+codec = FrameCodec(native=False)  # the generated Python codec (test_wire_native holds the compiled one to it)
 
 
 def test_crc8_is_sae_j1850():
