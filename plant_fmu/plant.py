@@ -8,7 +8,8 @@ The FMU (plant_fmu/build.py) does the physics and checks every value; this
 module only turns its refusals into PlantParameterError. step() is the hot
 loop (1 kHz in a run): value references and ctypes buffers are prepared once
 and it calls fmi2SetReal/fmi2DoStep/fmi2GetReal (or the FMI 3 equivalents)
-directly, without fmpy's per-call wrappers.
+directly, without fmpy's per-call wrappers; or, for FMI 2 when DDMR_HIL_NATIVE selects it,
+all three in one C call (plant_fmu/fmi_native.py), the same functions on the same doubles.
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import numbers
 import re
 import weakref
 from collections import deque
-from ctypes import byref, c_bool, c_double, c_int, c_uint
+from ctypes import byref, c_bool, c_double, c_int, c_uint, c_void_p, cast
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
@@ -79,6 +80,21 @@ class PlantOutputs:
     tau_R_applied: float
 
 
+def _plain_fields(cls) -> tuple[str, ...] | None:
+    """The fields of a frozen dataclass whose __init__ only sets them (no defaults, no
+    __post_init__): the compiled step makes it as that __init__ does; else None."""
+    import dataclasses
+
+    fs = dataclasses.fields(cls)
+    if hasattr(cls, "__post_init__") or any(f.default is not dataclasses.MISSING or f.default_factory
+                                             is not dataclasses.MISSING or not f.init for f in fs):
+        return None
+    return tuple(f.name for f in fs)
+
+
+_OUTPUT_FIELDS = _plain_fields(PlantOutputs)
+
+
 @dataclass(frozen=True)
 class PlantState:
     """A serialized FMU state (fmi2/3 Get+SerializeFMUstate) and its time."""
@@ -124,7 +140,9 @@ class Plant:
     """The DDMR plant FMU, one instance, stepped by Co-Simulation."""
 
     def __init__(self, params: Mapping[str, float | bool] | None = None, *,
-                 fmi_version: int = 2, start_time: float = 0.0):
+                 fmi_version: int = 2, start_time: float = 0.0, native: bool | None = None):
+        """native: the compiled step (FMI 2 only): None as DDMR_HIL_NATIVE says, True compiled
+        if needed, False the ctypes path. :attr:`step_path` says which runs."""
         if fmi_version not in (2, 3):
             raise ValueError(f"fmi_version = {fmi_version!r}: must be 2 or 3")
         params = dict(params or {})
@@ -168,7 +186,10 @@ class Plant:
             self._ev_ref, self._term_ref = byref(self._ev), byref(self._term)
             self._early_ref, self._last_ref = byref(self._early), byref(self._last)
 
+        self._native = None
         try:
+            if fmi_version == 2 and native is not False:
+                self._native = self._native_stepper(native)
             for name, value in params.items():
                 self._set_parameter(name, value)
             self._initialize()
@@ -176,6 +197,24 @@ class Plant:
             self.close()
             raise
         self._lifecycle["initialized"] = True
+
+    def _native_stepper(self, native: bool | None):
+        from . import fmi_native
+
+        mod = fmi_native.module(build=bool(native))
+        if mod is None:
+            if native:
+                raise RuntimeError("the compiled plant step was asked for, but DDMR_HIL_NATIVE=off or no ddmr_build")
+            return None
+        addr = lambda fn: cast(fn, c_void_p).value  # noqa: E731 - the function fmpy resolved
+        return mod.Stepper(addr(self._set_real), addr(self._do_step), addr(self._get_real), self._c,
+                           [BY_NAME[n].vr for n in INPUTS], [BY_NAME[n].vr for n in OUTPUTS], PlantOutputs,
+                           _OUTPUT_FIELDS)
+
+    @property
+    def step_path(self) -> str:
+        """"native" (one C call a step) or "ctypes"."""
+        return "ctypes" if self._native is None else "native"
 
     # -- construction -----------------------------------------------------
 
@@ -265,6 +304,19 @@ class Plant:
     def step(self, h: float, tau_L: float, tau_R: float, xi_L: float = 0.0, xi_R: float = 0.0,
              delta_v: float = 0.0, delta_w: float = 0.0) -> PlantOutputs:
         """Holds the inputs over [t, t + h], advances the FMU by h and returns its outputs."""
+        native = self._native
+        if native is not None:
+            out = native.step(self._t, h, tau_L, tau_R, xi_L, xi_R, delta_v, delta_w)
+            if type(out) is not int:
+                self._t = out.t
+                return out
+            # the stage the FMU refused, raised as below (a failed getReal after the step advanced t)
+            if out == 1:
+                self._raise("inputs refused")
+            if out == 2:
+                self._raise(f"doStep(t={self._t}, h={h}) refused")
+            self._t += h
+            self._raise("getReal failed")
         u = self._u
         u[0] = tau_L
         u[1] = tau_R
@@ -385,6 +437,8 @@ class Plant:
             # calling into a freed instance (or an unloaded library) would crash the
             # process: swap the raw functions for one that raises, at no cost to step()
             self._set_real = self._get_real = self._do_step = self._set_bool = _raise_closed
+            if self._native is not None:
+                self._native.close()
             self._finalizer()
 
     def _check_open(self) -> None:

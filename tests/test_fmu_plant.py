@@ -167,3 +167,59 @@ def test_many_instances_coexist_independently():
     finally:
         for p in plants:
             p.close()
+
+
+# ---- the compiled step (plant_fmu/fmi_native.c) against the ctypes path --------------------
+
+def _compiled_step_or_skip(monkeypatch):
+    import os
+    import shutil
+
+    if not (os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")):
+        pytest.skip("no C compiler: the compiled plant step cannot be built")
+    monkeypatch.setenv("DDMR_HIL_NATIVE", "on")
+
+
+def test_the_compiled_step_is_the_ctypes_step_bit_for_bit(monkeypatch):
+    from hypothesis import given, settings, strategies as st
+
+    _compiled_step_or_skip(monkeypatch)
+    params = {"coulomb": True, "motor_lag": True}
+    with Plant(params, native=True) as fast, Plant(params, native=False) as py:
+        assert fast.step_path == "native" and py.step_path == "ctypes"
+
+        @settings(deadline=None, max_examples=300)
+        @given(st.floats(1e-4, 0.05), st.lists(st.floats(-8, 8) | st.integers(-3, 3), min_size=6, max_size=6))
+        def same(h, u):
+            a, b = fast.step(h, *u), py.step(h, *u)
+            assert type(a) is PlantOutputs and a == b and fast.t == py.t
+            assert [v.hex() for v in vars_of(a)] == [v.hex() for v in vars_of(b)]
+
+        same()
+        # the same refusals, with the same messages, and the same time after them
+        for bad in ((0.01, 1.0, math.nan), (-0.01, 1.0, 1.0)):
+            errs = []
+            for p in (fast, py):
+                with pytest.raises(PlantParameterError) as exc:
+                    p.step(*bad)
+                errs.append(str(exc.value))
+            assert errs[0] == errs[1] and fast.t == py.t
+        with pytest.raises(TypeError):
+            fast.step(0.01, "1", 0.0)
+    with pytest.raises(RuntimeError, match="closed"):
+        fast.step(0.01, 1.0, 1.0)
+
+
+def vars_of(o: PlantOutputs) -> list[float]:
+    return [getattr(o, f) for f in PlantOutputs.__dataclass_fields__]
+
+
+def test_the_selection_of_the_compiled_step(monkeypatch):
+    _compiled_step_or_skip(monkeypatch)
+    with Plant() as p:
+        assert p.step_path == "native"
+    with Plant(fmi_version=3) as p:
+        assert p.step_path == "ctypes"  # FMI 3 keeps the ctypes calls
+    monkeypatch.setenv("DDMR_HIL_NATIVE", "off")
+    with Plant() as p:
+        assert p.step_path == "ctypes"
