@@ -7,7 +7,8 @@ from plant_fmu/variables.py; the FMI headers ship in plant_fmu/c/include/ so
 that an FMU is self-contained.
 
 The binary is compiled by calling the C compiler directly
-(``cc -shared -fPIC -O2 ... -lm``; $CC overrides ``cc``). The source FMUs also
+(``cc -shared -fPIC -O2 ... -lm``) through ddmr_build, the project's one
+compile-and-cache builder ($CC, else cc, else gcc). The source FMUs also
 carry what ``fmpy compile`` needs (FMI 2: <SourceFiles>; FMI 3:
 sources/buildDescription.xml); note that fmpy's generated CMake project does
 not link libm, so build that way with
@@ -15,11 +16,12 @@ not link libm, so build that way with
 (the ``fmpy compile`` command line cannot pass it; CMAKE_SHARED_LINKER_FLAGS
 does not work either: it lands before the objects).
 
-Builds are cached under ``$DDMR_HIL_CACHE/fmu/<sha>/`` (default
-``~/.cache/ddmr-hil/fmu/<sha>/``), where sha is the SHA-256 of the sources,
-of this file and of the variable table, so any change rebuilds. Concurrent
-builders each build in a temporary directory and rename it into place; the
-first rename wins and the others discard theirs.
+Builds are cached under ``$DDMR_HIL_CACHE/fmu/<key>/`` (default
+``~/.cache/ddmr-hil/fmu/<key>/``), where the key (:func:`cache_key`) covers the
+sources, this file, the variable table, the flags and the compiler's identity
+and version, so any change rebuilds. Concurrent builders each build in a
+temporary directory and rename it into place; the first rename wins and the
+others discard theirs. Old builds are cleaned by ddmr_build's policy.
 """
 from __future__ import annotations
 
@@ -27,7 +29,6 @@ import hashlib
 import os
 import re
 import shutil
-import subprocess
 import tempfile
 import time
 import uuid
@@ -35,7 +36,8 @@ import xml.etree.ElementTree as ET
 import zipfile
 from pathlib import Path
 
-from ddmr_errors import UserError
+import ddmr_build
+from ddmr_build import default_cache_root
 
 from . import variables as _variables
 from .variables import UNITS, VARIABLES, Variable
@@ -49,11 +51,11 @@ FMU_NAME = "ddmr_plant.fmu"
 _ZIP_DATE = (2024, 1, 1, 0, 0, 0)  # fixed, so the same sources give the same FMU bytes
 
 
-class FMUBuildError(RuntimeError):
+class FMUBuildError(ddmr_build.BuildError):
     """The C sources could not be turned into an FMU (compiler error, bad config.h): a bug, with its traceback."""
 
 
-class CompilerNotFoundError(UserError, FMUBuildError):
+class CompilerNotFoundError(ddmr_build.CompilerNotFoundError, FMUBuildError):
     """There is no C compiler to build the FMU with (``cc``, or $CC): the user's machine to fix, exit 2."""
 
 
@@ -100,12 +102,6 @@ def fmu_sha256(path: Path | str) -> str:
         for chunk in iter(lambda: f.read(1 << 16), b""):
             h.update(chunk)
     return h.hexdigest()
-
-
-def default_cache_root() -> Path:
-    """``$DDMR_HIL_CACHE`` if set, else ``~/.cache/ddmr-hil``; FMUs go in its fmu/."""
-    env = os.environ.get("DDMR_HIL_CACHE")
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "ddmr-hil"
 
 
 def sources_sha256(source_dir: Path | None = None) -> str:
@@ -375,19 +371,15 @@ def _compile(tree: Path, fmi_version: int, model_identifier: str) -> Path:
     out_dir = tree / "binaries" / _binary_dir(fmi_version)
     out_dir.mkdir(parents=True)
     binary = out_dir / (model_identifier + fmpy.sharedLibraryExtension)
-    cc = os.environ.get("CC", "cc")
-    command = [cc, *CFLAGS, "-I", str(sources),
-               *[str(sources / f) for f in _source_file_names(fmi_version)],
-               "-o", str(binary), *LIBS]
-    try:
-        result = subprocess.run(command, capture_output=True, text=True)
-    except FileNotFoundError as e:
-        raise CompilerNotFoundError(f"C compiler {cc!r} not found (install gcc, or set $CC to one): {e}",
-                                    key="$CC", value=cc) from None
-    if result.returncode != 0:
-        raise FMUBuildError(f"compiling the FMI {fmi_version} binary failed:\n"
-                            f"{' '.join(command)}\n{result.stderr}")
+    ddmr_build.run_compiler([*CFLAGS, "-I", str(sources), *[str(sources / f) for f in _source_file_names(fmi_version)],
+                             "-o", str(binary), *LIBS], what=f"compiling the FMI {fmi_version} binary",
+                            failed=FMUBuildError, not_found=CompilerNotFoundError)
     return binary
+
+
+def cache_key(source_dir: Path | None = None) -> str:
+    """The build's folder name in the cache: the sources' SHA-256 and the compiler's identity."""
+    return ddmr_build.build_key(sources_sha256(source_dir))
 
 
 def _zip_tree(tree: Path, fmu: Path) -> None:
@@ -404,16 +396,9 @@ def _ensure_built(fmi_version: int, *, compiled: bool, source_dir: Path | None,
     if fmi_version not in GLUE_SOURCES:
         raise ValueError(f"fmi_version = {fmi_version!r}: must be 2 or 3")
     source_dir = Path(source_dir or SOURCE_DIR)
-    root = Path(cache_root) if cache_root else default_cache_root()
-    sha = sources_sha256(source_dir)
     kind = f"fmi{fmi_version}" if compiled else f"fmi{fmi_version}-source"
-    final = root / "fmu" / sha / kind
-    if (final / FMU_NAME).is_file():
-        return final
 
-    final.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{kind}-{uuid.uuid4().hex[:8]}-", dir=final.parent))
-    try:
+    def build_into(work: Path) -> None:
         unpacked = work / "unpacked"
         _write_tree(unpacked, fmi_version, source_dir)
         if compiled:
@@ -421,15 +406,9 @@ def _ensure_built(fmi_version: int, *, compiled: bool, source_dir: Path | None,
         _zip_tree(unpacked, work / FMU_NAME)
         if not compiled:
             shutil.rmtree(unpacked)
-        try:
-            os.rename(work, final)  # atomic; fails if another process got there first
-        except OSError:
-            if not (final / FMU_NAME).is_file():
-                raise
-    finally:
-        if work.exists():
-            shutil.rmtree(work, ignore_errors=True)
-    return final
+
+    return ddmr_build.cached_build("fmu", cache_key(source_dir), build_into, sub=kind, cache_root=cache_root,
+                                   ready=lambda f: (f / FMU_NAME).is_file(), failed=FMUBuildError)
 
 
 def compile_seconds(fmi_version: int = 2) -> float:

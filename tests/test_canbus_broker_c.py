@@ -89,7 +89,9 @@ def _counting_cc(tmp_path: Path) -> tuple[str, Path]:
     """A real compiler behind a wrapper that counts its runs (a line per run in the log)."""
     log = tmp_path / "cc.log"
     wrapper = tmp_path / "counting-cc"
-    wrapper.write_text(f'#!/bin/sh\necho run >> "{log}"\nexec {shutil.which("gcc") or shutil.which("cc")} "$@"\n')
+    # a "--version" query (the build key's compiler identity) is not a compile
+    wrapper.write_text(f'#!/bin/sh\n[ "$1" = --version ] || echo run >> "{log}"\n'
+                       f'exec {shutil.which("gcc") or shutil.which("cc")} "$@"\n')
     wrapper.chmod(0o755)
     return str(wrapper), log
 
@@ -134,7 +136,7 @@ def test_concurrent_builds_end_with_one_complete_executable(tmp_path):
     exe = paths.pop()
     usage = subprocess.run([exe], capture_output=True, text=True, timeout=10)  # it runs: a complete binary
     assert usage.returncode == 2 and "usage" in usage.stderr
-    assert [p.name for p in Path(exe).parent.iterdir()] == [broker_build.BROKER_EXE_NAME]
+    assert [p.name for p in Path(exe).parent.iterdir() if p.name != ".last-used"] == [broker_build.BROKER_EXE_NAME]
 
 
 @needs_cc

@@ -30,7 +30,7 @@ def test_compiled_fmu_is_cached_and_reused(tmp_path, monkeypatch):
     monkeypatch.setattr(build, "_compile", no_compile)
     again = build.compiled_fmu(2, cache_root=tmp_path)
     assert again == first and again.stat().st_mtime_ns == mtime
-    assert first.parent.parent.name == build.sources_sha256()
+    assert first.parent.parent.name == build.cache_key()
     assert first.parent.parent.parent == tmp_path / "fmu"
 
 
@@ -95,7 +95,7 @@ def test_two_processes_building_at_once_both_get_a_valid_fmu(tmp_path):
     fmu = Path(paths.pop())
     assert validate_fmu(str(fmu)) == []
     # no temporary build directories left behind
-    assert [p.name for p in fmu.parent.parent.iterdir()] == ["fmi3"]
+    assert [p.name for p in fmu.parent.parent.iterdir() if p.name != ".last-used"] == ["fmi3"]
 
 
 @pytest.mark.parametrize("fmi_version", [2, 3])

@@ -2,15 +2,14 @@
 
     python -m hil.canbus.broker_build      # pre-build; prints which broker nodes will start
 
-:func:`build_broker` compiles ``broker.c`` with the system C compiler ($CC,
-else ``cc``, else ``gcc``; ``-O2`` with warnings on) into
-``$DDMR_HIL_CACHE/canbus-broker/<sha>/ddmr-canbus-broker`` (default cache root
-``~/.cache/ddmr-hil``, as the FMU build's), where sha covers the C source, the
-wire constants, the compiler command, the flags and this file, so any change
-rebuilds and an unchanged source never does. Each builder compiles to a file of
-its own and renames it into place (atomic), so two processes building at once
-both end with a complete executable. Without a C compiler it returns None and
-the nodes start the Python broker (``broker.py``).
+:func:`build_broker` compiles ``broker.c`` with ddmr_build, the project's one
+compile-and-cache builder (its rules: the compiler is $CC, else ``cc``, else
+``gcc``; the cache ``$DDMR_HIL_CACHE``, default ``~/.cache/ddmr-hil``; atomic
+builds; old builds cleaned), into ``<cache>/canbus-broker/<key>/ddmr-canbus-broker``,
+where the key covers the C source, the wire constants, the flags, this file and
+the compiler's identity and version, so any change rebuilds and an unchanged
+source never does. Without a C compiler it returns None and the nodes start the
+Python broker (``broker.py``).
 
 The wire constants are broker.py's, passed as -D defines: broker.py is their one
 source of truth. broker.c packs the struct layouts by hand, so the build stops
@@ -22,17 +21,14 @@ broker.c was written for.
 """
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
-import shlex
-import shutil
-import subprocess
 import sys
-import uuid
 from pathlib import Path
 from typing import NamedTuple, Optional
 
+import ddmr_build
+from ddmr_build import default_cache_root, find_compiler
 from hil.canbus import broker as _wire
 
 __all__ = [
@@ -54,7 +50,7 @@ _LAYOUTS = {"FRAME": "<dHBBI64s", "STAMP": "<dH", "HELLO": "<8sHB", "WELCOME": "
             "PEER": "<8sHI32s"}
 
 
-class BrokerBuildError(RuntimeError):
+class BrokerBuildError(ddmr_build.BuildError):
     """broker.c could not be built: compiler error, unwritable cache, or broker.py's layout changed."""
 
 
@@ -62,26 +58,6 @@ class BrokerChoice(NamedTuple):
     kind: str  # "c" or "python"
     argv: list[str]  # the command that starts a broker for a channel: argv + [channel path]
     why: str  # why this one (for logs and for ``python -m hil.canbus.broker_build``)
-
-
-def default_cache_root() -> Path:
-    """``$DDMR_HIL_CACHE`` if set, else ``~/.cache/ddmr-hil`` (the same root as plant_fmu.build's).
-
-    A copy of plant_fmu.build.default_cache_root: importing plant_fmu imports the Plant (and
-    fmpy's ctypes glue) into every bus node; a test checks that the two agree."""
-    env = os.environ.get("DDMR_HIL_CACHE")
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "ddmr-hil"
-
-
-def find_compiler() -> Optional[list[str]]:
-    """The C compiler command: $CC (may carry arguments, e.g. "ccache gcc"), else cc, else gcc; None if none."""
-    env = os.environ.get("CC", "").strip()
-    candidates = [shlex.split(env)] if env else [["cc"], ["gcc"]]
-    for argv in candidates:
-        exe = shutil.which(argv[0])
-        if exe:
-            return [exe, *argv[1:]]
-    return None
 
 
 def wire_defines() -> list[str]:
@@ -117,20 +93,13 @@ def wire_defines() -> list[str]:
     ]
 
 
-def _build_key(source_text: bytes, command: list[str]) -> str:
-    h = hashlib.sha256()
-    h.update(source_text + b"\0")
-    h.update("\0".join(command).encode() + b"\0")
-    h.update(Path(__file__).read_bytes())
-    return h.hexdigest()[:24]
-
-
 def build_broker(source: Optional[Path] = None, *, cache_root: Optional[Path] = None) -> Optional[Path]:
     """The C broker's executable, compiled from ``source`` (default broker.c) on first use.
 
     Returns None when there is no C compiler; raises :class:`BrokerBuildError` when there is
-    one and the build fails. An existing build of the same source, constants and command is
-    returned as it is (no compiler run)."""
+    one and the build fails. An existing build of the same source, constants, flags and
+    compiler is returned as it is (no compiler run). Built by ddmr_build (the project's one
+    compile-and-cache builder) into ``<cache>/canbus-broker/<key>/``."""
     source = Path(source) if source is not None else BROKER_SOURCE
     cc = find_compiler()
     if cc is None:
@@ -140,34 +109,20 @@ def build_broker(source: Optional[Path] = None, *, cache_root: Optional[Path] = 
     except OSError as e:
         raise BrokerBuildError(f"cannot read the C broker's source {source}: {e.strerror}") from None
     flags = [*CFLAGS, *wire_defines()]
-    out_dir = Path(cache_root or default_cache_root()) / "canbus-broker" / _build_key(text, [*cc, *flags])
-    exe = out_dir / BROKER_EXE_NAME
-    if os.access(exe, os.X_OK):
-        return exe
-    tmp = out_dir / f".{BROKER_EXE_NAME}.{os.getpid()}.{uuid.uuid4().hex}.tmp"
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
+    key = ddmr_build.build_key(text, flags, Path(__file__).read_bytes(), cc=cc)
+
+    def compile_into(folder: Path) -> None:
         # The source goes to the compiler on stdin: what is compiled is exactly what was hashed.
-        cmd = [*cc, *flags, "-x", "c", "-o", str(tmp), "-"]
-        proc = subprocess.run(cmd, input=text, capture_output=True, timeout=300)
-        if proc.returncode != 0:
-            raise BrokerBuildError(
-                f"the C broker {source} did not compile ({shlex.join(cmd)}): "
-                + proc.stderr.decode(errors="replace").strip()
-            )
-        if proc.stderr.strip():
-            log.warning("C broker %s compiled with warnings: %s", source, proc.stderr.decode(errors="replace").strip())
-        os.replace(tmp, exe)  # atomic: a concurrent builder's identical file may be replaced, never torn
-    except OSError as e:
-        raise BrokerBuildError(f"cannot build the C broker into {out_dir}: {e}") from None
-    except subprocess.TimeoutExpired:
-        raise BrokerBuildError(f"the C compiler {cc[0]} did not finish building {source} within 300 s") from None
-    finally:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-    return exe
+        warnings = ddmr_build.run_compiler([*flags, "-x", "c", "-o", str(folder / BROKER_EXE_NAME), "-"],
+                                           what=f"compiling the C broker {source}", cc=cc, input=text,
+                                           failed=BrokerBuildError)
+        if warnings:
+            log.warning("C broker %s compiled with warnings: %s", source, warnings)
+
+    folder = ddmr_build.cached_build("canbus-broker", key, compile_into, cache_root=cache_root,
+                                     ready=lambda f: os.access(f / BROKER_EXE_NAME, os.X_OK),
+                                     failed=BrokerBuildError)
+    return folder / BROKER_EXE_NAME
 
 
 def resolve_broker(choice: Optional[str] = None) -> BrokerChoice:
