@@ -93,15 +93,28 @@ def _minmax(t: np.ndarray, y: np.ndarray, max_points: int = MAX_PLOT_POINTS) -> 
 
 
 def _png(fig) -> str:
+    # every figure here is one column of axes; a figure title needs room above the first one
+    _fixed_margins(fig, len(fig.axes), top=0.7 if fig.get_suptitle() else 0.4)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
 
+def _fixed_margins(fig, rows: int, *, left: float = 0.85, right: float = 0.2, top: float = 0.4,
+                   bottom: float = 0.5, gap: float = 0.75) -> None:
+    """Margins in inches, set once: matplotlib's constrained layout measures every text
+    again at each draw and costs about half the report's plotting time (the report is
+    part of `ddmr-hil run`'s exit)."""
+    w, h = fig.get_size_inches()
+    axes_h = (h - top - bottom - gap * (rows - 1)) / rows
+    fig.subplots_adjust(left=left / w, right=1 - right / w, top=1 - top / h, bottom=bottom / h,
+                        hspace=gap / axes_h)
+
+
 def _new_figure(rows: int, height: float = 2.6):
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(9.5, 0.6 + height * rows), layout="constrained")
+    fig = Figure(figsize=(9.5, 0.6 + height * rows))
     axes = [fig.add_subplot(rows, 1, i + 1) for i in range(rows)]
     return fig, axes
 
@@ -142,7 +155,7 @@ class _RunData:
 def _plot_xy(data: list[_RunData]) -> str:
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(6.5, 6.0), layout="constrained")
+    fig = Figure(figsize=(6.5, 6.0))
     ax = fig.add_subplot(1, 1, 1)
     drawn: list[tuple[np.ndarray, np.ndarray]] = []
     for i, d in enumerate(data):
