@@ -290,14 +290,15 @@ def soe_fit(alpha: float, window: int = SOE_WINDOW, horizon: int = SOE_HORIZON,
     relative error of the fitted weights on a denser grid (every j up to
     40 n0, 10000 log-spaced j up to J_max), or inf if beyond J_max (to 1e5
     J_max) a fitted weight exceeds SOE_BEYOND = 10 times the true one. Cached per (alpha, n0, J_max,
-    per_decade); ~0.1 s the first time (more on a loaded machine: the
-    lstsq runs on the multithreaded BLAS; the per-step sums never do).
+    per_decade); ~20 ms the first time (the lstsq on one BLAS thread), plus
+    scipy's import.
     """
     key = (float(alpha), int(window), int(horizon), int(per_decade))
     hit = _SOE_CACHE.get(key)
     if hit is not None:
         return hit
     from scipy import linalg
+    from threadpoolctl import threadpool_limits
 
     r = np.exp(-_soe_rates(window, horizon, per_decade))
     # the rates the recursion really runs with: r is rounded (1 - 3e-9 carries a relative error
@@ -307,7 +308,11 @@ def soe_fit(alpha: float, window: int = SOE_WINDOW, horizon: int = SOE_HORIZON,
     wf = gl_weight(alpha, jf)
     A = np.exp(-np.outer(jf - window, s)) / wf[:, None]
     norms = np.sqrt((A * A).sum(axis=0))
-    c, *_ = linalg.lstsq(A / norms, np.ones(jf.size), cond=1e-15, lapack_driver="gelsd")
+    # one BLAS thread: a problem this small (~2000 x 44) costs ~15 ms on one thread and 0.1-0.7 s
+    # with the BLAS's threads spinning on a busy machine (the fit runs at every controller's
+    # start-up); and the coefficients then do not depend on the machine's core count
+    with threadpool_limits(limits=1, user_api="blas"):
+        c, *_ = linalg.lstsq(A / norms, np.ones(jf.size), cond=1e-15, lapack_driver="gelsd")
     c = c / norms
     approx = np.exp(-np.outer(jc - window, s)) @ c
     err = float(np.max(np.abs(approx / gl_weight(alpha, jc) - 1.0)))
