@@ -1,0 +1,87 @@
+"""Real time at 1 kHz: missed deadlines and step lateness of a real-time run, against the goal.
+
+`ddmr-hil run` of scenarios/circle.toml with control_period = 1 ms, ``--mode
+realtime``, the controller as its own process on the default bus, MAVLink pose
+link and recording on (and the report, which writes metrics.json), for DDMR_BENCH_REALTIME_S seconds of sim
+time (default 60). Figures, from the run's metrics.json `realtime` (hil/pacing.py):
+missed deadlines (steps that began a whole period late or more), the 50th, 99th
+and 99.9th percentiles and the largest step lateness, and the goal of the
+step-path issue: zero missed deadlines and a 99.9th percentile below 20 % of
+the period (200 us), on a quiet machine. The machine's load while it runs is
+reported with it (/proc/loadavg at the start and the end), since on a shared
+machine the figure says as much about the neighbours as about the stack.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+import tomli_w
+
+from bench._common import ROOT
+
+DURATION_S = float(os.environ.get("DDMR_BENCH_REALTIME_S", "60"))
+PERIOD_S = 0.001
+GOAL_P999_FRACTION = 0.2  # of the period
+
+
+def _loadavg() -> float:
+    try:
+        return float(Path("/proc/loadavg").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return -1.0
+
+
+def realtime_run(duration_s: float, period_s: float = PERIOD_S) -> dict:
+    tmp = Path(tempfile.mkdtemp(prefix="bench_realtime_"))
+    data = tomllib.loads((ROOT / "scenarios" / "circle.toml").read_text())
+    data["run"].update(control_period=period_s, duration=duration_s, mode="realtime")
+    scenario = tmp / "circle_1khz.toml"
+    scenario.write_text(tomli_w.dumps(data))
+    out = tmp / "run"
+    load0, t0 = _loadavg(), time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "hil.cli", "run", str(scenario), "--mode", "realtime",
+                           "--out", str(out)], cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
+                          stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                          timeout=duration_s * 4 + 300)
+    wall = time.monotonic() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"real-time run exited {proc.returncode}: {proc.stderr[-500:]}")
+    metrics = json.loads((out / "metrics.json").read_text())
+    rt = next(iter(metrics["runs"].values()))["realtime"] or {}
+    return {"duration_s": duration_s, "period_s": period_s, "wall_s": wall, "realtime": rt,
+            "loadavg_start": load0, "loadavg_end": _loadavg()}
+
+
+def run() -> list[dict]:
+    r = realtime_run(DURATION_S)
+    rt, period = r["realtime"], r["period_s"]
+    what = (f"real-time circle at {1 / period:g} Hz, {r['duration_s']:g} s of sim time, full stack (controller "
+            f"process, default bus, MAVLink, recording), load average {r['loadavg_start']:.2f} -> "
+            f"{r['loadavg_end']:.2f}")
+    missed = rt.get("missed_deadlines", -1)
+    p999 = rt.get("lateness_p999_s")
+    met = missed == 0 and p999 is not None and p999 < GOAL_P999_FRACTION * period
+    figs = [{"name": "realtime.1khz.missed_deadlines", "value": missed, "unit": "steps",
+             "what": f"{what}: steps that began a whole period late or more (of {rt.get('steps', 0)})"}]
+    for key in ("p50", "p99", "p999", "max"):
+        v = rt.get(f"lateness_{key}_s")
+        figs.append({"name": f"realtime.1khz.lateness_{key}_us", "value": 1e6 * v if v is not None else -1.0,
+                     "unit": "us", "what": f"{what}: step lateness, {key}"})
+    figs.append({"name": "realtime.goal.1khz", "value": 1.0 if met else 0.0, "unit": "met",
+                 "what": f"goal: zero missed deadlines and p99.9 lateness < {GOAL_P999_FRACTION:.0%} of the period "
+                         f"({GOAL_P999_FRACTION * period * 1e6:.0f} us) at 1 kHz: "
+                         + ("MET" if met else f"NOT MET ({missed} missed, p99.9 "
+                            f"{1e6 * p999 if p999 is not None else float('nan'):.0f} us)")})
+    return figs
+
+
+if __name__ == "__main__":
+    for f in run():
+        print(f"{f['name']:34s} {f['value']:>12.4g} {f['unit']:8s} {f['what']}")
