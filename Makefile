@@ -21,6 +21,9 @@ $(STAMP): pyproject.toml
 	  $(PY) -m pip install --quiet defusedxml pyserial pynmeagps
 	# the CAN bus broker in C (cached; nodes fall back to the Python broker without a compiler)
 	$(PY) -m hil.canbus.broker_build
+	# the compiled hot paths (cached; the pure-Python paths run without a compiler or with DDMR_HIL_NATIVE=off)
+	$(PY) -m hil.wire_native
+	$(PY) -m plant_fmu.fmi_native
 	touch $(STAMP)
 
 # the main job: the seed paper's five studies over the full stack, judged, with a report
