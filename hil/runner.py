@@ -207,6 +207,9 @@ def probe_points(in_process: bool) -> list[tuple[Any, str, str, dict[str, bool]]
 
 def _instance_points(sim: SimSide, transport: Any) -> list[tuple[Any, str, str, dict[str, bool]]]:
     """The parts that exist once the run is up: the FMU's doStep, the bus, the pose sender."""
+    # the compiled plant step calls doStep inside C, where no probe reaches: a probed run steps
+    # through ctypes (the same FMU functions on the same doubles) to time the doStep apart
+    sim.plant.use_ctypes_step()
     pts: list[tuple[Any, str, str, dict[str, bool]]] = [(sim.plant, "_do_step", "fmu_dostep", {})]
     if isinstance(transport, ProcessTransport):
         cpu = {"cpu": True}

@@ -211,6 +211,12 @@ class Plant:
                            [BY_NAME[n].vr for n in INPUTS], [BY_NAME[n].vr for n in OUTPUTS], PlantOutputs,
                            _OUTPUT_FIELDS)
 
+    def use_ctypes_step(self) -> None:
+        """Step through the ctypes calls from now on (a profiler wrapping _do_step needs them)."""
+        if self._native is not None:
+            self._native.close()
+            self._native = None
+
     @property
     def step_path(self) -> str:
         """"native" (one C call a step) or "ctypes"."""
