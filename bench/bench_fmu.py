@@ -1,8 +1,10 @@
 """Cost of stepping the plant FMU from Python, and of building it.
 
 Figures (one run, one machine; compare ratios):
-- fmu.step_us.h10ms / .h1ms: one Plant.step (setReal + doStep + getReal and
-  the PlantOutputs), baseline: doStep alone at the same h.
+- fmu.step_us.h10ms / .h1ms: one Plant.step through ctypes (setReal + doStep +
+  getReal and the PlantOutputs), baseline: doStep alone at the same h.
+- fmu.native_step_us.h10ms / .h1ms: the same step as one C call (plant_fmu/fmi_native.py),
+  baseline: the ctypes Plant.step (absent without a C compiler or with DDMR_HIL_NATIVE=off).
 - fmu.dostep_us.h10ms / .h1ms: fmi2DoStep alone through ctypes (10 and 1
   internal RK4 sub-steps of 1 ms).
 - fmu.fmpy_step_us.h10ms: the same three calls through fmpy's FMU2Slave
@@ -30,7 +32,7 @@ def _mean_us(fn, n: int) -> float:
 
 def _step_figures(h: float, label: str) -> list[dict]:
     figures = []
-    with Plant({"h_max": 1e-3}) as plant:
+    with Plant({"h_max": 1e-3}, native=False) as plant:
         step = plant.step
         full = _mean_us(lambda: step(h, 0.5, 0.6, 0.0, 0.0, 0.0, 0.0), N_STEPS)
 
@@ -48,11 +50,22 @@ def _step_figures(h: float, label: str) -> list[dict]:
                     "baseline": f"fmu.dostep_us.{label}"})
     figures.append({"name": f"fmu.dostep_us.{label}", "value": alone, "unit": "us",
                     "what": f"fmi2DoStep alone at h = {h * 1e3:g} ms, mean of {N_STEPS}"})
+    try:
+        native = Plant({"h_max": 1e-3}, native=True)
+    except Exception:  # noqa: BLE001 - no compiler or DDMR_HIL_NATIVE=off: the ctypes figures only
+        return figures
+    with native as plant:
+        step = plant.step
+        value = _mean_us(lambda: step(h, 0.5, 0.6, 0.0, 0.0, 0.0, 0.0), N_STEPS)
+    figures.append({"name": f"fmu.native_step_us.{label}", "value": value, "unit": "us",
+                    "what": f"Plant.step as one C call (setReal + doStep + getReal, PlantOutputs made in C) "
+                            f"at h = {h * 1e3:g} ms, mean of {N_STEPS}",
+                    "baseline": f"fmu.step_us.{label}"})
     return figures
 
 
 def _fmpy_wrapper_figure(h: float) -> dict:
-    with Plant() as plant:
+    with Plant(native=False) as plant:
         fmu = plant._fmu
         u_vr = list(plant._u_vr)
         y_vr = list(plant._y_vr)

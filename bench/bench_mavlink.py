@@ -71,6 +71,30 @@ def _cross_process(n: int = 3000) -> list[dict]:
     ]
 
 
+def _native_figures() -> list[dict]:
+    """pack_pose/unpack_pose per call: the struct path (Python) and the compiled one (baseline: Python)."""
+    from hil.mavlink.pose_link import ODOMETRY_WIRE, odometry_wire, pack_pose, unpack_pose
+
+    try:
+        native = odometry_wire(native=True)
+    except Exception:  # noqa: BLE001 - no compiler or DDMR_HIL_NATIVE=off: Python only
+        native = None
+    figs = []
+    buf = pack_pose(1, 1, 197, *_pose_args(7))
+    for label, wire in (("python", ODOMETRY_WIRE), ("native", native)):
+        if wire is None or (label == "native" and wire is ODOMETRY_WIRE):
+            continue
+        pack_us = _per_call_us(lambda k: pack_pose(k & 0xFF, 1, 197, *_pose_args(k), wire))
+        unpack_us = _per_call_us(lambda k: unpack_pose(buf, wire))
+        base = {"baseline": "mavlink.pose.pack.python"} if label == "native" else {}
+        figs.append(dict(name=f"mavlink.pose.pack.{label}", value=pack_us, unit="us",
+                         what=f"pack_pose: one pose to its ODOMETRY frame, {label} path", **base))
+        base = {"baseline": "mavlink.pose.unpack.python"} if label == "native" else {}
+        figs.append(dict(name=f"mavlink.pose.unpack.{label}", value=unpack_us, unit="us",
+                         what=f"unpack_pose: one ODOMETRY frame to its pose, {label} path", **base))
+    return figs
+
+
 def run() -> list[dict]:
     figs: list[dict] = []
 
@@ -78,6 +102,8 @@ def run() -> list[dict]:
     encode_us = _per_call_us(lambda k: encode_pose(mav, *_pose_args(k)))
     figs.append(dict(name="mavlink.pose.encode", value=encode_us, unit="us",
                      what="encode_pose: build + pack one ODOMETRY, no socket"))
+
+    figs += _native_figures()
 
     frames = [encode_pose(mav, *_pose_args(k)) for k in range(N)]
     parser = mavlink2.MAVLink(None, 255, 0)
