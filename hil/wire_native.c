@@ -267,13 +267,15 @@ static int layout_raw(FrameLayout *self, PyObject *data, uint64_t *raw, int *crc
 static PyObject *value_of(const Signal *s, uint64_t raw)
 {
     int64_t r = (int64_t)((raw >> s->shift) & s->mask);
+    if (s->is_crc)  /* the CRC byte as it is, as the generated decode gives it */
+        return PyLong_FromLongLong(r);
     if (s->is_signed) {
         int64_t sign = (int64_t)1 << (s->length - 1);
         r = (r ^ sign) - sign;
     }
-    if (s->linear == 2 && !s->is_crc)  /* cantools' LinearIntegerConversion: ints stay ints */
+    if (s->linear == 2)  /* cantools' LinearIntegerConversion: ints stay ints */
         return PyLong_FromLongLong(r * (int64_t)s->scale + (int64_t)s->offset);
-    if (s->linear && !s->is_crc)
+    if (s->linear)
         return PyFloat_FromDouble((double)r * s->scale + s->offset);
     return PyLong_FromLongLong(r);
 }

@@ -39,6 +39,9 @@ def module(*, build: bool = False) -> ModuleType | None:
     mode = ddmr_build.native_mode()
     if mode in _cache and not (build and _cache[mode] is None):
         return _cache[mode]
+    if mode == "auto" and not SOURCE.is_file():  # an install without the C source: the Python path
+        _cache[mode] = None
+        return None
     mod = ddmr_build.native_module(MODULE, [SOURCE], build=build)
     _cache[mode] = mod
     return mod

@@ -31,6 +31,9 @@ def module(*, build: bool = False) -> ModuleType | None:
     mode = ddmr_build.native_mode()
     if mode in _cache and not (build and _cache[mode] is None):
         return _cache[mode]
+    if mode == "auto" and not SOURCE.is_file():  # an install without the C source: the Python path
+        _cache[mode] = None
+        return None
     mod = _cache[mode] = ddmr_build.native_module(MODULE, [SOURCE], build=build)
     return mod
 
