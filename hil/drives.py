@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from hil.frames import Decoded, answered_step
+from hil.frames import STEP_MODULO, Decoded, answered_step
 
 
 @dataclass
@@ -41,7 +41,7 @@ class DriveStatus:
 
 
 class VirtualDrives:
-    def __init__(self, *, timeout: float, tau_max: float, period: float, step_modulo: int = 4096):
+    def __init__(self, *, timeout: float, tau_max: float, period: float, step_modulo: int = STEP_MODULO):
         self.timeout = timeout
         self.tau_max = tau_max
         self.period = period

@@ -28,10 +28,115 @@ from typing import Any, Callable
 import can
 import cantools
 
-DBC_PATH = Path(__file__).with_name("ddmr.dbc")
-SYNC_ID, TORQUE_ID, FEEDBACK_ID = 0x080, 0x110, 0x120
-COUNTER_MODULO = 16  # WheelFeedback's rolling counter
+from ddmr_errors import FileKeyError
 
+DBC_PATH = Path(__file__).with_name("ddmr.dbc")
+# The frames the code names; their ids, the counters' moduli and the CRC's byte are read
+# from the DBC below (wire_constants), so an edit of the DBC is an edit of the code.
+SYNC_NAME, TORQUE_NAME, FEEDBACK_NAME = "Sync", "TorqueCommand", "WheelFeedback"
+
+
+_DATABASES: dict[tuple[str, int, int], Any] = {}
+
+
+def load_dbc(dbc_path: Path = DBC_PATH):
+    """The cantools database of a DBC file, loaded once per process (per file version)."""
+    st = os.stat(dbc_path)
+    key = (str(dbc_path), st.st_mtime_ns, st.st_size)
+    db = _DATABASES.get(key)
+    if db is None:
+        db = _DATABASES[key] = cantools.database.load_file(str(dbc_path))
+    return db
+
+
+# --------------------------------------------------------------------------
+# cycle times and E2E layout, from the DBC's attributes
+#
+# GenMsgCycleTime (BO_, INT, ms): the nominal period of the frame (the de-facto
+# standard attribute of Vector's tools; cantools reads it as Message.cycle_time).
+# E2EProfile (BO_, STRING): "P01" for AUTOSAR E2E profile 1 style protection;
+# E2ECounterSignal and E2ECRCSignal (BO_, STRING): the names of the frame's
+# rolling-counter and CRC signals. The CRC covers the frame id (2 bytes LE) and
+# every data byte before the CRC's byte.
+
+
+@dataclass(frozen=True)
+class E2ELayout:
+    profile: str
+    counter: str  # signal name
+    crc: str  # signal name
+    counter_modulo: int  # 2 ** the counter's length
+    crc_byte: int  # the byte the CRC is in
+
+
+def dbc_timing_and_e2e(db, dbc_path: Path = DBC_PATH) -> tuple[dict[int, float], dict[int, E2ELayout]]:
+    """Frame id -> cycle time (s) and frame id -> E2E layout, from the DBC's attributes.
+
+    Refuses a layout this codec cannot honour (a CRC not a whole byte, or not the frame's
+    last byte), so a DBC edit fails loudly here instead of mis-coding.
+    """
+    cycle_times, e2e = {}, {}
+    for m in db.messages:
+        attrs = {k: a.value for k, a in (m.dbc.attributes.items() if m.dbc else ())}
+        if m.cycle_time:
+            cycle_times[m.frame_id] = m.cycle_time / 1000
+        profile = attrs.get("E2EProfile") or ""
+        if not profile:
+            continue
+        counter, crc = m.get_signal_by_name(attrs["E2ECounterSignal"]), m.get_signal_by_name(attrs["E2ECRCSignal"])
+        layout = E2ELayout(profile, counter.name, crc.name, 1 << counter.length, crc.start // 8)
+        # any counter length codes: its modulus is the layout's (COUNTER_MODULO, STEP_MODULO)
+        if profile != "P01" or crc.length != 8 or crc.start % 8 or layout.crc_byte != m.length - 1:
+            raise ValueError(f"{Path(dbc_path).name}: {m.name}: E2E layout {layout} is not what hil/frames.py "
+                             f"codes (profile P01, an 8-bit CRC in the last byte)")
+        e2e[m.frame_id] = layout
+    return cycle_times, e2e
+
+
+class DBCError(FileKeyError):
+    """The DBC lacks what the code takes from it (a frame by name, its E2E attributes)."""
+
+    unnamed = DBC_PATH.name
+
+
+@dataclass(frozen=True)
+class WireConstants:
+    """What the code takes from the DBC by name, read once at import (module names below)."""
+
+    sync_id: int
+    torque_id: int
+    feedback_id: int
+    counter_modulo: int  # WheelFeedback's rolling counter wraps at this: 2 ** its length
+    step_modulo: int  # TorqueCommand's step echo (its E2E counter) wraps at this
+    crc_byte: int  # the byte every E2E frame carries its CRC in; the CRC covers the bytes before it
+
+
+def wire_constants(dbc_path: Path = DBC_PATH) -> WireConstants:
+    """The frame ids by name, the counters' moduli and the CRC's byte, from the DBC's
+    messages and E2E attributes (see dbc_timing_and_e2e), so the DBC is their one source."""
+    db = load_dbc(dbc_path)
+    by_name = {m.name: m for m in db.messages}
+    for name in (SYNC_NAME, TORQUE_NAME, FEEDBACK_NAME):
+        if name not in by_name:
+            raise DBCError(dbc_path, "BO_", name, f"no such message; it has {', '.join(sorted(by_name)) or 'none'}")
+    _, e2e = dbc_timing_and_e2e(db, dbc_path)
+    for name in (TORQUE_NAME, FEEDBACK_NAME):
+        if by_name[name].frame_id not in e2e:
+            raise DBCError(dbc_path, f"{name}.E2EProfile", "", "the frame needs E2E protection (P01)")
+    torque, feedback = e2e[by_name[TORQUE_NAME].frame_id], e2e[by_name[FEEDBACK_NAME].frame_id]
+    if torque.crc_byte != feedback.crc_byte:  # crc8 knows one CRC position
+        raise DBCError(dbc_path, f"{TORQUE_NAME}.{torque.crc}", f"byte {torque.crc_byte}",
+                       f"the CRC must be in the same byte as {FEEDBACK_NAME}'s (byte {feedback.crc_byte})")
+    return WireConstants(by_name[SYNC_NAME].frame_id, by_name[TORQUE_NAME].frame_id,
+                         by_name[FEEDBACK_NAME].frame_id, feedback.counter_modulo, torque.counter_modulo,
+                         feedback.crc_byte)
+
+
+_WIRE = wire_constants()
+SYNC_ID, TORQUE_ID, FEEDBACK_ID = _WIRE.sync_id, _WIRE.torque_id, _WIRE.feedback_id  # 0x080, 0x110, 0x120
+COUNTER_MODULO = _WIRE.counter_modulo  # 16: WheelFeedback's 4-bit rolling counter
+STEP_MODULO = _WIRE.step_modulo  # 4096: TorqueCommand's 12-bit step echo
+CRC_BYTE = _WIRE.crc_byte  # 7: the last byte of the 8-byte frames
 
 
 def _crc8_table(poly: int = 0x1D) -> tuple[int, ...]:
@@ -50,10 +155,10 @@ _CRC8_TABLE = _crc8_table()
 
 
 def crc8(frame_id: int, data: bytes) -> int:
-    """CRC-8/SAE-J1850 over the data id and the first 7 data bytes (E2E profile 1 style)."""
+    """CRC-8/SAE-J1850 over the data id and the data bytes before the CRC's (E2E profile 1 style)."""
     c = 0xFF
     table = _CRC8_TABLE
-    for b in (frame_id & 0xFF, frame_id >> 8, *data[:7]):
+    for b in (frame_id & 0xFF, frame_id >> 8, *data[:CRC_BYTE]):
         c = table[c ^ b]
     return c ^ 0xFF
 
@@ -238,19 +343,6 @@ class _CantoolsCodec:
                 crc8(self.msg.frame_id, data) == data[7] if self.with_crc else True)
 
 
-_DATABASES: dict[tuple[str, int, int], Any] = {}
-
-
-def load_dbc(dbc_path: Path = DBC_PATH):
-    """The cantools database of a DBC file, loaded once per process (per file version)."""
-    st = os.stat(dbc_path)
-    key = (str(dbc_path), st.st_mtime_ns, st.st_size)
-    db = _DATABASES.get(key)
-    if db is None:
-        db = _DATABASES[key] = cantools.database.load_file(str(dbc_path))
-    return db
-
-
 class FrameCodec:
     """Encode and decode the robot's frames by name, from the DBC.
 
@@ -346,51 +438,3 @@ def counter_delta(previous: int | None, counter: int) -> int:
     if previous is None:
         return 1
     return (counter - previous) % COUNTER_MODULO
-
-
-# --------------------------------------------------------------------------
-# cycle times and E2E layout, from the DBC's attributes
-#
-# GenMsgCycleTime (BO_, INT, ms): the nominal period of the frame (the de-facto
-# standard attribute of Vector's tools; cantools reads it as Message.cycle_time).
-# E2EProfile (BO_, STRING): "P01" for AUTOSAR E2E profile 1 style protection;
-# E2ECounterSignal and E2ECRCSignal (BO_, STRING): the names of the frame's
-# rolling-counter and CRC signals. The CRC covers the frame id (2 bytes LE) and
-# every data byte before the CRC's byte.
-
-
-@dataclass(frozen=True)
-class E2ELayout:
-    profile: str
-    counter: str  # signal name
-    crc: str  # signal name
-    counter_modulo: int  # 2 ** the counter's length
-    crc_byte: int  # the byte the CRC is in
-
-
-def dbc_timing_and_e2e(db) -> tuple[dict[int, float], dict[int, E2ELayout]]:
-    """Frame id -> cycle time (s) and frame id -> E2E layout, from the DBC's attributes.
-
-    Refuses a layout this codec cannot honour (a CRC not a whole byte, a counter modulo
-    other than COUNTER_MODULO on WheelFeedback), so a DBC edit fails loudly here instead of mis-coding.
-    """
-    cycle_times, e2e = {}, {}
-    for m in db.messages:
-        attrs = {k: a.value for k, a in (m.dbc.attributes.items() if m.dbc else ())}
-        if m.cycle_time:
-            cycle_times[m.frame_id] = m.cycle_time / 1000
-        profile = attrs.get("E2EProfile") or ""
-        if not profile:
-            continue
-        counter, crc = m.get_signal_by_name(attrs["E2ECounterSignal"]), m.get_signal_by_name(attrs["E2ECRCSignal"])
-        layout = E2ELayout(profile, counter.name, crc.name, 1 << counter.length, crc.start // 8)
-        # WheelFeedback's counter is coded modulo COUNTER_MODULO; TorqueCommand's step echo
-        # takes its modulo from the DBC (FrameCodec.step_modulo), so any length codes
-        expected_modulo = COUNTER_MODULO if m.frame_id == FEEDBACK_ID else layout.counter_modulo
-        if profile != "P01" or crc.length != 8 or crc.start % 8 or layout.counter_modulo != expected_modulo \
-                or layout.crc_byte != m.length - 1:
-            raise ValueError(f"{DBC_PATH.name}: {m.name}: E2E layout {layout} is not what hil/frames.py codes "
-                             f"(profile P01, an 8-bit CRC in the last byte, WheelFeedback's counter "
-                             f"modulo {COUNTER_MODULO})")
-        e2e[m.frame_id] = layout
-    return cycle_times, e2e

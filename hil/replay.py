@@ -28,7 +28,7 @@ from pathlib import Path
 
 import can
 
-from hil.frames import FEEDBACK_ID, SYNC_ID, TORQUE_ID, FrameCodec
+from hil.frames import COUNTER_MODULO, FEEDBACK_ID, SYNC_ID, TORQUE_ID, FrameCodec
 from logs.reader import LogError, load_run
 
 NEEDED = ("/can/raw", "/mavlink/ODOMETRY", "/controller/state", "/plant/state")
@@ -141,7 +141,7 @@ def check(path: str | Path) -> CheckResult:
                 ctrl.set_param(name, float(value))
             else:
                 node.armed = detail == "armed"
-        fb = feedback if feedback is not None and int(feedback.signals["counter"]) == k % 16 else None
+        fb = feedback if feedback is not None and int(feedback.signals["counter"]) == k % COUNTER_MODULO else None
         feedback = None
         p = poses.decode(pose_by_us[us]) if us in pose_by_us else None
         cmd = node.step_at(k, t, fb, Pose(p.t, p.x, p.y, p.psi, p.v, p.w) if p else None)

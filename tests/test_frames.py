@@ -222,3 +222,70 @@ def test_a_dbc_whose_e2e_layout_the_codec_cannot_code_is_refused(tmp_path):
     (tmp_path / "bad.dbc").write_text(text)
     with pytest.raises(ValueError, match="WheelFeedback: E2E layout"):
         FrameCodec(tmp_path / "bad.dbc")
+
+
+def _dbc_by_hand(text: str) -> dict:
+    """Frame ids by name and signal lengths, read from the DBC's text with a regex: an
+    independent reading of what hil.frames takes from it through cantools."""
+    import re
+
+    ids = {name: int(fid) for fid, name in re.findall(r"^BO_ (\d+) (\w+):", text, re.M)}
+    lengths = {}
+    for block in re.split(r"^BO_ ", text, flags=re.M)[1:]:
+        name = block.split()[1].rstrip(":")
+        for sig, length in re.findall(r"SG_ (\w+) : \d+\|(\d+)@", block):
+            lengths[name, sig] = int(length)
+    starts = {(b.split()[1].rstrip(":"), s): int(st) for b in re.split(r"^BO_ ", text, flags=re.M)[1:]
+              for s, st in re.findall(r"SG_ (\w+) : (\d+)\|", b)}
+    return {"ids": ids, "lengths": lengths, "starts": starts}
+
+
+def test_frame_ids_counter_moduli_and_crc_byte_are_the_dbcs():
+    import hil.frames as frames
+
+    dbc = _dbc_by_hand(DBC_PATH.read_text())
+    assert (SYNC_ID, TORQUE_ID, FEEDBACK_ID) == (dbc["ids"]["Sync"], dbc["ids"]["TorqueCommand"],
+                                                 dbc["ids"]["WheelFeedback"]) == (0x080, 0x110, 0x120)
+    assert frames.COUNTER_MODULO == 2 ** dbc["lengths"]["WheelFeedback", "counter"] == 16
+    assert frames.STEP_MODULO == 2 ** dbc["lengths"]["TorqueCommand", "step"] == codec.step_modulo
+    assert frames.CRC_BYTE == dbc["starts"]["WheelFeedback", "crc"] // 8 == dbc["starts"]["TorqueCommand", "crc"] // 8
+
+
+def test_an_edited_dbc_gives_other_ids_moduli_and_crc_byte(tmp_path):
+    from hil.frames import wire_constants
+
+    text = (DBC_PATH.read_text().replace("BO_ 128 Sync", "BO_ 129 Sync").replace(" 128 ", " 129 ")
+            .replace("SG_ counter : 48|4@1+ (1,0) [0|15]", "SG_ counter : 48|3@1+ (1,0) [0|7]")
+            .replace("SG_ step : 44|12@1+ (1,0) [0|4095]", "SG_ step : 44|10@1+ (1,0) [0|1023]"))
+    (tmp_path / "edited.dbc").write_text(text)
+    got = wire_constants(tmp_path / "edited.dbc")
+    assert (got.sync_id, got.torque_id, got.feedback_id) == (129, 0x110, 0x120)
+    assert (got.counter_modulo, got.step_modulo, got.crc_byte) == (8, 1024, 7)
+    # a 7-byte frame with the CRC in byte 6: the CRC covers bytes 0..5, as the DBC says
+    short = (DBC_PATH.read_text().replace("BO_ 272 TorqueCommand: 8", "BO_ 272 TorqueCommand: 7")
+             .replace("BO_ 288 WheelFeedback: 8", "BO_ 288 WheelFeedback: 7")
+             .replace("SG_ crc : 56|8@1+", "SG_ crc : 48|8@1+")
+             .replace("SG_ step : 44|12@1+ (1,0) [0|4095]", "SG_ step : 44|4@1+ (1,0) [0|15]")
+             .replace("SG_ counter : 48|4@1+", "SG_ counter : 44|4@1+")
+             .replace("SG_ fault_timeout : 52|", "SG_ fault_timeout : 40|")
+             .replace("SG_ fault_disabled : 53|", "SG_ fault_disabled : 41|")
+             .replace("SG_ fault_bad_command : 54|", "SG_ fault_bad_command : 42|")
+             .replace("SG_ fault_saturated : 55|", "SG_ fault_saturated : 43|")
+             .replace("SG_ omega_L : 0|24@1-", "SG_ omega_L : 0|20@1-").replace("SG_ omega_R : 24|24@1-", "SG_ omega_R : 20|20@1-"))
+    (tmp_path / "short.dbc").write_text(short)
+    assert wire_constants(tmp_path / "short.dbc").crc_byte == 6
+
+
+def test_a_dbc_without_a_frame_the_code_needs_names_file_message_and_what_it_has(tmp_path):
+    from ddmr_errors import UserError
+    from hil.frames import wire_constants
+
+    (tmp_path / "renamed.dbc").write_text(DBC_PATH.read_text().replace("BO_ 128 Sync:", "BO_ 128 Synch:"))
+    with pytest.raises(UserError) as e:
+        wire_constants(tmp_path / "renamed.dbc")
+    assert str(e.value).startswith(f"{tmp_path / 'renamed.dbc'}: BO_ = 'Sync': no such message")
+    assert "Synch" in str(e.value)
+    no_e2e = DBC_PATH.read_text().replace('BA_ "E2EProfile" BO_ 288 "P01";', "")
+    (tmp_path / "no_e2e.dbc").write_text(no_e2e)
+    with pytest.raises(UserError, match=r"WheelFeedback\.E2EProfile = '': the frame needs E2E protection"):
+        wire_constants(tmp_path / "no_e2e.dbc")
