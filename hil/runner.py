@@ -12,7 +12,8 @@ torque once it is older than their timeout.
 The controller runs as its own OS process (``ProcessTransport``) or, for
 sweeps and for the equivalence test, called in this process through the same
 frame and MAVLink encodings (``InProcessTransport``): both give bit-identical
-torques and states.
+torques and states. A controller started elsewhere (``ddmr-hil plant``) is
+driven over the same bus and pose link by ``ExternalTransport``.
 
 When the controller dies or stops answering, the runner keeps stepping the
 plant for ``SAFE_STOP_S`` of sim time with no command (the drives time out and
@@ -191,7 +192,8 @@ def probe_points(in_process: bool) -> list[tuple[Any, str, str, dict[str, bool]]
     pts += [(FrameCodec, n, "can_codec", {}) for n in ("encode", "decode", "sync", "torque_command", "wheel_feedback")]
     pts += [(SimSide, n, "sim_side", {}) for n in ("outgoing", "incoming", "advance")]
     pts += [(SimSide, "__init__", "startup", absorb), (InProcessTransport, "__init__", "startup", absorb),
-            (InProcessTransport, "start", "startup", absorb), (ProcessTransport, "start", "startup", absorb)]
+            (InProcessTransport, "start", "startup", absorb), (ProcessTransport, "start", "startup", absorb),
+            (ExternalTransport, "start", "startup", absorb)]
     pts += [(PoseCodec, n, "pose_codec", {}) for n in ("encode", "decode")]
     if not in_process:  # the pose decoded only for the log
         pts.append((this, "_record_pose", "recording", absorb))
@@ -200,15 +202,15 @@ def probe_points(in_process: bool) -> list[tuple[Any, str, str, dict[str, bool]]
                                                                    "state_record")]
     pts += [(cbase.Controller, "step", "controller_law", {}), (Recorder, "write", "recording", {}),
             (_FrameLog, "__call__", "frame_log", absorb), (faults.FrameInjector, "__call__", "runner_glue", {}),
-            (InProcessTransport, "exchange", "runner_glue", {}), (ProcessTransport, "exchange", "runner_glue", {}),
-            (ProcessTransport, "_send", "runner_glue", {}), (ProcessTransport, "_drain_telemetry", "telemetry", {})]
+            (InProcessTransport, "exchange", "runner_glue", {}), (_BusTransport, "exchange", "runner_glue", {}),
+            (_BusTransport, "_send", "runner_glue", {}), (ProcessTransport, "_drain_telemetry", "telemetry", {})]
     return pts
 
 
 def _instance_points(sim: SimSide, transport: Any) -> list[tuple[Any, str, str, dict[str, bool]]]:
     """The parts that exist once the run is up: the FMU's doStep, the bus, the pose sender."""
     pts: list[tuple[Any, str, str, dict[str, bool]]] = [(sim.plant, "_do_step", "fmu_dostep", {})]
-    if isinstance(transport, ProcessTransport):
+    if isinstance(transport, _BusTransport):
         cpu = {"cpu": True}
         pts.append((transport.bus, "send", "bus_send", cpu))
         if hasattr(transport.bus, "send_many"):  # the socket bus: a step's frames in one record
@@ -405,34 +407,28 @@ def resolve_bus(spec: str) -> str:
     return spec
 
 
-class ProcessTransport:
-    """The controller as its own OS process, on a real python-can bus and MAVLink pose link."""
+class _BusTransport:
+    """The controller on a real python-can bus and a MAVLink pose link, as seen from here:
+    what a controller process this runner starts (ProcessTransport) and one started
+    elsewhere (ExternalTransport) share: the step's frames and pose sent, the wait for the
+    answer, the bus's drop counts. launch() opens the bus; start() makes the pose link."""
 
-    name = "process"
+    name = "bus"
+    who = "controller"  # what stopped answering, in the error that says so
 
-    def __init__(self, scenario: Scenario, record: Record, *, bus: str, gcs: str | None,
-                 scenario_path: Path | None, start_timeout: float = START_TIMEOUT_S, external_pose_url: str | None = None,
-                 guard: BusGuard | None = None, record_late: Record | None = None):
+    def __init__(self, scenario: Scenario, record: Record, *, bus: str, start_timeout: float = START_TIMEOUT_S,
+                 guard: BusGuard | None = None):
         from hil.mavlink import PoseCodec
 
         self.sc, self.record = scenario, record
-        self.record_late = record_late or record  # for the controller's telemetry (see _Deferred.record_late)
         self.guard = guard
         self.bus_spec = bus
-        self.gcs = gcs
-        self.scenario_path = scenario_path
         self.start_timeout = start_timeout
-        # an external controller (``ddmr-hil plant``): nothing is spawned, the pose goes to this URL
-        self.external_pose_url = external_pose_url
-        self.proc: subprocess.Popen | None = None
         self.bus = None
         self.pose_tx = None
-        self._tele_fd: int | None = None
         self._answered = False  # the controller has answered a step of this run
-        self._launched = False  # launch() spawned the process; start() waits for it
         self._newest_sent: int | None = None  # the newest step whose Sync went out
         self.stalls = 0  # stall events the controller reported (real time)
-        self._buf = b""
         codec = FrameCodec()
         self.decode: Callable[[can.Message], Decoded | None] = codec.decode  # the runner's, per step
         self.step_modulo = codec.step_modulo
@@ -441,11 +437,8 @@ class ProcessTransport:
         self._t_last = 0.0
         self.end_time = 0.0  # set by run_scenario before close(): the sim time the run ended at
 
-    # -- start-up and process faults ----------------------------------------
     def launch(self) -> None:
-        """Open the bus and spawn the controller process without waiting for it: its start-up
-        (interpreter, imports, bus join) overlaps the runner's own (FMU load, recorder).
-        start() then waits for its /ready line."""
+        """Open the bus (once)."""
         from hil.canbus.spec import open_bus
 
         if self.bus is None:
@@ -454,48 +447,16 @@ class ProcessTransport:
             # the sim role is exclusive on a channel: a second plant is refused here (ChannelBusyError)
             self.bus = open_bus(self.bus_spec, node_name="sim", claim=True)
             self._drops = DropWatch(self.bus, "sim")  # frames a SocketCAN receive queue dropped
-        if self.external_pose_url is not None or self.proc is not None:
-            return
-        r, w = os.pipe()
-        # DDMR_HIL_PROFILE_CONTROLLER=FILE runs the controller process under cProfile
-        profile = os.environ.get("DDMR_HIL_PROFILE_CONTROLLER")
-        cmd = [sys.executable, *(["-m", "cProfile", "-o", profile] if profile else []), "-m", "hil.controller_process",
-               "--scenario", str(self.scenario_path), "--bus", self.bus_spec, "--pose", "udpin:127.0.0.1:0",
-               "--gcs", self.gcs or "none", "--arm", "--telemetry-fd", str(w)]
-        self.proc = subprocess.Popen(cmd, pass_fds=(w,), stdin=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        os.close(w)
-        self._tele_fd, self._buf = r, b""
-        self._launched = True
 
-    def start(self) -> None:
-        from hil.mavlink import PoseSender
+    def _answer_wait(self) -> tuple[float, float]:
+        """(s to wait for the answers to the step just sent, s after which to send it again)."""
+        return self.sc.answer_timeout, math.inf
 
-        if not self._launched:
-            self.launch()
-        self._launched = False  # a restart (fault) launches again
-        if self.guard is not None:  # set after launch(): the runner's guard exists once the sim side does
-            self.guard.controller_started(self.proc.pid if self.proc is not None else None)
-        if self.external_pose_url is not None:
-            self.name = f"external controller on {self.bus_spec}"
-            self.pose_tx = PoseSender(self.external_pose_url)
-            return
-        ready = self._read_record(self.start_timeout, waiting_for="start-up")
-        if ready["topic"] != "/ready":
-            raise RunError(f"controller process sent {ready['topic']} before /ready")
-        if self.pose_tx is not None:
-            self.pose_tx.close()
-        self.pose_tx = PoseSender(ready["msg"]["pose_url"].replace("udpin:", "udpout:"))
+    def _check_alive(self, t: float) -> None:
+        """Raise RunError if the controller is known dead; here nothing tells."""
 
-    def fault(self, action: str, t: float) -> None:
-        if self.proc is None:
-            raise RunError(f"process fault {action!r} needs a controller process the runner started", sim_time=t)
-        if action == "kill":
-            self.proc.send_signal(signal.SIGKILL)
-        elif action == "hang":
-            self.proc.send_signal(signal.SIGSTOP)
-        else:  # restart: a fresh process on the same bus
-            self._stop_process()
-            self.start()
+    def _drain_telemetry(self, t: float, *, states: int) -> None:
+        """Record the controller's telemetry, where it sends any (a process this runner started)."""
 
     # -- per step ---------------------------------------------------------
     def _send(self, so: StepOut, frames: list[can.Message], send_pose: bool) -> None:
@@ -516,10 +477,9 @@ class ProcessTransport:
         self._check_drops(so.t)
         expected, self._newest_sent = _expected_answers(self.decode, frames, self._newest_sent, self.step_modulo)
         got: list[can.Message] = []
-        first = self.external_pose_url is not None and not self._answered and bool(expected)
-        wait = self.start_timeout if first else self.sc.answer_timeout
+        wait, resend_every = self._answer_wait()
         deadline = time.monotonic() + wait
-        resend_at = time.monotonic() + FIRST_STEP_RESEND_S if first else math.inf
+        resend_at = time.monotonic() + resend_every
         while expected:
             now = time.monotonic()
             if now >= resend_at:
@@ -527,7 +487,7 @@ class ProcessTransport:
                                               "detail": f"step {so.step} sent again: no controller has answered yet"})
                 self._send(so, frames, send_pose)
                 while_waiting()  # the copies are logged as sent, like the first
-                resend_at = now + FIRST_STEP_RESEND_S
+                resend_at = now + resend_every
             msg = self.bus.recv(timeout=min(0.5, max(0.0, min(deadline, resend_at) - now)))
             if msg is not None:
                 got.append(msg)
@@ -543,7 +503,7 @@ class ProcessTransport:
                 continue
             self._check_alive(so.t)
             if time.monotonic() > deadline:
-                raise RunError(f"controller {'process ' if self.proc else ''}stopped answering: no TorqueCommand "
+                raise RunError(f"{self.who} stopped answering: no TorqueCommand "
                                f"for step {so.step} within {wait:g} s", sim_time=so.t,
                                reason="controller_hung")
         return got
@@ -569,6 +529,76 @@ class ProcessTransport:
         if drop is not None:
             self.record("/events", t, drop[0])
             self.record(BUS_DROPS, t, drop[1])
+
+    def close(self) -> None:
+        if self.pose_tx is not None:
+            self.pose_tx.close()
+        if self.bus is not None:
+            self._check_drops(max(self._t_last, self.end_time))  # drops after the last frame received count too
+            self.bus.shutdown()
+
+
+class ProcessTransport(_BusTransport):
+    """The controller as its own OS process, started by this runner: its telemetry comes
+    back on a pipe and is recorded; process faults (kill, hang, restart) act on it."""
+
+    name = "process"
+    who = "controller process"
+
+    def __init__(self, scenario: Scenario, record: Record, *, bus: str, gcs: str | None,
+                 scenario_path: Path | None, start_timeout: float = START_TIMEOUT_S,
+                 guard: BusGuard | None = None, record_late: Record | None = None):
+        super().__init__(scenario, record, bus=bus, start_timeout=start_timeout, guard=guard)
+        self.record_late = record_late or record  # for the controller's telemetry (see _Deferred.record_late)
+        self.gcs = gcs
+        self.scenario_path = scenario_path
+        self.proc: subprocess.Popen | None = None
+        self._tele_fd: int | None = None
+        self._launched = False  # launch() spawned the process; start() waits for it
+        self._buf = b""
+
+    # -- start-up and process faults ----------------------------------------
+    def launch(self) -> None:
+        """Open the bus and spawn the controller process without waiting for it: its start-up
+        (interpreter, imports, bus join) overlaps the runner's own (FMU load, recorder).
+        start() then waits for its /ready line."""
+        super().launch()
+        if self.proc is not None:
+            return
+        r, w = os.pipe()
+        # DDMR_HIL_PROFILE_CONTROLLER=FILE runs the controller process under cProfile
+        profile = os.environ.get("DDMR_HIL_PROFILE_CONTROLLER")
+        cmd = [sys.executable, *(["-m", "cProfile", "-o", profile] if profile else []), "-m", "hil.controller_process",
+               "--scenario", str(self.scenario_path), "--bus", self.bus_spec, "--pose", "udpin:127.0.0.1:0",
+               "--gcs", self.gcs or "none", "--arm", "--telemetry-fd", str(w)]
+        self.proc = subprocess.Popen(cmd, pass_fds=(w,), stdin=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        os.close(w)
+        self._tele_fd, self._buf = r, b""
+        self._launched = True
+
+    def start(self) -> None:
+        from hil.mavlink import PoseSender
+
+        if not self._launched:
+            self.launch()
+        self._launched = False  # a restart (fault) launches again
+        if self.guard is not None:  # set after launch(): the runner's guard exists once the sim side does
+            self.guard.controller_started(self.proc.pid)
+        ready = self._read_record(self.start_timeout, waiting_for="start-up")
+        if ready["topic"] != "/ready":
+            raise RunError(f"controller process sent {ready['topic']} before /ready")
+        if self.pose_tx is not None:
+            self.pose_tx.close()
+        self.pose_tx = PoseSender(ready["msg"]["pose_url"].replace("udpin:", "udpout:"))
+
+    def fault(self, action: str, t: float) -> None:
+        if action == "kill":
+            self.proc.send_signal(signal.SIGKILL)
+        elif action == "hang":
+            self.proc.send_signal(signal.SIGSTOP)
+        else:  # restart: a fresh process on the same bus
+            self._stop_process()
+            self.start()
 
     # -- the controller's telemetry pipe ----------------------------------
     def _check_alive(self, t: float) -> None:
@@ -679,11 +709,36 @@ class ProcessTransport:
 
     def close(self) -> None:
         self._stop_process()
-        if self.pose_tx is not None:
-            self.pose_tx.close()
-        if self.bus is not None:
-            self._check_drops(max(self._t_last, self.end_time))  # drops after the last frame received count too
-            self.bus.shutdown()
+        super().close()
+
+
+class ExternalTransport(_BusTransport):
+    """A controller started elsewhere (``ddmr-hil plant``: another process, a C controller,
+    an ECU on a real bus): nothing is spawned, the pose goes to ``pose_url``. It may join the
+    bus after the first step went out (CAN keeps no history for late joiners), so that step
+    is sent again every FIRST_STEP_RESEND_S until answered, for up to the start timeout."""
+
+    def __init__(self, scenario: Scenario, record: Record, *, bus: str, pose_url: str,
+                 start_timeout: float = START_TIMEOUT_S, guard: BusGuard | None = None):
+        super().__init__(scenario, record, bus=bus, start_timeout=start_timeout, guard=guard)
+        self.pose_url = pose_url
+        self.name = f"external controller on {bus}"
+
+    def start(self) -> None:
+        from hil.mavlink import PoseSender
+
+        self.launch()
+        if self.guard is not None:
+            self.guard.controller_started(None)  # no process of ours: the bus's senders tell
+        self.pose_tx = PoseSender(self.pose_url)
+
+    def fault(self, action: str, t: float) -> None:
+        raise RunError(f"process fault {action!r} needs a controller process the runner started", sim_time=t)
+
+    def _answer_wait(self) -> tuple[float, float]:
+        if self._answered:
+            return super()._answer_wait()
+        return self.start_timeout, FIRST_STEP_RESEND_S
 
 
 def _fractional_operator(scenario: Scenario) -> str:
@@ -742,6 +797,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     out = Path(out_dir) if out_dir is not None else None
     recorder = None
     mcap_path = None
+    spawned = not in_process and external_pose_url is None  # the controller is a process this run starts
     bus = resolve_bus(scenario.bus) if external_pose_url is None else scenario.bus
     transport_name = ("in-process" if in_process else f"external controller on {bus}" if external_pose_url
                       else f"process on {bus}")
@@ -776,9 +832,9 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     else:  # no frame faults: the frames pass as they are (no per-step pass through an idle injector)
         to_controller = to_drives = _pass_frames
     try:
-        if not in_process and external_pose_url is None and mode != "realtime":
+        if spawned and mode != "realtime":
             pinned = _Pinned(choose_cpu(cpu))
-        if not in_process and external_pose_url is None:
+        if spawned:
             # the controller process starts while this one loads the FMU
             if out is not None:
                 spath = out / "scenario.toml"
@@ -805,9 +861,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         if in_process:
             transport = InProcessTransport(scenario, rec)
         elif external_pose_url is not None:
-            transport = ProcessTransport(scenario, rec, bus=bus, gcs=None, scenario_path=None,
-                                         external_pose_url=external_pose_url, guard=guard,
-                                         record_late=deferred.record_late)
+            transport = ExternalTransport(scenario, rec, bus=bus, pose_url=external_pose_url, guard=guard)
         else:  # launched above
             transport.guard, transport.record_late = guard, deferred.record_late
         realtime = mode == "realtime" and transport.exchange_realtime is not None
