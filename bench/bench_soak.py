@@ -128,9 +128,10 @@ def soak(duration_s: float) -> dict:
     import can
 
     from logs.reader import load_run
+    from logs.topics import CAN_RAW
 
     run = load_run(out / "run.mcap")
-    raw = run.table("/can/raw")
+    raw = run.table(CAN_RAW)
     in_log = collections.Counter(int(i) for i in raw["arbitration_id"])
     seen = collections.Counter(m.arbitration_id for m in can.ASCReader(str(capture)))
     lost = sum(max(0, n - seen.get(fid, 0)) for fid, n in in_log.items())

@@ -30,6 +30,8 @@ import orjson
 from hil import package_version
 from hil.frames import FEEDBACK_ID, SYNC_ID, FrameCodec
 from hil.node import ControllerNode, Pose, build_controller
+from logs.topics import (BUS_DROPS, CONTROLLER_EVENTS, CONTROLLER_STATE, CONTROLLER_SUMMARY, EVENTS, READY,
+                         mavlink_topic)
 
 STATE_EVERY = 10  # steps between ground-station state messages
 HEARTBEAT_PERIOD = 1.0  # s of sim time
@@ -79,14 +81,14 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
     wait_for_pose = pose_wait if realtime else scenario.answer_timeout
 
     def status(text: str) -> None:
-        telemetry.emit("/events", t_now, {"t": t_now, "kind": "controller", "detail": text})
+        telemetry.emit(EVENTS, t_now, {"t": t_now, "kind": "controller", "detail": text})
         if gcs is not None and not scenario.faults.link_down("gcs", t_now):
             gcs.send_statustext(text, 4)
 
     def operator_event(kind: str, detail: str) -> None:
         # before_step: how many steps the controller had answered when the change arrived,
         # so that `replay --check` applies it where it took effect
-        telemetry.emit("/controller/events", t_now, {"t": t_now, "kind": kind, "detail": detail,
+        telemetry.emit(CONTROLLER_EVENTS, t_now, {"t": t_now, "kind": kind, "detail": detail,
                                                       "before_step": frames_sent})
 
     gcs = None
@@ -99,8 +101,8 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
     def check_drops() -> None:
         drop = drops.check(t_now)
         if drop is not None:
-            telemetry.emit("/events", t_now, drop[0])
-            telemetry.emit("/bus/drops", t_now, drop[1])
+            telemetry.emit(EVENTS, t_now, drop[0])
+            telemetry.emit(BUS_DROPS, t_now, drop[1])
 
     pose_rx = PoseReceiver(pose_url)
     try:
@@ -124,9 +126,9 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
                                     a0=float(ctrl.settings.a0) if "a0" in ctrl.settings else 0.0)
             gcs.set_armed(armed)
             gcs.on_message(lambda ev: telemetry.emit(
-                f"/mavlink/{ev.msg_type}", t_now, {"direction": ev.direction, "link": "gcs", **_scalars(ev.fields)}))
+                mavlink_topic(ev.msg_type), t_now, {"direction": ev.direction, "link": "gcs", **_scalars(ev.fields)}))
         host, port = pose_rx.local_address
-        telemetry.emit("/ready", 0.0, {"pid": os.getpid(), "pose_url": f"udpin:{host}:{port}"})
+        telemetry.emit(READY, 0.0, {"pid": os.getpid(), "pose_url": f"udpin:{host}:{port}"})
         telemetry.flush()
         next_heartbeat = 0.0
         frames_sent = 0
@@ -183,7 +185,7 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
                     steps = [int(f.signals["step"]) for f in skipped]
                     if max(steps) < int(frame.signals["step"]):  # not just repeats of one step
                         t_now = node.peek_time(frame)
-                        telemetry.emit("/events", t_now, {
+                        telemetry.emit(EVENTS, t_now, {
                             "t": t_now, "kind": "stall",
                             "detail": f"{len(skipped)} Syncs (steps {min(steps)}..{max(steps)}) were queued: "
                                       f"answered only the newest, step {int(frame.signals['step'])}"})
@@ -196,7 +198,7 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
                 continue
             t = node.t
             check_drops()
-            telemetry.emit("/controller/state", t, node.state_record())
+            telemetry.emit(CONTROLLER_STATE, t, node.state_record())
             telemetry.flush()
             frames_sent += 1  # before the send: the runner may end this process as soon as the frame is out
             bus.send(cmd)
@@ -225,7 +227,7 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
         if gcs is not None:
             summary.update({f"gcs_sent_{k}": v for k, v in gcs.messages_sent.items()})
             summary.update({f"gcs_received_{k}": v for k, v in gcs.messages_received.items()})
-        telemetry.emit("/controller/summary", t_now, summary)
+        telemetry.emit(CONTROLLER_SUMMARY, t_now, summary)
         telemetry.close()
         bus.shutdown()
         pose_rx.close()

@@ -46,6 +46,7 @@ import can
 import numpy as np
 
 from hil.frames import FEEDBACK_ID, SYNC_ID, TORQUE_ID
+from logs.topics import EVENTS
 
 FRAME_IDS = {"Sync": SYNC_ID, "TorqueCommand": TORQUE_ID, "WheelFeedback": FEEDBACK_ID}
 SENDER = {SYNC_ID: "sim", FEEDBACK_ID: "sim", TORQUE_ID: "controller"}
@@ -208,7 +209,7 @@ class FrameInjector:
 
     def _event(self, t: float, what: str, msg: can.Message) -> None:
         self.injected[what] += 1
-        self.record("/events", t, {"t": t, "kind": "injected",
+        self.record(EVENTS, t, {"t": t, "kind": "injected",
                                    "detail": f"{what} 0x{msg.arbitration_id:03X} {bytes(msg.data).hex()}"})
 
     def __call__(self, k: int, t: float, frames: list[can.Message]) -> list[can.Message]:

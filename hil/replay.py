@@ -30,8 +30,9 @@ import can
 
 from hil.frames import COUNTER_MODULO, FEEDBACK_ID, SYNC_ID, TORQUE_ID, FrameCodec
 from logs.reader import LogError, load_run
+from logs.topics import CAN_RAW, CONTROLLER_EVENTS, CONTROLLER_STATE, MAVLINK_ODOMETRY, PLANT_STATE
 
-NEEDED = ("/can/raw", "/mavlink/ODOMETRY", "/controller/state", "/plant/state")
+NEEDED = (CAN_RAW, MAVLINK_ODOMETRY, CONTROLLER_STATE, PLANT_STATE)
 
 
 def add_parser(sub) -> None:
@@ -91,9 +92,9 @@ def _scenario(run, path: Path):
 
 def _operator_events(run) -> dict[int, list[tuple[str, str]]]:
     """Parameter sets and arm/disarm from the ground station, by the step they came before."""
-    if not run.has("/controller/events"):
+    if not run.has(CONTROLLER_EVENTS):
         return {}
-    ev = run.table("/controller/events")
+    ev = run.table(CONTROLLER_EVENTS)
     out: dict[int, list[tuple[str, str]]] = {}
     for step, kind, detail in zip(ev["before_step"], ev["kind"], ev["detail"]):
         out.setdefault(int(step), []).append((kind, detail))
@@ -111,9 +112,9 @@ def check(path: str | Path) -> CheckResult:
     mode = run.metadata.get("run", {}).get("transport", "")
     node = ControllerNode(ctrl, armed=True, stale_after=sc.drive_timeout)
     codec, poses = FrameCodec(), PoseCodec()
-    raw = run.table("/can/raw")
-    odo = run.table("/mavlink/ODOMETRY")
-    states = run.table("/controller/state")
+    raw = run.table(CAN_RAW)
+    odo = run.table(MAVLINK_ODOMETRY)
+    states = run.table(CONTROLLER_STATE)
     pose_by_us = {int(us): bytes.fromhex(h) for us, h in zip(odo["time_usec"], odo["raw"])}
     events = _operator_events(run)
     recorded_cmds = [bytes.fromhex(d) for d, i, s in zip(raw["data"], raw["arbitration_id"], raw["sender"])
@@ -169,8 +170,8 @@ def play(path: str | Path, bus_spec: str, *, pace: str = "realtime") -> int:
     from hil.canbus.spec import open_bus
 
     path = Path(path)
-    run = _load(path, ("/can/raw",))
-    raw = run.table("/can/raw")
+    run = _load(path, (CAN_RAW,))
+    raw = run.table(CAN_RAW)
     n = 0
     with open_bus(bus_spec, send_only=True) as bus:  # a player never reads: it must not hold the bus
         wall0 = time.monotonic()
@@ -191,9 +192,9 @@ def resimulate(path: str | Path) -> dict[str, float]:
     from plant_fmu.plant import Plant
 
     path = Path(path)
-    run = _load(path, ("/plant/state",))
+    run = _load(path, (PLANT_STATE,))
     settings = json.loads(run.attachments["settings.json"])
-    st = run.table("/plant/state")
+    st = run.table(PLANT_STATE)
     dt = float(settings["control_period"])
     names = ("x", "y", "psi", "v", "w")
     worst = dict.fromkeys(names, 0.0)

@@ -50,7 +50,7 @@ from hil.outdir import lock_out_dir
 from hil.pacing import Lateness
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import SimSide, StepOut
-from logs.topics import BUS_DROPS, SCHEMA_VERSION
+from logs.topics import BUS_DROPS, EVENTS, READY, SCHEMA_VERSION
 
 Record = Callable[[str, float, dict], None]
 SAFE_STOP_S = 1.0  # s of sim time recorded after a controller failure
@@ -483,8 +483,8 @@ class _BusTransport:
         while expected:
             now = time.monotonic()
             if now >= resend_at:
-                self.record("/events", so.t, {"t": so.t, "kind": "resend",
-                                              "detail": f"step {so.step} sent again: no controller has answered yet"})
+                self.record(EVENTS, so.t, {"t": so.t, "kind": "resend",
+                                           "detail": f"step {so.step} sent again: no controller has answered yet"})
                 self._send(so, frames, send_pose)
                 while_waiting()  # the copies are logged as sent, like the first
                 resend_at = now + resend_every
@@ -527,7 +527,7 @@ class _BusTransport:
         self._t_last = t
         drop = self._drops.check(t) if self._drops is not None else None
         if drop is not None:
-            self.record("/events", t, drop[0])
+            self.record(EVENTS, t, drop[0])
             self.record(BUS_DROPS, t, drop[1])
 
     def close(self) -> None:
@@ -585,8 +585,8 @@ class ProcessTransport(_BusTransport):
         if self.guard is not None:  # set after launch(): the runner's guard exists once the sim side does
             self.guard.controller_started(self.proc.pid)
         ready = self._read_record(self.start_timeout, waiting_for="start-up")
-        if ready["topic"] != "/ready":
-            raise RunError(f"controller process sent {ready['topic']} before /ready")
+        if ready["topic"] != READY:
+            raise RunError(f"controller process sent {ready['topic']} before {READY}")
         if self.pose_tx is not None:
             self.pose_tx.close()
         self.pose_tx = PoseSender(ready["msg"]["pose_url"].replace("udpin:", "udpout:"))

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from .recorder import Recorder
 from .topics import (CAN_RAW, CONTROLLER_STATE, DRIVE_STATUS, EVENTS, PLANT_STATE, REFERENCE,
-                     RUN_SUMMARY)
+                     RUN_SUMMARY, can_topic)
 
 __all__ = ["write_synthetic_run"]
 
@@ -96,7 +96,7 @@ def write_synthetic_run(
                 "lyapunov": 0.5 * err * err,
             })
             if with_bus:
-                rec.write("/can/Sync", t, {"t": t, "step": k})
+                rec.write(can_topic("Sync"), t, {"t": t, "step": k})
                 rec.write(CAN_RAW, t, {"t": t, "wall_time": 0.0, "arbitration_id": 0x080, "is_extended": False,
                                        "is_fd": False, "dlc": 8, "data": f"{k & 0xFFFFFFFF:08x}00000000",
                                        "sender": "plant", "direction": "tx"})
@@ -106,7 +106,7 @@ def write_synthetic_run(
                 rec.write(CAN_RAW, t, {"t": t, "wall_time": 0.0, "arbitration_id": 0x110, "is_extended": False,
                                        "is_fd": False, "dlc": 8, "data": "0000000000000000",
                                        "sender": "controller", "direction": "rx"})
-                rec.write("/can/TorqueCommand", t, {"t": t, "tau_L": tau_l, "tau_R": tau_r, "enable": 1,
+                rec.write(can_topic("TorqueCommand"), t, {"t": t, "tau_L": tau_l, "tau_R": tau_r, "enable": 1,
                                                     "step": counter, "crc": 0})
                 counter = (counter + 1) % 4096
                 if k and k % 500 == 0:
