@@ -86,3 +86,19 @@ def test_every_topic_a_full_stack_run_records_is_declared(tmp_path):
     assert {"/plant/state", "/controller/state", "/can/raw", "/can/Sync", "/can/TorqueCommand",
             "/can/WheelFeedback", "/mavlink/ODOMETRY", "/run/summary", "/drive/status"} <= topics
     assert sorted(t for t in topics if not is_declared(t)) == []
+
+
+def test_the_readmes_table_of_topics_is_the_declared_set():
+    """README.md's "Recordings" table lists every recorded topic logs/topics.py declares, and no other."""
+    import re
+
+    from logs.topics import READY
+
+    text = (ROOT / "README.md").read_text()
+    table = text[text.index("| topic | when | fields |"):]
+    table = table[:table.index("\n\n")]
+    listed = {t for row in table.splitlines()[2:] for t in re.findall(r"`(/[^`]*)`", row.split("|")[1])}
+    families = {t for t in listed if "<" in t}
+    assert families == {"/mavlink/<MSG>"}
+    assert sorted(t for t in listed - families if not is_declared(t)) == []
+    assert sorted(TOPICS - {READY} - listed) == []
