@@ -1,8 +1,8 @@
-"""logs/topics.py is the one list of topic names: hil writes and reads no topic it does not declare.
+"""logs/topics.py is the one list of topic names: no module writes or reads a topic it does not declare.
 
-Two checks: the source (every record/write/emit/table/has call in hil/ whose topic is a literal
-or an f-string must name a declared topic or family) and a run (every topic a full-stack run
-recorded is declared)."""
+Two checks: the source (every record/write/emit/table/has call in hil/, logs/ and bench/ whose
+topic is a literal or an f-string must name a declared topic or family) and a run (every topic a
+full-stack run recorded is declared)."""
 from __future__ import annotations
 
 import ast
@@ -57,9 +57,9 @@ def step(self, rec, t, name):
                                       "<source>:7 f'/canbus/{name}'", "<source>:8 f'/can/{name}/raw'"]
 
 
-def test_no_hil_module_writes_or_reads_an_undeclared_topic():
-    files = sorted((ROOT / "hil").rglob("*.py"))
-    assert len(files) > 20
+def test_no_hil_logs_or_bench_module_writes_or_reads_an_undeclared_topic():
+    files = sorted(f for d in ("hil", "logs", "bench") for f in (ROOT / d).rglob("*.py"))
+    assert len(files) > 40
     bad = [b for f in files for b in undeclared_topics(f.read_text(), str(f.relative_to(ROOT)))]
     assert not bad, "topics not in logs/topics.py (add a constant there and use it):\n" + "\n".join(bad)
 
