@@ -1,12 +1,15 @@
 """Declared, validated settings (ros2_controllers style).
 
-Every setting is declared once, as a :class:`Param` with type, default, range
-and description; a :class:`Schema` is a list of them plus cross-field checks.
+Every setting is declared once, as a :class:`~controller.params.Param` with
+type, default, range and description (the declared-schema machinery every
+file of the project shares, controller.params); a :class:`Schema` is a list
+of them plus cross-field checks.
 ``Schema.parse(mapping)`` turns a plain dict (the scenario TOML's
 ``[controller]`` table) into a frozen :class:`Settings`, raising
 :class:`~controller.errors.SettingsError` naming the setting and the value for
 unknown keys, wrong types, non-finite numbers and values out of range.
-``Schema.describe()`` gives the table the documentation is generated from.
+``Schema.describe()`` and ``Schema.markdown()`` give the table the
+documentation (docs/settings.md) is generated from.
 
 The schemas of the four controllers are built here from shared groups
 (plant, outer loop, adaptive inner loop, super-twisting, fractional, PI), so a
@@ -16,93 +19,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping
 
 from .errors import SettingsError
 from .model import det, plant_matrices
+from .params import POINTS, Param, describe as describe_params, markdown_table, validate
 
-POINTS = "points"  # type tag: a list of (x, y) pairs
-
-
-@dataclass(frozen=True)
-class Param:
-    """One declared setting."""
-
-    name: str
-    type: Any  # float, int, bool, str, or POINTS
-    default: Any
-    description: str
-    unit: str = ""
-    lo: float | None = None
-    hi: float | None = None
-    lo_open: bool = False
-    hi_open: bool = False
-    choices: tuple[str, ...] | None = None
-    tunable: bool = False  # live-tunable through get_param/set_param
-    length: int | None = None  # for list-valued floats (e.g. a 2-vector)
-
-    def range_text(self) -> str:
-        if self.choices is not None:
-            return "one of " + ", ".join(repr(c) for c in self.choices)
-        if self.type is bool:
-            return "true/false"
-        if self.type is POINTS:
-            return "list of [x, y], at least 2"
-        if self.lo is None and self.hi is None:
-            return "finite" if self.type in (float, int) else ""
-        lo = "-inf" if self.lo is None else f"{self.lo:g}"
-        hi = "inf" if self.hi is None else f"{self.hi:g}"
-        lb = "(" if (self.lo is None or self.lo_open) else "["
-        rb = ")" if (self.hi is None or self.hi_open) else "]"
-        return f"{lb}{lo}, {hi}{rb}"
-
-    def validate(self, value: Any) -> Any:
-        """Return the value in its canonical type, or raise SettingsError."""
-        key = self.name
-        if self.type is bool:
-            if not isinstance(value, bool):
-                raise SettingsError(key, value, "must be true or false")
-            return value
-        if self.type is str:
-            if not isinstance(value, str):
-                raise SettingsError(key, value, "must be a string")
-            if self.choices is not None and value not in self.choices:
-                raise SettingsError(key, value, f"must be {self.range_text()}")
-            return value
-        if self.type is POINTS:
-            try:
-                pts = tuple((float(p[0]), float(p[1])) for p in value)
-                ok = all(len(p) == 2 for p in value)
-            except (TypeError, ValueError, IndexError):
-                raise SettingsError(key, value, "must be a list of [x, y] pairs") from None
-            if not ok or len(pts) < 2:
-                raise SettingsError(key, value, "must be a list of at least 2 [x, y] pairs")
-            if not all(math.isfinite(c) for p in pts for c in p):
-                raise SettingsError(key, value, "coordinates must be finite")
-            return pts
-        if self.length is not None:
-            if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != self.length:
-                raise SettingsError(key, value, f"must be a list of {self.length} numbers")
-            return tuple(self._number(key, v) for v in value)
-        return self._number(key, value)
-
-    def _number(self, key: str, value: Any) -> Any:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise SettingsError(key, value, f"must be a number ({self.type.__name__})")
-        if self.type is int:
-            if isinstance(value, float):
-                if not (math.isfinite(value) and value.is_integer()):
-                    raise SettingsError(key, value, "must be an integer")
-            value = int(value)
-        else:
-            value = float(value)
-            if not math.isfinite(value):
-                raise SettingsError(key, value, "must be a finite number")
-        if self.lo is not None and (value < self.lo or (self.lo_open and value == self.lo)):
-            raise SettingsError(key, value, f"must be in {self.range_text()}")
-        if self.hi is not None and (value > self.hi or (self.hi_open and value == self.hi)):
-            raise SettingsError(key, value, f"must be in {self.range_text()}")
-        return value
+__all__ = ["POINTS", "Param", "SCHEMAS", "Schema", "Settings", "check_plant", "describe"]
 
 
 class Settings(Mapping[str, Any]):
@@ -186,34 +109,23 @@ class Schema:
         mapping = {} if mapping is None else mapping
         if not isinstance(mapping, Mapping):
             raise SettingsError("<settings>", mapping, "must be a table (mapping of setting names to values)")
-        known = {p.name: p for p in self.params}
-        values: dict[str, Any] = {}
-        for key, value in mapping.items():
-            # The scenario's [controller] table may carry the controller's own name.
-            if key == "name" and "name" not in known:
-                if value != self.name:
-                    raise SettingsError("name", value, f"this table configures {self.name!r}")
-                continue
-            if key not in known:
-                raise SettingsError(key, value, f"unknown setting for {self.name}; known: {', '.join(known)}")
-            values[key] = known[key].validate(value)
-        for p in self.params:
-            values.setdefault(p.name, p.default)
+        # The scenario's [controller] table may carry the controller's own name.
+        if "name" in mapping and "name" not in self.names():
+            if mapping["name"] != self.name:
+                raise SettingsError("name", mapping["name"], f"this table configures {self.name!r}")
+            mapping = {k: v for k, v in mapping.items() if k != "name"}
+        values = validate(self.params, mapping, SettingsError, noun=f"setting for {self.name}")
         for check in self.checks:
             check(values)
         return Settings(self, values)
 
     def describe(self) -> list[dict[str, Any]]:
         """One row per setting: name, type, default, range, unit, tunable, description."""
-        rows = []
-        for p in self.params:
-            tname = "points" if p.type is POINTS else p.type.__name__
-            if p.length is not None:
-                tname = f"list[{tname}, {p.length}]"
-            rows.append({"name": p.name, "type": tname, "default": p.default,
-                         "range": p.range_text(), "unit": p.unit,
-                         "tunable": p.tunable, "description": p.description})
-        return rows
+        return describe_params(self.params)
+
+    def markdown(self) -> str:
+        """The settings table of the docs, generated from the declarations."""
+        return markdown_table(self.params, tunable_column=True)
 
 
 # ---------------------------------------------------------------- groups
