@@ -67,7 +67,8 @@ class Param:
     length: int | None = None  # for list-valued floats (e.g. a 2-vector)
     item: Any = None  # the type of a list's items (float, str, a Section, ...)
     min_items: int = 0
-    rule: Callable[[Any], str | None] | None = None
+    rule: Callable[[Any], str | None] | None = None  # checked before the range: its reason is the more precise
+    finite: bool = True  # False: inf is a value (a fault's stop), NaN still is not
     missing: str = ""  # why a REQUIRED key is needed, for its "missing: ..." message
     doc_default: str | None = None  # the default as the docs say it ("the file's stem")
 
@@ -81,6 +82,8 @@ class Param:
         t = self.type
         if isinstance(t, Section):
             return "table"
+        if t is dict:
+            return f"table of {_type_name(self.item)}" if self.item is not None else "table"
         if t is list:
             if isinstance(self.item, Section):
                 return "array of tables"
@@ -91,7 +94,7 @@ class Param:
 
     def range_text(self) -> str:
         if self.choices is not None:
-            return "one of " + ", ".join(repr(c) for c in self.choices)
+            return "one of " + ", ".join(str(c) for c in self.choices)
         if self.type is bool:
             return "true/false"
         if self.type is POINTS:
@@ -102,7 +105,7 @@ class Param:
             return ""
         lo, hi = self.lo, self.hi
         if lo is None and hi is None:
-            return "finite"
+            return "finite" if self.finite else ""
         if hi is None:
             return f"{'>' if self.lo_open else '>='} {lo:g}"
         if lo is None:
@@ -140,6 +143,8 @@ class Param:
             reason = self.rule(out)
             if reason:
                 raise err(key, value, reason)
+        if self.type in (float, int) and self.length is None:
+            self._range(out, key, err)
         return out
 
     def _typed(self, value: Any, key: str, err: ErrorFactory) -> Any:
@@ -161,10 +166,15 @@ class Param:
             return self._points(value, key, err)
         if t is list:
             return self._list(value, key, err)
+        if t is dict:
+            if not isinstance(value, Mapping):
+                raise err(key, value, "must be a table")
+            item = Param(self.name, self.item if self.item is not None else ANY)
+            return {k: item.check(v, f"{key}.{k}", err) for k, v in value.items()}
         if self.length is not None:
             if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != self.length:
                 raise err(key, value, f"must be a list of {self.length} numbers")
-            return tuple(self._number(v, key, err) for v in value)
+            return tuple(self._range(self._number(v, key, err), key, err) for v in value)
         return self._number(value, key, err)
 
     def _choice(self, value: Any, key: str, err: ErrorFactory) -> None:
@@ -209,11 +219,14 @@ class Param:
             # TOML tells 2 from 2.0: a count given as a float is a mistake, as in every file's int keys
             if not isinstance(value, int):
                 raise err(key, value, "must be a whole number")
-        elif not math.isfinite(value):
-            raise err(key, value, "must be a finite number")
+        elif math.isnan(value) or (self.finite and not math.isfinite(value)):
+            raise err(key, value, "must be a finite number" if self.finite else "must be a number")
         else:
             value = float(value)
         self._choice(value, key, err)
+        return value
+
+    def _range(self, value: Any, key: str, err: ErrorFactory) -> Any:
         if (self.lo is not None and (value < self.lo or (self.lo_open and value == self.lo))) or \
                 (self.hi is not None and (value > self.hi or (self.hi_open and value == self.hi))):
             rng = self.range_text()

@@ -45,6 +45,7 @@ from typing import Any, Callable, Mapping
 import can
 import numpy as np
 
+from controller.params import REQUIRED, Param, Section
 from hil.frames import FEEDBACK_ID, SYNC_ID, TORQUE_ID
 
 FRAME_IDS = {"Sync": SYNC_ID, "TorqueCommand": TORQUE_ID, "WheelFeedback": FEEDBACK_ID}
@@ -98,94 +99,77 @@ class Faults:
         return any(f.link == link and f.active(t) for f in self.links)
 
 
+def _check_interval(tbl: dict[str, Any], err, dot: str) -> None:
+    if tbl["stop"] <= tbl["start"]:
+        raise err(f"{dot}stop", tbl["stop"], f"must be after start ({tbl['start']})")
+
+
+def _check_sync(tbl: dict[str, Any], err, dot: str) -> None:
+    if "Sync" in tbl["frames"] or "all" in tbl["frames"]:
+        if tbl["corrupt"] or tbl["duplicate"]:
+            # the Sync carries no CRC or counter (as CANopen's): such a fault is not detectable
+            raise err(f"{dot}frames", "Sync", "Sync frames can be dropped or delayed, not corrupted or duplicated")
+
+
+_PROBABILITY = {"lo": 0.0, "hi": 1.0}
+_INTERVAL = (
+    Param("start", float, 0.0, "begin (within the run)", "s", lo=0.0),
+    Param("stop", float, math.inf, "end", "s", lo=0.0, finite=False, doc_default="the end of the run"),
+)
+FRAMES = Section("faults.frames", (
+    Param("frames", list, ["all"], "frame names of hil/ddmr.dbc, or all", item=str, min_items=1,
+          choices=("all", *FRAME_IDS)),
+    *_INTERVAL,
+    Param("drop", float, 0.0, "probability a frame is lost", **_PROBABILITY),
+    Param("duplicate", float, 0.0, "probability it arrives twice", **_PROBABILITY),
+    Param("corrupt", float, 0.0, "probability one random bit of it flips (frames with a CRC only)", **_PROBABILITY),
+    Param("delay_steps", int, 0, "every frame arrives this many control steps late", "steps", lo=0, hi=1000),
+), "[[faults.frames]]: on the bus, between the bus and the node that receives", (_check_interval, _check_sync))
+SILENCE = Section("faults.silence", (
+    Param("node", str, REQUIRED, "the node that sends nothing", choices=("controller", "sim")),
+    *_INTERVAL,
+), "[[faults.silence]]: one node sends nothing in an interval", (_check_interval,))
+PROCESS = Section("faults.process", (
+    Param("action", str, REQUIRED, "kill (SIGKILL), hang (SIGSTOP: it stops answering), restart", choices=ACTIONS),
+    Param("t", float, 0.0, "when (within the run)", "s", lo=0.0),
+), "[[faults.process]]: the controller process (separate-process runs)")
+LINK = Section("faults.link", (
+    Param("link", str, REQUIRED, "pose (sim to controller) or gcs (controller to ground stations)", choices=LINKS),
+    *_INTERVAL,
+), "[[faults.link]]: MAVLink links down in an interval", (_check_interval,))
+FAULTS = Section("faults", (
+    Param("seed", int, 0, "seed of the one generator every fault draws from, in step order", lo=0),
+    Param("frames", list, [], "frame faults", item=FRAMES),
+    Param("silence", list, [], "silent nodes", item=SILENCE),
+    Param("process", list, [], "controller process faults", item=PROCESS),
+    Param("link", list, [], "MAVLink link faults", item=LINK),
+), "[faults]: seeded fault injection")
+SECTIONS = (FAULTS, FRAMES, SILENCE, PROCESS, LINK)
+
+
 def parse_faults(raw: Any, duration: float, err: Callable[[str, Any, str], Exception]) -> Faults:
-    """The [faults] table, validated; err(key, value, reason) builds the error."""
+    """The [faults] table, validated against FAULTS; err(key, value, reason) builds the error."""
     if raw is None:
         return Faults()
-    if not isinstance(raw, Mapping):
-        raise err("faults", raw, "must be a table")
-    known = {"seed", "frames", "silence", "process", "link"}
-    for k in raw:
-        if k not in known:
-            raise err(f"faults.{k}", raw[k], f"unknown key; known: {', '.join(sorted(known))}")
-    seed = raw.get("seed", 0)
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise err("faults.seed", seed, "must be a whole number >= 0")
+    f = FAULTS.validate(raw, err)
 
-    def items(name: str) -> list[tuple[str, Mapping]]:
-        v = raw.get(name, [])
-        if not isinstance(v, list) or not all(isinstance(x, Mapping) for x in v):
-            raise err(f"faults.{name}", v, f"must be an array of tables ([[faults.{name}]])")
-        return [(f"faults.{name}[{i}]", x) for i, x in enumerate(v)]
-
-    def number(where: str, tbl: Mapping, key: str, default: float, lo: float = 0.0, hi: float = math.inf) -> float:
-        v = tbl.get(key, default)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
-            raise err(f"{where}.{key}", v, "must be a number")
-        if not lo <= v <= hi:
-            raise err(f"{where}.{key}", v, f"must be within [{lo}, {hi}]")
-        return float(v)
-
-    def check_keys(where: str, tbl: Mapping, allowed: set[str]) -> None:
-        for k in tbl:
-            if k not in allowed:
-                raise err(f"{where}.{k}", tbl[k], f"unknown key; known: {', '.join(sorted(allowed))}")
-
-    def interval(where: str, tbl: Mapping) -> tuple[float, float]:
-        start = number(where, tbl, "start", 0.0, 0.0, duration)
-        stop = number(where, tbl, "stop", math.inf, 0.0)
-        if stop <= start:
-            raise err(f"{where}.stop", stop, f"must be after start ({start})")
-        return start, stop
+    def within_run(kind: str, key: str) -> list[dict[str, Any]]:
+        for i, tbl in enumerate(f[kind]):
+            if tbl[key] > duration:
+                raise err(f"faults.{kind}[{i}].{key}", tbl[key], f"must be within the run [0, {duration:g}]")
+        return f[kind]
 
     frames: list[FrameFault] = []
-    for where, tbl in items("frames"):
-        check_keys(where, tbl, {"frames", "start", "stop", "drop", "duplicate", "corrupt", "delay_steps"})
-        names = tbl.get("frames", ["all"])
-        if not isinstance(names, list) or not names:
-            raise err(f"{where}.frames", names, "must be a list of frame names")
-        ids = set()
-        for n in names:
-            if n == "all":
-                ids |= set(FRAME_IDS.values())
-            elif n in FRAME_IDS:
-                ids.add(FRAME_IDS[n])
-            else:
-                raise err(f"{where}.frames", n, f"unknown frame; known: all, {', '.join(FRAME_IDS)}")
-        start, stop = interval(where, tbl)
-        delay = tbl.get("delay_steps", 0)
-        if not isinstance(delay, int) or isinstance(delay, bool) or not 0 <= delay <= 1000:
-            raise err(f"{where}.delay_steps", delay, "must be a whole number of steps from 0 to 1000")
-        ff = FrameFault(frozenset(ids), start, stop, number(where, tbl, "drop", 0.0, 0.0, 1.0),
-                        number(where, tbl, "duplicate", 0.0, 0.0, 1.0), number(where, tbl, "corrupt", 0.0, 0.0, 1.0),
-                        delay)
-        if SYNC_ID in ids and (ff.corrupt or ff.duplicate):
-            # the Sync carries no CRC or counter (as CANopen's): such a fault is not detectable
-            raise err(f"{where}.frames", "Sync", "Sync frames can be dropped or delayed, not corrupted or duplicated")
-        frames.append(ff)
-    for where, tbl in items("silence"):
-        check_keys(where, tbl, {"node", "start", "stop"})
-        node = tbl.get("node")
-        if node not in ("controller", "sim"):
-            raise err(f"{where}.node", node, 'must be "controller" or "sim"')
-        start, stop = interval(where, tbl)
-        ids = frozenset(i for i, s in SENDER.items() if s == node)
-        frames.append(FrameFault(ids, start, stop, drop=1.0))
-    process: list[ProcessFault] = []
-    for where, tbl in items("process"):
-        check_keys(where, tbl, {"action", "t"})
-        action = tbl.get("action")
-        if action not in ACTIONS:
-            raise err(f"{where}.action", action, f"must be one of {', '.join(ACTIONS)}")
-        process.append(ProcessFault(number(where, tbl, "t", 0.0, 0.0, duration), action))
-    links: list[LinkFault] = []
-    for where, tbl in items("link"):
-        check_keys(where, tbl, {"link", "start", "stop"})
-        link = tbl.get("link")
-        if link not in LINKS:
-            raise err(f"{where}.link", link, f"must be one of {', '.join(LINKS)}")
-        links.append(LinkFault(link, *interval(where, tbl)))
-    return Faults(seed, tuple(frames), tuple(sorted(process, key=lambda p: p.t)), tuple(links))
+    for tbl in within_run("frames", "start"):
+        ids = frozenset(set(FRAME_IDS.values()) if "all" in tbl["frames"] else {FRAME_IDS[n] for n in tbl["frames"]})
+        frames.append(FrameFault(ids, tbl["start"], tbl["stop"], tbl["drop"], tbl["duplicate"], tbl["corrupt"],
+                                 tbl["delay_steps"]))
+    for tbl in within_run("silence", "start"):
+        ids = frozenset(i for i, s in SENDER.items() if s == tbl["node"])
+        frames.append(FrameFault(ids, tbl["start"], tbl["stop"], drop=1.0))
+    process = [ProcessFault(tbl["t"], tbl["action"]) for tbl in within_run("process", "t")]
+    links = [LinkFault(tbl["link"], tbl["start"], tbl["stop"]) for tbl in within_run("link", "start")]
+    return Faults(f["seed"], tuple(frames), tuple(sorted(process, key=lambda p: p.t)), tuple(links))
 
 
 @dataclass

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from controller.params import REQUIRED, Param, Section, unknown_key_reason
 from ddmr_errors import FileKeyError
 from hil.faults import Faults, parse_faults
 
@@ -127,14 +128,96 @@ def _dump(data: Mapping[str, Any]) -> str:
     return tomli_w.dumps(data)
 
 
-_RUN_DEFAULTS = {"duration": 120.0, "control_period": 0.01, "mode": "lockstep", "speed": 1.0,
-                 "bus": DEFAULT_BUS, "answer_timeout": 5.0}
-_START_DEFAULTS = {"x": 2.2, "y": -0.2, "psi": math.pi / 2, "v": 0.0, "w": 0.0}
-_NOISE_DEFAULTS = {"sigma_v": 0.0, "sigma_w": 0.0, "seed": 0}
-_DIST_DEFAULTS = {"a": 0.0, "omega": 0.0, "b": 0.0, "on": True}
-_SECTIONS = {"run", "trajectory", "start", "controller", "plant", "noise", "disturbance", "drives", "events", "scenario",
-             "faults"}
 MODES = ("lockstep", "realtime")
+MIN_CONTROL_PERIOD = 1e-6  # s: the Sync frame's clock ticks in microseconds
+MAX_CONTROL_PERIOD = 1.0  # s: slower is no longer a velocity loop
+MAX_STEPS = 2 ** 32 - 1  # the Sync frame's step counter is 32 bits
+
+
+def _control_period_rule(dt: float) -> str | None:
+    if not MIN_CONTROL_PERIOD <= dt <= MAX_CONTROL_PERIOD:
+        return f"must be between {MIN_CONTROL_PERIOD:g} s (1 us) and {MAX_CONTROL_PERIOD:g} s"
+    if abs(dt * 1e6 - round(dt * 1e6)) > 1e-6:
+        return "must be a whole number of microseconds (the Sync frame carries sim time in us)"
+    return None
+
+
+def _bus_rule(spec: str) -> str | None:
+    if spec == DEFAULT_BUS:
+        return None
+    from hil.canbus.spec import BusSpecError, parse_bus_spec
+
+    try:
+        parse_bus_spec(spec)
+    except BusSpecError as e:
+        return str(e)
+    return None
+
+
+def _check_run(run: dict[str, Any], err, dot: str) -> None:
+    if run["control_period"] > run["duration"]:
+        raise err(f"{dot}control_period", run["control_period"], f"longer than {dot}duration")
+    if run["duration"] / run["control_period"] > MAX_STEPS:
+        raise err(f"{dot}duration", run["duration"], f"more than {MAX_STEPS} control steps of "
+                  f"{run['control_period']:g} s (the Sync frame counts steps in 32 bits)")
+
+
+def _check_event(ev: dict[str, Any], err, dot: str) -> None:
+    if not ev["set"] and ev["disturbance"] is None:
+        raise err(dot.rstrip("."), {k: v for k, v in ev.items() if v is not None and v != {}},
+                  "does nothing: give set = {...} or disturbance")
+
+
+_POSITIVE = {"lo": 0.0, "lo_open": True}
+RUN = Section("run", (
+    Param("duration", float, 120.0, "simulated time of the run", "s", **_POSITIVE),
+    Param("control_period", float, 0.01, "control period and CAN Sync period: 1 us to 1 s, a whole number of "
+          "us (the Sync frame carries sim time in us); also the FMU's communication step", "s",
+          lo=MIN_CONTROL_PERIOD, hi=MAX_CONTROL_PERIOD, rule=_control_period_rule),
+    Param("mode", str, "lockstep", "lockstep: as fast as the stack goes, every answer awaited; realtime: paced "
+          "against the wall clock", choices=MODES),
+    Param("speed", float, 1.0, "real-time factor target in realtime mode", **_POSITIVE),
+    Param("bus", str, DEFAULT_BUS, "the CAN bus (hil.canbus.spec); the default is the project's own bus on a fresh "
+          "per-run channel", rule=_bus_rule),
+    Param("answer_timeout", float, 5.0, "wall time: a controller silent this long is declared hung", "s",
+          **_POSITIVE),
+), "how long, how fast and over which bus", (_check_run,))
+START = Section("start", (
+    Param("x", float, 2.2, "initial x of the controlled point", "m"),
+    Param("y", float, -0.2, "initial y of the controlled point", "m"),
+    Param("psi", float, math.pi / 2, "initial heading", "rad"),
+    Param("v", float, 0.0, "initial linear speed", "m/s"),
+    Param("w", float, 0.0, "initial angular rate", "rad/s"),
+), "the robot's initial state")
+NOISE = Section("noise", (
+    Param("sigma_v", float, 0.0, "standard deviation of the noise on the measured v", "m/s", lo=0.0),
+    Param("sigma_w", float, 0.0, "standard deviation of the noise on the measured w", "rad/s", lo=0.0),
+    Param("seed", int, 0, "seed of the noise generator"),
+), "sensor noise on the measured v, w")
+DISTURBANCE = Section("disturbance", (
+    Param("a", float, 0.0, "amplitude of the sine", "N m"),
+    Param("omega", float, 0.0, "angular frequency of the sine", "rad/s"),
+    Param("b", float, 0.0, "constant offset", "N m"),
+    Param("on", bool, True, "on from the start (events switch it)"),
+), "xi(t) = a sin(omega t) + b added to both wheel torques (paper 6.4) while on")
+DRIVES = Section("drives", (
+    Param("timeout", float, 0.05, "sim time: zero torque when the newest valid command is older", "s",
+          **_POSITIVE),
+), "the virtual drives")
+EVENT = Section("events", (
+    Param("t", float, REQUIRED, "when (within the run)", "s", missing="every event needs a time"),
+    Param("set", dict, {}, "tunable FMU parameters to set, e.g. { scale_mass = 1.5 } (scale factors > 0)",
+          item=float),
+    Param("disturbance", str, None, "switch the disturbance", choices=("on", "off"), doc_default="unchanged"),
+), "[[events]]: one or more changes at time t", (_check_event,))
+OPEN_SECTIONS = {"trajectory": "kind [\"circle\"] and that trajectory's own keys (tables below)",
+                 "controller": "name [\"fo-sta-ac\"] and that controller's settings (docs/settings.md)",
+                 "plant": "FMU parameters (plant_fmu.PARAMETERS, table below)",
+                 "scenario": "about the file: name [the file's stem] and a paper study's keys (claim, compare, "
+                             "verdict, sensitivity: hil/paper.py)"}
+SECTIONS = {s.name: s for s in (RUN, START, NOISE, DISTURBANCE, DRIVES)}
+_SECTIONS = ("run", "trajectory", "start", "controller", "plant", "noise", "disturbance", "drives", "events",
+             "faults")  # in the order of the docs; [scenario] (meta) is known but not listed
 
 
 def read_toml(p: Path, error: type[ScenarioError] = ScenarioError) -> tuple[str, dict[str, Any]]:
@@ -169,59 +252,25 @@ def parse_scenario(data: Mapping[str, Any], *, path: str = "<scenario>", text: s
         return ScenarioError(path, key, value, reason)
 
     for sec in data:
-        if sec not in _SECTIONS:
-            raise err(sec, data[sec], f"unknown section; known: {', '.join(sorted(_SECTIONS - {'scenario'}))}")
-    for sec in _SECTIONS - {"events", "faults"}:
+        if sec not in _SECTIONS and sec != "scenario":
+            raise err(sec, data[sec], unknown_key_reason(sec, sorted(_SECTIONS), "section"))
+    for sec in (*SECTIONS, *OPEN_SECTIONS):
         if sec in data and not isinstance(data[sec], Mapping):
             raise err(sec, data[sec], "must be a table")
 
-    def table(sec: str, defaults: Mapping[str, Any] | None) -> dict[str, Any]:
-        given = dict(data.get(sec, {}))
-        if defaults is None:
-            return given
-        for k in given:
-            if k not in defaults:
-                raise err(f"{sec}.{k}", given[k], f"unknown key; known: {', '.join(defaults)}")
-        out = dict(defaults)
-        for k, v in given.items():
-            out[k] = _typed(f"{sec}.{k}", v, defaults[k], err)
-        return out
-
     meta = dict(data.get("scenario", {}))
-    run = table("run", _RUN_DEFAULTS)
-    _positive("run.duration", run["duration"], err)
-    _positive("run.control_period", run["control_period"], err)
-    _positive("run.speed", run["speed"], err)
-    _positive("run.answer_timeout", run["answer_timeout"], err)
-    if not MIN_CONTROL_PERIOD <= run["control_period"] <= MAX_CONTROL_PERIOD:
-        raise err("run.control_period", run["control_period"],
-                  f"must be between {MIN_CONTROL_PERIOD:g} s (1 us) and {MAX_CONTROL_PERIOD:g} s")
-    if abs(run["control_period"] * 1e6 - round(run["control_period"] * 1e6)) > 1e-6:
-        raise err("run.control_period", run["control_period"], "must be a whole number of microseconds "
-                  "(the Sync frame carries sim time in us)")
-    if run["control_period"] > run["duration"]:
-        raise err("run.control_period", run["control_period"], "longer than run.duration")
-    if run["duration"] / run["control_period"] > MAX_STEPS:
-        raise err("run.duration", run["duration"], f"more than {MAX_STEPS} control steps of "
-                  f"{run['control_period']:g} s (the Sync frame counts steps in 32 bits)")
-    if run["mode"] not in MODES:
-        raise err("run.mode", run["mode"], f"must be one of {', '.join(MODES)}")
-    _check_bus("run.bus", run["bus"], err)
+    run = RUN.validate(data.get("run", {}), err)
+    start = START.validate(data.get("start", {}), err)
+    noise = NOISE.validate(data.get("noise", {}), err)
+    dist = DISTURBANCE.validate(data.get("disturbance", {}), err)
+    drives = DRIVES.validate(data.get("drives", {}), err)
 
-    start = table("start", _START_DEFAULTS)
-    noise = table("noise", _NOISE_DEFAULTS)
-    for k in ("sigma_v", "sigma_w"):
-        if noise[k] < 0:
-            raise err(f"noise.{k}", noise[k], "a standard deviation cannot be negative")
-    dist = table("disturbance", _DIST_DEFAULTS)
-    drives = table("drives", {"timeout": 0.05})
-    _positive("drives.timeout", drives["timeout"], err)
-
-    trajectory = table("trajectory", None)
+    # open tables: their own libraries validate them (_check_with_libraries)
+    trajectory = dict(data.get("trajectory", {}))
     trajectory.setdefault("kind", "circle")
-    controller = table("controller", None)
+    controller = dict(data.get("controller", {}))
     controller.setdefault("name", "fo-sta-ac")
-    plant = table("plant", None)
+    plant = dict(data.get("plant", {}))
     for k, v in plant.items():
         if isinstance(v, float) and not math.isfinite(v):
             raise err(f"plant.{k}", v, "must be a finite number")
@@ -229,7 +278,8 @@ def parse_scenario(data: Mapping[str, Any], *, path: str = "<scenario>", text: s
     events = _events(data.get("events", []), run["duration"], err)
     faults = parse_faults(data.get("faults"), run["duration"], err)
     sc = Scenario(
-        path=path, text=text if text is not None else _dump(data), name=str(meta.get("name", Path(path).stem)),
+        path=path, text=text if text is not None else _dump(data),
+        name=str(meta.get("name", Path(path).stem)),
         duration=run["duration"], control_period=run["control_period"], mode=run["mode"], speed=run["speed"],
         bus=run["bus"], answer_timeout=run["answer_timeout"], trajectory=trajectory, start=start,
         controller=controller, plant=plant, noise=noise, disturbance=dist, drive_timeout=drives["timeout"],
@@ -237,34 +287,6 @@ def parse_scenario(data: Mapping[str, Any], *, path: str = "<scenario>", text: s
     )
     _check_with_libraries(sc, err)
     return sc
-
-
-def _typed(key: str, value: Any, default: Any, err) -> Any:
-    if isinstance(default, bool):
-        if not isinstance(value, bool):
-            raise err(key, value, "must be true or false")
-        return value
-    if isinstance(default, (int, float)) and not isinstance(default, bool):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise err(key, value, "must be a number")
-        if isinstance(default, int) and not isinstance(value, int):
-            raise err(key, value, "must be a whole number")
-        if not math.isfinite(value):
-            raise err(key, value, "must be a finite number")
-        return type(default)(value) if isinstance(default, float) else value
-    if isinstance(default, str) and not isinstance(value, str):
-        raise err(key, value, "must be a string")
-    return value
-
-
-MIN_CONTROL_PERIOD = 1e-6  # s: the Sync frame's clock ticks in microseconds
-MAX_CONTROL_PERIOD = 1.0  # s: slower is no longer a velocity loop
-MAX_STEPS = 2 ** 32 - 1  # the Sync frame's step counter is 32 bits
-
-
-def _positive(key: str, value: float, err) -> None:
-    if not value > 0:
-        raise err(key, value, "must be > 0")
 
 
 def _check_h_max(sc: Scenario, err) -> None:
@@ -283,44 +305,12 @@ def _check_h_max(sc: Scenario, err) -> None:
                   f"{sc.control_period / MAX_INTERNAL_STEPS:g} s")
 
 
-def _check_bus(key: str, spec: str, err) -> None:
-    if spec == DEFAULT_BUS:
-        return
-    from hil.canbus.spec import BusSpecError, parse_bus_spec
-
-    try:
-        parse_bus_spec(spec)
-    except BusSpecError as e:
-        raise err(key, spec, str(e)) from None
-
-
 def _events(raw: Any, duration: float, err) -> tuple[Event, ...]:
-    if not isinstance(raw, list):
-        raise err("events", raw, "must be an array of tables ([[events]])")
     out = []
-    for i, ev in enumerate(raw):
-        where = f"events[{i}]"
-        if not isinstance(ev, Mapping):
-            raise err(where, ev, "must be a table")
-        for k in ev:
-            if k not in ("t", "set", "disturbance"):
-                raise err(f"{where}.{k}", ev[k], "unknown key; known: t, set, disturbance")
-        if "t" not in ev:
-            raise err(f"{where}.t", None, "missing: every event needs a time")
-        t = _typed(f"{where}.t", ev["t"], 0.0, err)
-        if not 0 <= t <= duration:
-            raise err(f"{where}.t", t, f"outside the run (0 to {duration} s)")
-        sets = ev.get("set", {})
-        if not isinstance(sets, Mapping):
-            raise err(f"{where}.set", sets, "must be a table of tunable plant parameters")
-        for k, v in sets.items():
-            _typed(f"{where}.set.{k}", v, 0.0, err)
-        dist = ev.get("disturbance")
-        if dist is not None and dist not in ("on", "off"):
-            raise err(f"{where}.disturbance", dist, 'must be "on" or "off"')
-        if not sets and dist is None:
-            raise err(where, dict(ev), "does nothing: give set = {...} or disturbance")
-        out.append(Event(t=t, set={k: float(v) for k, v in sets.items()}, disturbance=dist))
+    for i, ev in enumerate(Param("events", list, item=EVENT).check(raw, "events", err)):
+        if not 0 <= ev["t"] <= duration:
+            raise err(f"events[{i}].t", ev["t"], f"outside the run (0 to {duration} s)")
+        out.append(Event(t=ev["t"], set=ev["set"], disturbance=ev["disturbance"]))
     return tuple(sorted(out, key=lambda e: e.t))
 
 
