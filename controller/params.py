@@ -304,6 +304,7 @@ class Section:
     params: tuple[Param, ...]
     doc: str = ""
     checks: tuple[Callable[[dict[str, Any], ErrorFactory, str], None], ...] = field(default=())
+    noun: str = "key"  # "unknown key; ..." in messages ("key for uniform")
 
     def __post_init__(self) -> None:
         names = [p.name for p in self.params]
@@ -322,7 +323,7 @@ class Section:
 
     def validate(self, mapping: Any, err: ErrorFactory, prefix: str | None = None) -> dict[str, Any]:
         prefix = self.name if prefix is None else prefix
-        values = validate(self.params, mapping, err, prefix)
+        values = validate(self.params, mapping, err, prefix, noun=self.noun)
         for check in self.checks:
             check(values, err, f"{prefix}." if prefix else "")
         return values

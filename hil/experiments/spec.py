@@ -7,10 +7,11 @@ from __future__ import annotations
 import math
 import os
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
+from controller.params import REQUIRED, Param, Section, unknown_key_reason
 from ddmr_errors import FileKeyError
 from hil.scenario import ScenarioError, read_toml
 
@@ -28,7 +29,6 @@ RESERVED_KEYS = {"controller.name": "list controllers in sweep.controllers",
                  "run.mode": "sweeps run in lockstep, so every sample re-runs to the same numbers"}
 # Figures of logs.metrics.compute_metrics kept in the table (dotted = nested);
 # per-event recovery times are added as events[i].recovery_time_s.
-_SWEEP_KEYS = ("name", "scenario", "controllers", "samples", "seed", "rank_by", "keep_worst", "transient_s")
 _TOP_SECTIONS = ("sweep", "fixed", "vary")
 
 __all__ = ["FORMAT", "METRIC_COLUMNS", "Quantity", "Sample", "SweepError", "SweepOutcome", "SweepSpec",
@@ -154,6 +154,40 @@ def check_key(where: str, key: str, value: Any, err) -> tuple[str, str]:
     return parts[0], parts[1]
 
 
+def _check_above_low(tbl: dict[str, Any], err, dot: str) -> None:
+    whole = isinstance(tbl["low"], int) and isinstance(tbl["high"], int)
+    if (tbl["high"] < tbl["low"]) if whole else not (tbl["high"] > tbl["low"]):
+        raise err(f"{dot}high", tbl["high"], f"must be {'>=' if whole else '>'} low = {tbl['low']}")
+
+
+def _std_rule(std: float) -> str | None:
+    return "a standard deviation cannot be negative" if std < 0 else None
+
+
+def _distribution(dist: str, doc: str, *params: Param, checks=()) -> Section:
+    needs = ", ".join(p.name for p in params)
+    return Section(dist, (Param("dist", str, REQUIRED, "the distribution", choices=tuple(DISTRIBUTIONS)),
+                          *(replace(p, missing=f"a {dist} quantity needs {needs}") for p in params)),
+                   doc, checks, noun=f"key for {dist}")
+
+
+DISTRIBUTION_SECTIONS: dict[str, Section] = {
+    "uniform": _distribution("uniform", "uniform on [low, high]: drawn `samples` times",
+                             Param("low", float, REQUIRED, "lower end"),
+                             Param("high", float, REQUIRED, "upper end (> low)"), checks=(_check_above_low,)),
+    "normal": _distribution("normal", "normal: drawn `samples` times",
+                            Param("mean", float, REQUIRED, "mean"),
+                            Param("std", float, REQUIRED, "standard deviation", lo=0.0, rule=_std_rule)),
+    "integers": _distribution("integers", "whole numbers from low to high, both included: drawn `samples` times",
+                              Param("low", int, REQUIRED, "lowest"),
+                              Param("high", int, REQUIRED, "highest (>= low)"), checks=(_check_above_low,)),
+    "list": _distribution("list", "a grid: every value, each with the same random draws (full factorial)",
+                          Param("values", list, REQUIRED, "the values: numbers, strings or true/false",
+                                min_items=1)),
+}
+assert tuple(DISTRIBUTION_SECTIONS) == tuple(DISTRIBUTIONS)
+
+
 def parse_quantity(key: str, spec: Any, err) -> Quantity:
     where = f"vary.{key}"
     check_key(where, key, spec, err)
@@ -162,38 +196,50 @@ def parse_quantity(key: str, spec: Any, err) -> Quantity:
     dist = spec.get("dist")
     if dist not in DISTRIBUTIONS:
         raise err(f"{where}.dist", dist, f"must be one of {', '.join(DISTRIBUTIONS)}")
-    needed = DISTRIBUTIONS[dist]
-    for k in spec:
-        if k != "dist" and k not in needed:
-            raise err(f"{where}.{k}", spec[k], f"unknown key for {dist}; known: dist, {', '.join(needed)}")
-    for k in needed:
-        if k not in spec:
-            raise err(f"{where}.{k}", None, f"missing: a {dist} quantity needs {', '.join(needed)}")
-    params: dict[str, Any] = {}
-    if dist == "list":
-        values = spec["values"]
-        if not isinstance(values, list) or not values:
-            raise err(f"{where}.values", values, "must be a non-empty list")
-        for i, v in enumerate(values):
-            if isinstance(v, (list, dict)):
-                raise err(f"{where}.values[{i}]", v, "must be a number, a string or true/false")
-            if isinstance(v, float) and not math.isfinite(v):
-                raise err(f"{where}.values[{i}]", v, "must be a finite number")
-        params["values"] = list(values)
-    elif dist == "normal":
-        params["mean"] = float(number(f"{where}.mean", spec["mean"], err))
-        std = float(number(f"{where}.std", spec["std"], err))
-        if std < 0:
-            raise err(f"{where}.std", std, "a standard deviation cannot be negative")
-        params["std"] = std
-    else:
-        whole = dist == "integers"
-        low = number(f"{where}.low", spec["low"], err, whole=whole)
-        high = number(f"{where}.high", spec["high"], err, whole=whole)
-        if (high < low) if whole else not (high > low):
-            raise err(f"{where}.high", high, f"must be {'>=' if whole else '>'} low = {low}")
-        params["low"], params["high"] = (low, high) if whole else (float(low), float(high))
+    params = DISTRIBUTION_SECTIONS[dist].validate(spec, err, where)
+    del params["dist"]
+    for i, v in enumerate(params.get("values", ())):
+        if isinstance(v, (list, dict)):
+            raise err(f"{where}.values[{i}]", v, "must be a number, a string or true/false")
+        if isinstance(v, float) and not math.isfinite(v):
+            raise err(f"{where}.values[{i}]", v, "must be a finite number")
     return Quantity(key, dist, params)
+
+
+def _name_rule(name: str) -> str | None:
+    return "must be a non-empty string without slashes" if not name or any(c in name for c in "/\\\0") else None
+
+
+def _scenario_rule(path: str) -> str | None:
+    return None if path else "must be a path (relative to the sweep file)"
+
+
+def _rank_rule(figure: str) -> str | None:
+    return None if figure in METRIC_COLUMNS else f"unknown figure; known: {', '.join(METRIC_COLUMNS)}"
+
+
+def _check_controllers(sw: dict[str, Any], err, dot: str) -> None:
+    c = sw["controllers"]
+    if c is not None and len(set(c)) != len(c):
+        raise err(f"{dot}controllers", c, "lists a controller twice")
+
+
+SWEEP = Section("sweep", (
+    Param("name", str, None, "the sweep's name (out/sweep-<name>)", rule=_name_rule, doc_default="the file's stem"),
+    Param("scenario", str, REQUIRED, "the base scenario file, relative to this file", rule=_scenario_rule,
+          missing="name the base scenario file"),
+    Param("controllers", list, None, "the controllers to compare (or one name)", item=str, min_items=1,
+          doc_default="the base scenario's controller"),
+    Param("samples", int, None, "random draws per grid cell: required with a random quantity; 1 with grids only",
+          lo=1, doc_default="1 (grids only)"),
+    Param("seed", int, 0, "seed of every random quantity's generator, with crc32 of its key", lo=0),
+    Param("rank_by", str, "position_rmse_m", "the figure of the results table that ranks the worst runs "
+          "(the largest are the worst)", rule=_rank_rule),
+    Param("keep_worst", int, 3, "run logs (MCAP) kept per controller, the worst by rank_by", lo=0),
+    Param("transient_s", float, 10.0, "left out of the _ss (steady-state) figures", "s", lo=0.0),
+), "[sweep]: the base scenario, the controllers and the draws", (_check_controllers,))
+OPEN_SECTIONS = {"fixed": "section.key = value: a scenario key set in every sample (events cannot be set)",
+                 "vary": "section.key = { dist = ... }: a scenario key and its distribution (tables below)"}
 
 
 def parse_sweep(data: Mapping[str, Any], *, path: str = "<sweep>") -> SweepSpec:
@@ -205,17 +251,13 @@ def parse_sweep(data: Mapping[str, Any], *, path: str = "<sweep>") -> SweepSpec:
 
     for sec in data:
         if sec not in _TOP_SECTIONS:
-            raise err(sec, data[sec], f"unknown section; known: {', '.join(_TOP_SECTIONS)}")
+            raise err(sec, data[sec], unknown_key_reason(sec, _TOP_SECTIONS, "section"))
         if not isinstance(data[sec], Mapping):
             raise err(sec, data[sec], "must be a table")
     sw = dict(data.get("sweep", {}))
-    for k in sw:
-        if k not in _SWEEP_KEYS:
-            raise err(f"sweep.{k}", sw[k], f"unknown key; known: {', '.join(_SWEEP_KEYS)}")
-    if "scenario" not in sw:
-        raise err("sweep.scenario", None, "missing: name the base scenario file")
-    if not isinstance(sw["scenario"], str) or not sw["scenario"]:
-        raise err("sweep.scenario", sw["scenario"], "must be a path (relative to the sweep file)")
+    if isinstance(sw.get("controllers"), str):
+        sw["controllers"] = [sw["controllers"]]
+    sw = SWEEP.validate(sw, err)
     scenario_path = Path(sw["scenario"])
     if not scenario_path.is_absolute():
         scenario_path = Path(os.path.normpath(Path(path).parent / scenario_path))
@@ -223,29 +265,8 @@ def parse_sweep(data: Mapping[str, Any], *, path: str = "<sweep>") -> SweepSpec:
         raise err("sweep.scenario", sw["scenario"], f"no such file ({scenario_path})")
     base = load_scenario(scenario_path)  # its own errors name the scenario file
 
-    name = sw.get("name", Path(path).stem)
-    if not isinstance(name, str) or not name or any(c in name for c in "/\\\0"):
-        raise err("sweep.name", name, "must be a non-empty string without slashes")
-    seed = number("sweep.seed", sw.get("seed", 0), err, whole=True)
-    if seed < 0:
-        raise err("sweep.seed", seed, "must be >= 0")
-    keep_worst = number("sweep.keep_worst", sw.get("keep_worst", 3), err, whole=True)
-    if keep_worst < 0:
-        raise err("sweep.keep_worst", keep_worst, "must be >= 0")
-    transient_s = float(number("sweep.transient_s", sw.get("transient_s", 10.0), err))
-    if transient_s < 0:
-        raise err("sweep.transient_s", transient_s, "must be >= 0")
-    rank_by = sw.get("rank_by", "position_rmse_m")
-    if rank_by not in METRIC_COLUMNS:
-        raise err("sweep.rank_by", rank_by, f"unknown figure; known: {', '.join(METRIC_COLUMNS)}")
-
-    controllers = sw.get("controllers", [base.controller_name])
-    if isinstance(controllers, str):
-        controllers = [controllers]
-    if not isinstance(controllers, list) or not controllers or not all(isinstance(c, str) for c in controllers):
-        raise err("sweep.controllers", controllers, "must be a non-empty list of controller names")
-    if len(set(controllers)) != len(controllers):
-        raise err("sweep.controllers", controllers, "lists a controller twice")
+    name = sw["name"] if sw["name"] is not None else Path(path).stem
+    controllers = sw["controllers"] or [base.controller_name]
 
     quantities = tuple(parse_quantity(k, v, err) for k, v in
                        flatten(data.get("vary", {}), "", lambda t: "dist" in t))
@@ -260,10 +281,8 @@ def parse_sweep(data: Mapping[str, Any], *, path: str = "<sweep>") -> SweepSpec:
             raise err(f"fixed.{q.key}", fixed[q.key], "is also varied in [vary]")
 
     random_qs = [q for q in quantities if q.is_random]
-    if "samples" in sw:
-        samples = number("sweep.samples", sw["samples"], err, whole=True)
-        if samples < 1:
-            raise err("sweep.samples", samples, "must be >= 1")
+    samples = sw["samples"]
+    if samples is not None:
         if not random_qs and samples != 1:
             raise err("sweep.samples", samples, "only grid (list) quantities: every draw would be the same run; "
                       "leave samples out or set it to 1")
@@ -274,8 +293,8 @@ def parse_sweep(data: Mapping[str, Any], *, path: str = "<sweep>") -> SweepSpec:
 
     spec = SweepSpec(path=str(path), name=name, scenario_path=str(scenario_path), base_text=base.text,
                      base_controller=base.controller_name, controllers=tuple(controllers), samples=int(samples),
-                     seed=int(seed), quantities=quantities, fixed=fixed, rank_by=rank_by,
-                     keep_worst=int(keep_worst), transient_s=transient_s)
+                     seed=int(sw["seed"]), quantities=quantities, fixed=fixed, rank_by=sw["rank_by"],
+                     keep_worst=int(sw["keep_worst"]), transient_s=sw["transient_s"])
     _check_nominal(spec, err)
     return spec
 
