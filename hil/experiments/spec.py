@@ -133,16 +133,6 @@ def flatten(table: Mapping[str, Any], prefix: str, is_leaf) -> Iterator[tuple[st
             yield key, v
 
 
-def number(key: str, value: Any, err, *, whole: bool = False) -> float | int:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise err(key, value, "must be a number")
-    if not math.isfinite(value):
-        raise err(key, value, "must be a finite number")
-    if whole and not isinstance(value, int):
-        raise err(key, value, "must be a whole number")
-    return value
-
-
 def check_key(where: str, key: str, value: Any, err) -> tuple[str, str]:
     parts = key.split(".")
     if len(parts) != 2 or not all(parts):

@@ -69,21 +69,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+from controller.params import ANY, REQUIRED, Param, Section, unknown_key_reason
 from ddmr_errors import FileKeyError
 from hil.scenario import ScenarioError, read_toml
 
 from .pool import Pool, make_pool
 from .progress import Progress
-from .spec import Quantity, check_key, flatten, number, parse_quantity
+from .spec import Quantity, check_key, flatten, parse_quantity
 from .table import METRIC_COLUMNS
 
 FORMAT = "ddmr-hil-tune/1"
 SAMPLERS = ("tpe", "cmaes")
 _TOP = ("tune", "objective", "scenario", "vary", "gains")
-_TUNE_KEYS = ("name", "controllers", "trials", "batch", "seed", "sampler", "samples", "transient_s",
-              "start_at_defaults")
-_OBJECTIVE_KEYS = ("metric", "fail_value", "weights")
-_SCENARIO_KEYS = ("file", "name", "set")
 _RESERVED = {"controller": "the gains are what is tuned: name them in [gains.<controller>]",
              "run.mode": "tuning runs in lockstep, so every trial re-runs to the same numbers"}
 
@@ -156,6 +153,67 @@ class TuneSpec:
         return " + ".join([self.metric, *(f"{w:g} x {k}" for k, w in self.weights.items())])
 
 
+def _name_rule(name: str) -> str | None:
+    return "must be a non-empty string without slashes or colons" if not name or any(c in name for c in "/\\\0:") \
+        else None
+
+
+def _figure_rule(figure: Any) -> str | None:
+    return None if figure in METRIC_COLUMNS else f"unknown figure; known: {', '.join(METRIC_COLUMNS)}"
+
+
+def _weights_rule(weights: Any) -> str | None:
+    return None if isinstance(weights, Mapping) else 'must be a table, e.g. { "control_energy" = 0.001 }'
+
+
+def _check_controllers(tu: dict[str, Any], err, dot: str) -> None:
+    if len(set(tu["controllers"])) != len(tu["controllers"]):
+        raise err(f"{dot}controllers", tu["controllers"], "lists a controller twice")
+
+
+def _check_gain(g: dict[str, Any], err, dot: str) -> None:
+    if not g["high"] > g["low"]:
+        raise err(f"{dot}high", g["high"], f"must be > low = {g['low']:g}")
+    if g["log"] and g["low"] <= 0:
+        raise err(f"{dot}low", g["low"], "a log-uniform range must start above 0")
+
+
+TUNE = Section("tune", (
+    Param("name", str, None, "the tuning's name (out/tune-<name>)", rule=_name_rule, doc_default="the file's stem"),
+    Param("controllers", list, REQUIRED, "the controllers to tune (or one name)", item=str, min_items=1),
+    Param("trials", int, REQUIRED, "trials per controller: the same budget for all", lo=1),
+    Param("batch", int, 4, "trials asked of the sampler before any is told", lo=1),
+    Param("seed", int, 0, "seed of the samplers and of the [vary] draws", lo=0),
+    Param("sampler", str, "tpe", "Optuna's sampler (cmaes needs the cmaes package)", choices=SAMPLERS),
+    Param("samples", int, 1, "robots drawn per trial; every training scenario runs on each", lo=1),
+    Param("transient_s", float, 5.0, "left out of the _ss (steady-state) figures", "s", lo=0.0),
+    Param("start_at_defaults", bool, True, "trial 0 of each controller: its default gains"),
+), "[tune]: the controllers and the budget", (_check_controllers,))
+OBJECTIVE = Section("objective", (
+    Param("metric", str, "position_rmse_ss_m", "a figure of the sweep table (hil.experiments.table)",
+          rule=_figure_rule),
+    Param("fail_value", float, 1.0, "what a failed run scores"),
+    Param("weights", ANY, {}, 'figure = weight (>= 0) added to the metric, e.g. { "control_energy" = 0.001 }',
+          rule=_weights_rule, doc_default="none"),
+), "[objective]: mean over a trial's runs of metric + sum(weight x figure)")
+SCENARIO = Section("scenario", (
+    Param("file", str, REQUIRED, "a training scenario file, relative to this file (not a paper study)",
+          rule=lambda f: None if f else "must be a scenario file (relative to the tuning file)"),
+    Param("name", ANY, None, "its name in the results", doc_default="its [scenario] name or the file's stem"),
+    Param("set", ANY, {}, 'section.key = value, as a sweep\'s [fixed], e.g. { "run.duration" = 20.0 }',
+          rule=lambda v: None if isinstance(v, Mapping) else 'must be a table, e.g. { "run.duration" = 20.0 }',
+          doc_default="none"),
+), "[[scenario]]: the training scenarios (not the paper's studies)")
+WEIGHT = Param("weight", float, 0.0, lo=0.0,
+               rule=lambda w: "must be >= 0 (a weight rewards nothing)" if w < 0 else None)
+GAIN = Section("gains", (
+    Param("low", float, REQUIRED, "lower end, within the setting's range", missing="a gain's range needs low and high"),
+    Param("high", float, REQUIRED, "upper end (> low)", missing="a gain's range needs low and high"),
+    Param("log", bool, False, "log-uniform rather than uniform"),
+), "[gains.<controller>] <setting> = { low, high, log } or \"default\": the range a tunable setting is tuned on",
+    (_check_gain,))
+
+
 def default_gains(controller: str) -> tuple[Gain, ...]:
     """Every `tunable` setting of the controller's schema with its default range."""
     from controller.settings import SCHEMAS
@@ -194,21 +252,8 @@ def _gain(controller: str, name: str, spec: Any, err) -> Gain:
         return _default_gain(p)
     if not isinstance(spec, Mapping):
         raise err(where, spec, 'must be "default" or a table, e.g. { low = 0.1, high = 10.0, log = true }')
-    for k in spec:
-        if k not in ("low", "high", "log"):
-            raise err(f"{where}.{k}", spec[k], "unknown key; known: low, high, log")
-    for k in ("low", "high"):
-        if k not in spec:
-            raise err(f"{where}.{k}", None, "missing: a gain's range needs low and high")
-    low = float(number(f"{where}.low", spec["low"], err))
-    high = float(number(f"{where}.high", spec["high"], err))
-    log = spec.get("log", False)
-    if not isinstance(log, bool):
-        raise err(f"{where}.log", log, "must be true or false")
-    if not high > low:
-        raise err(f"{where}.high", high, f"must be > low = {low:g}")
-    if log and low <= 0:
-        raise err(f"{where}.low", low, "a log-uniform range must start above 0")
+    g = GAIN.validate(spec, err, where)
+    low, high, log = g["low"], g["high"], g["log"]
     for k, v in (("low", low), ("high", high)):
         try:
             p.validate(v)
@@ -226,74 +271,34 @@ def parse_tune(data: Mapping[str, Any], *, path: str = "<tune>") -> TuneSpec:
 
     for sec in data:
         if sec not in _TOP:
-            raise err(sec, data[sec], f"unknown section; known: {', '.join(_TOP)}")
+            raise err(sec, data[sec], unknown_key_reason(sec, _TOP, "section"))
     for sec in ("tune", "objective", "vary", "gains"):
         if sec in data and not isinstance(data[sec], Mapping):
             raise err(sec, data[sec], "must be a table")
     tu = dict(data.get("tune", {}))
-    for k in tu:
-        if k not in _TUNE_KEYS:
-            raise err(f"tune.{k}", tu[k], f"unknown key; known: {', '.join(_TUNE_KEYS)}")
-    name = tu.get("name", Path(path).stem)
-    if not isinstance(name, str) or not name or any(c in name for c in "/\\\0:"):
-        raise err("tune.name", name, "must be a non-empty string without slashes or colons")
-    controllers = tu.get("controllers")
-    if isinstance(controllers, str):
-        controllers = [controllers]
-    if not isinstance(controllers, list) or not controllers or not all(isinstance(c, str) for c in controllers):
-        raise err("tune.controllers", controllers, "must be a non-empty list of controller names")
-    if len(set(controllers)) != len(controllers):
-        raise err("tune.controllers", controllers, "lists a controller twice")
+    if isinstance(tu.get("controllers"), str):
+        tu["controllers"] = [tu["controllers"]]
+    tu = TUNE.validate(tu, err)
+    name = tu["name"] if tu["name"] is not None else Path(path).stem
+    controllers = tu["controllers"]
     for c in controllers:
         if c not in SCHEMAS:
             raise err("tune.controllers", c, f"unknown controller; known: {', '.join(SCHEMAS)}")
-
-    def whole(key: str, default: Any, least: int) -> int:
-        v = number(f"tune.{key}", tu.get(key, default), err, whole=True) if (key in tu or default is not None) \
-            else None
-        if v is None:
-            raise err(f"tune.{key}", None, "missing")
-        if v < least:
-            raise err(f"tune.{key}", v, f"must be >= {least}")
-        return int(v)
-
-    trials = whole("trials", None, 1)
-    batch = whole("batch", 4, 1)
-    seed = whole("seed", 0, 0)
-    samples = whole("samples", 1, 1)
-    sampler = tu.get("sampler", "tpe")
-    if sampler not in SAMPLERS:
-        raise err("tune.sampler", sampler, f"must be one of {', '.join(SAMPLERS)}")
+    trials, batch, seed, samples = tu["trials"], tu["batch"], tu["seed"], tu["samples"]
+    sampler, transient_s, start = tu["sampler"], tu["transient_s"], tu["start_at_defaults"]
     if sampler == "cmaes":
         try:
             import cmaes  # noqa: F401  (Optuna's CmaEsSampler needs it)
         except ImportError:
             raise err("tune.sampler", sampler, "needs the cmaes package: pip install cmaes (or use tpe)") from None
-    transient_s = float(number("tune.transient_s", tu.get("transient_s", 5.0), err))
-    if transient_s < 0:
-        raise err("tune.transient_s", transient_s, "must be >= 0")
-    start = tu.get("start_at_defaults", True)
-    if not isinstance(start, bool):
-        raise err("tune.start_at_defaults", start, "must be true or false")
 
-    ob = dict(data.get("objective", {}))
-    for k in ob:
-        if k not in _OBJECTIVE_KEYS:
-            raise err(f"objective.{k}", ob[k], f"unknown key; known: {', '.join(_OBJECTIVE_KEYS)}")
-    metric = ob.get("metric", "position_rmse_ss_m")
-    if metric not in METRIC_COLUMNS:
-        raise err("objective.metric", metric, f"unknown figure; known: {', '.join(METRIC_COLUMNS)}")
-    fail_value = float(number("objective.fail_value", ob.get("fail_value", 1.0), err))
-    weights_in = ob.get("weights", {})
-    if not isinstance(weights_in, Mapping):
-        raise err("objective.weights", weights_in, 'must be a table, e.g. { "control_energy" = 0.001 }')
+    ob = OBJECTIVE.validate(data.get("objective", {}), err)
+    metric, fail_value = ob["metric"], ob["fail_value"]
     weights: dict[str, float] = {}
-    for k, w in flatten(weights_in, "", lambda t: False):
+    for k, w in flatten(ob["weights"], "", lambda t: False):
         if k not in METRIC_COLUMNS:
             raise err(f"objective.weights.{k}", w, f"unknown figure; known: {', '.join(METRIC_COLUMNS)}")
-        weights[k] = float(number(f"objective.weights.{k}", w, err))
-        if weights[k] < 0:
-            raise err(f"objective.weights.{k}", w, "must be >= 0 (a weight rewards nothing)")
+        weights[k] = WEIGHT.check(w, f"objective.weights.{k}", err)
 
     quantities = tuple(parse_quantity(k, v, err) for k, v in flatten(data.get("vary", {}), "", lambda t: "dist" in t))
     for q in quantities:
@@ -309,12 +314,7 @@ def parse_tune(data: Mapping[str, Any], *, path: str = "<tune>") -> TuneSpec:
     scenarios = []
     for i, s in enumerate(scen):
         where = f"scenario[{i}]"
-        if not isinstance(s, Mapping):
-            raise err(where, s, "must be a table")
-        for k in s:
-            if k not in _SCENARIO_KEYS:
-                raise err(f"{where}.{k}", s[k], f"unknown key; known: {', '.join(_SCENARIO_KEYS)}")
-        scenarios.append(_training_scenario(s, where, path, quantities, err))
+        scenarios.append(_training_scenario(SCENARIO.validate(s, err, where), where, path, quantities, err))
     names = [s.name for s in scenarios]
     if len(set(names)) != len(names):
         raise err("scenario", names, "two training scenarios have the same name: give each a name")
@@ -345,9 +345,7 @@ def parse_tune(data: Mapping[str, Any], *, path: str = "<tune>") -> TuneSpec:
 def _training_scenario(s: Mapping[str, Any], where: str, path: str, quantities, err) -> TrainingScenario:
     import tomli_w
 
-    f = s.get("file")
-    if not isinstance(f, str) or not f:
-        raise err(f"{where}.file", f, "must be a scenario file (relative to the tuning file)")
+    f = s["file"]
     p = Path(f)
     if not p.is_absolute():
         p = Path(os.path.normpath(Path(path).parent / p))
@@ -356,9 +354,7 @@ def _training_scenario(s: Mapping[str, Any], where: str, path: str, quantities, 
     if p.resolve().parent.name == "paper" and p.resolve().parent.parent.name == "scenarios":
         raise err(f"{where}.file", f, "a paper study: the studies are held out to judge the tuned gains")
     text, base = read_toml(p)
-    sets = s.get("set", {})
-    if not isinstance(sets, Mapping):
-        raise err(f"{where}.set", sets, 'must be a table, e.g. { "run.duration" = 20.0 }')
+    sets = s["set"]
     data = tomllib.loads(text)
     for k, v in flatten(sets, "", lambda t: False):
         if k.startswith("controller.") or k == "run.mode":
@@ -369,7 +365,7 @@ def _training_scenario(s: Mapping[str, Any], where: str, path: str, quantities, 
         sec, key = k.split(".")
         data.setdefault(sec, {})[key] = v
     data.setdefault("run", {})["mode"] = "lockstep"
-    name = s.get("name", data.get("scenario", {}).get("name", p.stem))
+    name = s["name"] if s["name"] is not None else data.get("scenario", {}).get("name", p.stem)
     if not isinstance(name, str) or not name or any(c in name for c in "/\\\0"):
         raise err(f"{where}.name", name, "must be a non-empty string without slashes")
     return TrainingScenario(name=name, file=str(p), text=tomli_w.dumps(data))
