@@ -105,7 +105,7 @@ class Param:
             return ""
         lo, hi = self.lo, self.hi
         if lo is None and hi is None:
-            return "finite" if self.finite else ""
+            return "finite" if self.finite and self.type is float else ""
         if hi is None:
             return f"{'>' if self.lo_open else '>='} {lo:g}"
         if lo is None:

@@ -18,7 +18,7 @@ from pathlib import Path
 from ddmr_errors import EXIT_RUN_FAILED, UserError
 from hil import GCS_DEFAULT, STANDALONE_BUS
 
-COMMAND_MODULES = ("hil.replay", "hil.paper", "hil.sweep", "hil.tune")
+COMMAND_MODULES = ("hil.replay", "hil.paper", "hil.sweep", "hil.tune", "hil.schema_doc")
 DEFAULT_SCENARIO = "circle.toml"  # of the scenarios shipped with the package (hil.resources)
 
 BUS_HELP = ("CAN bus: socket:PATH|NAME (default; the project's own Unix-socket bus, a fresh channel per run), "

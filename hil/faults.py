@@ -35,6 +35,9 @@ Frames the sim sends (Sync, WheelFeedback) are faulted on their way to the
 controller; frames the controller sends (TorqueCommand) on their way to the
 drives. The log records frames as the receiver got them, and each injected
 fault as an ``/events`` entry of kind ``injected``.
+
+The tables' keys are declared once (``FAULTS``, ``FRAMES``, ...); their
+reference is generated from the declarations: docs/scenario.md, Faults.
 """
 from __future__ import annotations
 
@@ -124,26 +127,26 @@ FRAMES = Section("faults.frames", (
     Param("duplicate", float, 0.0, "probability it arrives twice", **_PROBABILITY),
     Param("corrupt", float, 0.0, "probability one random bit of it flips (frames with a CRC only)", **_PROBABILITY),
     Param("delay_steps", int, 0, "every frame arrives this many control steps late", "steps", lo=0, hi=1000),
-), "[[faults.frames]]: on the bus, between the bus and the node that receives", (_check_interval, _check_sync))
+), "on the bus, between the bus and the node that receives", (_check_interval, _check_sync))
 SILENCE = Section("faults.silence", (
     Param("node", str, REQUIRED, "the node that sends nothing", choices=("controller", "sim")),
     *_INTERVAL,
-), "[[faults.silence]]: one node sends nothing in an interval", (_check_interval,))
+), "one node sends nothing in an interval", (_check_interval,))
 PROCESS = Section("faults.process", (
     Param("action", str, REQUIRED, "kill (SIGKILL), hang (SIGSTOP: it stops answering), restart", choices=ACTIONS),
     Param("t", float, 0.0, "when (within the run)", "s", lo=0.0),
-), "[[faults.process]]: the controller process (separate-process runs)")
+), "the controller process (separate-process runs)")
 LINK = Section("faults.link", (
     Param("link", str, REQUIRED, "pose (sim to controller) or gcs (controller to ground stations)", choices=LINKS),
     *_INTERVAL,
-), "[[faults.link]]: MAVLink links down in an interval", (_check_interval,))
+), "MAVLink links down in an interval", (_check_interval,))
 FAULTS = Section("faults", (
     Param("seed", int, 0, "seed of the one generator every fault draws from, in step order", lo=0),
     Param("frames", list, [], "frame faults", item=FRAMES),
     Param("silence", list, [], "silent nodes", item=SILENCE),
     Param("process", list, [], "controller process faults", item=PROCESS),
     Param("link", list, [], "MAVLink link faults", item=LINK),
-), "[faults]: seeded fault injection")
+), "the generator's seed and the faults, each an array of tables")
 SECTIONS = (FAULTS, FRAMES, SILENCE, PROCESS, LINK)
 
 

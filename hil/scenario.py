@@ -6,22 +6,11 @@ duration, events at given times, sensor noise with its seed, the drives'
 timeout and the bus. Every error names the file, the key and the bad value
 (``ScenarioError``); the CLI prints it and exits with status 2.
 
-Sections and keys (defaults in brackets)::
-
-    [run]          duration [120.0 s], control_period [0.01 s], mode ["lockstep"|"realtime"],
-                   speed [1.0, real-time factor target in realtime mode], bus ["socket:"],
-                   answer_timeout [5.0 s wall: a controller silent this long is declared hung]
-    [trajectory]   kind ["circle"] and that trajectory's own keys (see controller.trajectories)
-    [start]        x [2.2], y [-0.2], psi [pi/2], v [0], w [0]: the robot's initial state
-    [controller]   name ["fo-sta-ac"] and that controller's settings (controller.settings)
-    [plant]        FMU parameters (plant_fmu.PARAMETERS), e.g. c_r, coulomb = true, h_max
-    [noise]        sigma_v [0], sigma_w [0] (standard deviations on measured v, w), seed [0]
-    [disturbance]  a [0 N m], omega [0 rad/s], b [0 N m], on [true]: xi(t) = a sin(omega t) + b
-                   added to both wheel torques (paper 6.4) while on
-    [drives]       timeout [0.05 s sim time]: zero torque when the newest valid command is older
-    [[events]]     t (s) and one or more of: set = {scale_mass = 1.5, ...} (tunable FMU
-                   parameters), disturbance = "on" | "off"
-    [faults]       seeded fault injection: frames, silence, process, link (see hil.faults)
+Every table's keys are declared once, below (``RUN``, ``START``, ``NOISE``,
+``DISTURBANCE``, ``DRIVES``, ``EVENT``; ``[faults]`` in hil.faults) with the
+machinery of controller.params, and validated with it; the reference with
+every key's type, default, range, unit and meaning is generated from those
+declarations: docs/scenario.md (``ddmr-hil schema scenario``).
 """
 from __future__ import annotations
 
@@ -185,7 +174,7 @@ RUN = Section("run", (
 START = Section("start", (
     Param("x", float, 2.2, "initial x of the controlled point", "m"),
     Param("y", float, -0.2, "initial y of the controlled point", "m"),
-    Param("psi", float, math.pi / 2, "initial heading", "rad"),
+    Param("psi", float, math.pi / 2, "initial heading", "rad", doc_default="pi/2"),
     Param("v", float, 0.0, "initial linear speed", "m/s"),
     Param("w", float, 0.0, "initial angular rate", "rad/s"),
 ), "the robot's initial state")
@@ -207,9 +196,14 @@ DRIVES = Section("drives", (
 EVENT = Section("events", (
     Param("t", float, REQUIRED, "when (within the run)", "s", missing="every event needs a time"),
     Param("set", dict, {}, "tunable FMU parameters to set, e.g. { scale_mass = 1.5 } (scale factors > 0)",
-          item=float),
+          item=float, doc_default="none"),
     Param("disturbance", str, None, "switch the disturbance", choices=("on", "off"), doc_default="unchanged"),
-), "[[events]]: one or more changes at time t", (_check_event,))
+), "one or more changes at time t", (_check_event,))
+# The open tables' own key; the rest of each is its library's (make_trajectory, make_controller)
+TRAJECTORY_KIND = Param("kind", str, "circle", "the trajectory: circle, concentric, line, figure8, waypoints "
+                        "(controller.trajectories); the table's other keys are its own")
+CONTROLLER_NAME = Param("name", str, "fo-sta-ac", "the controller: fo-sta-ac, sta-ac, smc-ac, pi or an installed "
+                        "plugin's; the table's other keys are its settings")
 OPEN_SECTIONS = {"trajectory": "kind [\"circle\"] and that trajectory's own keys (tables below)",
                  "controller": "name [\"fo-sta-ac\"] and that controller's settings (docs/settings.md)",
                  "plant": "FMU parameters (plant_fmu.PARAMETERS, table below)",
@@ -267,9 +261,9 @@ def parse_scenario(data: Mapping[str, Any], *, path: str = "<scenario>", text: s
 
     # open tables: their own libraries validate them (_check_with_libraries)
     trajectory = dict(data.get("trajectory", {}))
-    trajectory.setdefault("kind", "circle")
+    trajectory.setdefault("kind", TRAJECTORY_KIND.default)
     controller = dict(data.get("controller", {}))
-    controller.setdefault("name", "fo-sta-ac")
+    controller.setdefault("name", CONTROLLER_NAME.default)
     plant = dict(data.get("plant", {}))
     for k, v in plant.items():
         if isinstance(v, float) and not math.isfinite(v):

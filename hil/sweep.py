@@ -22,6 +22,9 @@ the scenario keys to vary::
     "noise.seed"    = { dist = "integers", low = 0, high = 1000 }   # both ends included
     "disturbance.a" = { dist = "list", values = [0.0, 0.3] }
 
+Every key with its type, default and range: docs/sweep.md, generated from the
+declarations in hil/experiments/spec.py (``ddmr-hil schema sweep``).
+
 Design: the ``list`` quantities make a full-factorial grid; the random ones
 (uniform, normal, integers) are drawn ``samples`` times, and every grid cell
 gets the same draws (common random numbers: levels of a grid quantity are

@@ -1,6 +1,8 @@
 """The sweep file: its keys, its distributions and their validation (``ddmr-hil sweep``'s input).
 
-The format is described in hil/sweep.py; SweepError names the file, the key and the value.
+The format is described in hil/sweep.py; its keys are declared here (``SWEEP``, ``DISTRIBUTION_SECTIONS``)
+with controller.params and documented from the declarations in docs/sweep.md. SweepError names the file,
+the key and the value.
 """
 from __future__ import annotations
 
@@ -227,7 +229,7 @@ SWEEP = Section("sweep", (
           "(the largest are the worst)", rule=_rank_rule),
     Param("keep_worst", int, 3, "run logs (MCAP) kept per controller, the worst by rank_by", lo=0),
     Param("transient_s", float, 10.0, "left out of the _ss (steady-state) figures", "s", lo=0.0),
-), "[sweep]: the base scenario, the controllers and the draws", (_check_controllers,))
+), "the base scenario, the controllers and the draws", (_check_controllers,))
 OPEN_SECTIONS = {"fixed": "section.key = value: a scenario key set in every sample (events cannot be set)",
                  "vary": "section.key = { dist = ... }: a scenario key and its distribution (tables below)"}
 

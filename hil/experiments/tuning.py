@@ -30,6 +30,9 @@ A tuning file (TOML)::
     mu = { low = 0.3, high = 0.9 }
     k_x = "default"                         # the default range of this gain
 
+Every key with its type, default and range: docs/sweep.md, generated from the
+declarations below (``TUNE``, ``OBJECTIVE``, ``SCENARIO``, ``GAIN``).
+
 Default ranges: a setting bounded above (mu, alpha in (0, 1)) is uniform on
 its range less 5 % at each end; any other is log-uniform on
 [default / 10, default x 10] (a gain that spans decades).
@@ -69,7 +72,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from controller.params import ANY, REQUIRED, Param, Section, unknown_key_reason
+from controller.params import REQUIRED, Param, Section, unknown_key_reason
 from ddmr_errors import FileKeyError
 from hil.scenario import ScenarioError, read_toml
 
@@ -162,10 +165,6 @@ def _figure_rule(figure: Any) -> str | None:
     return None if figure in METRIC_COLUMNS else f"unknown figure; known: {', '.join(METRIC_COLUMNS)}"
 
 
-def _weights_rule(weights: Any) -> str | None:
-    return None if isinstance(weights, Mapping) else 'must be a table, e.g. { "control_energy" = 0.001 }'
-
-
 def _check_controllers(tu: dict[str, Any], err, dot: str) -> None:
     if len(set(tu["controllers"])) != len(tu["controllers"]):
         raise err(f"{dot}controllers", tu["controllers"], "lists a controller twice")
@@ -188,29 +187,28 @@ TUNE = Section("tune", (
     Param("samples", int, 1, "robots drawn per trial; every training scenario runs on each", lo=1),
     Param("transient_s", float, 5.0, "left out of the _ss (steady-state) figures", "s", lo=0.0),
     Param("start_at_defaults", bool, True, "trial 0 of each controller: its default gains"),
-), "[tune]: the controllers and the budget", (_check_controllers,))
+), "the controllers and the budget", (_check_controllers,))
 OBJECTIVE = Section("objective", (
     Param("metric", str, "position_rmse_ss_m", "a figure of the sweep table (hil.experiments.table)",
           rule=_figure_rule),
     Param("fail_value", float, 1.0, "what a failed run scores"),
-    Param("weights", ANY, {}, 'figure = weight (>= 0) added to the metric, e.g. { "control_energy" = 0.001 }',
-          rule=_weights_rule, doc_default="none"),
-), "[objective]: mean over a trial's runs of metric + sum(weight x figure)")
+    Param("weights", dict, {}, 'figure = weight (>= 0) added to the metric, e.g. { "control_energy" = 0.001 }',
+          doc_default="none"),
+), "mean over a trial's runs of metric + sum(weight x figure)")
 SCENARIO = Section("scenario", (
     Param("file", str, REQUIRED, "a training scenario file, relative to this file (not a paper study)",
           rule=lambda f: None if f else "must be a scenario file (relative to the tuning file)"),
-    Param("name", ANY, None, "its name in the results", doc_default="its [scenario] name or the file's stem"),
-    Param("set", ANY, {}, 'section.key = value, as a sweep\'s [fixed], e.g. { "run.duration" = 20.0 }',
-          rule=lambda v: None if isinstance(v, Mapping) else 'must be a table, e.g. { "run.duration" = 20.0 }',
+    Param("name", str, None, "its name in the results", doc_default="its [scenario] name or the file's stem"),
+    Param("set", dict, {}, 'section.key = value, as a sweep\'s [fixed], e.g. { "run.duration" = 20.0 }',
           doc_default="none"),
-), "[[scenario]]: the training scenarios (not the paper's studies)")
+), "the training scenarios (not the paper's studies)")
 WEIGHT = Param("weight", float, 0.0, lo=0.0,
                rule=lambda w: "must be >= 0 (a weight rewards nothing)" if w < 0 else None)
 GAIN = Section("gains", (
     Param("low", float, REQUIRED, "lower end, within the setting's range", missing="a gain's range needs low and high"),
     Param("high", float, REQUIRED, "upper end (> low)", missing="a gain's range needs low and high"),
     Param("log", bool, False, "log-uniform rather than uniform"),
-), "[gains.<controller>] <setting> = { low, high, log } or \"default\": the range a tunable setting is tuned on",
+), "<setting> = { low, high, log } or \"default\": the range a tunable setting is tuned on",
     (_check_gain,))
 
 
