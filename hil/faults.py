@@ -147,7 +147,6 @@ FAULTS = Section("faults", (
     Param("process", list, [], "controller process faults", item=PROCESS),
     Param("link", list, [], "MAVLink link faults", item=LINK),
 ), "the generator's seed and the faults, each an array of tables")
-SECTIONS = (FAULTS, FRAMES, SILENCE, PROCESS, LINK)
 
 
 def parse_faults(raw: Any, duration: float, err: Callable[[str, Any, str], Exception]) -> Faults:

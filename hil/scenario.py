@@ -157,6 +157,10 @@ def _check_event(ev: dict[str, Any], err, dot: str) -> None:
                   "does nothing: give set = {...} or disturbance")
 
 
+def standard_deviation_rule(std: float) -> str | None:
+    return "a standard deviation cannot be negative" if std < 0 else None
+
+
 _POSITIVE = {"lo": 0.0, "lo_open": True}
 RUN = Section("run", (
     Param("duration", float, 120.0, "simulated time of the run", "s", **_POSITIVE),
@@ -179,8 +183,10 @@ START = Section("start", (
     Param("w", float, 0.0, "initial angular rate", "rad/s"),
 ), "the robot's initial state")
 NOISE = Section("noise", (
-    Param("sigma_v", float, 0.0, "standard deviation of the noise on the measured v", "m/s", lo=0.0),
-    Param("sigma_w", float, 0.0, "standard deviation of the noise on the measured w", "rad/s", lo=0.0),
+    Param("sigma_v", float, 0.0, "standard deviation of the noise on the measured v", "m/s", lo=0.0,
+          rule=standard_deviation_rule),
+    Param("sigma_w", float, 0.0, "standard deviation of the noise on the measured w", "rad/s", lo=0.0,
+          rule=standard_deviation_rule),
     Param("seed", int, 0, "seed of the noise generator"),
 ), "sensor noise on the measured v, w")
 DISTURBANCE = Section("disturbance", (

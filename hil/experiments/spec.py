@@ -15,7 +15,7 @@ from typing import Any, Iterator, Mapping
 
 from controller.params import REQUIRED, Param, Section, unknown_key_reason
 from ddmr_errors import FileKeyError
-from hil.scenario import ScenarioError, read_toml
+from hil.scenario import ScenarioError, standard_deviation_rule, read_toml
 
 from .sampling import sample_data
 from .table import METRIC_COLUMNS
@@ -152,10 +152,6 @@ def _check_above_low(tbl: dict[str, Any], err, dot: str) -> None:
         raise err(f"{dot}high", tbl["high"], f"must be {'>=' if whole else '>'} low = {tbl['low']}")
 
 
-def _std_rule(std: float) -> str | None:
-    return "a standard deviation cannot be negative" if std < 0 else None
-
-
 def _distribution(dist: str, doc: str, *params: Param, checks=()) -> Section:
     needs = ", ".join(p.name for p in params)
     return Section(dist, (Param("dist", str, REQUIRED, "the distribution", choices=tuple(DISTRIBUTIONS)),
@@ -169,7 +165,7 @@ DISTRIBUTION_SECTIONS: dict[str, Section] = {
                              Param("high", float, REQUIRED, "upper end (> low)"), checks=(_check_above_low,)),
     "normal": _distribution("normal", "normal: drawn `samples` times",
                             Param("mean", float, REQUIRED, "mean"),
-                            Param("std", float, REQUIRED, "standard deviation", lo=0.0, rule=_std_rule)),
+                            Param("std", float, REQUIRED, "standard deviation", lo=0.0, rule=standard_deviation_rule)),
     "integers": _distribution("integers", "whole numbers from low to high, both included: drawn `samples` times",
                               Param("low", int, REQUIRED, "lowest"),
                               Param("high", int, REQUIRED, "highest (>= low)"), checks=(_check_above_low,)),
