@@ -216,8 +216,8 @@ OPEN_SECTIONS = {"trajectory": "kind [\"circle\"] and that trajectory's own keys
                  "scenario": "about the file: name [the file's stem] and a paper study's keys (claim, compare, "
                              "verdict, sensitivity: hil/paper.py)"}
 SECTIONS = {s.name: s for s in (RUN, START, NOISE, DISTURBANCE, DRIVES)}
-_SECTIONS = ("run", "trajectory", "start", "controller", "plant", "noise", "disturbance", "drives", "events",
-             "faults")  # in the order of the docs; [scenario] (meta) is known but not listed
+TABLES = ("run", "trajectory", "start", "controller", "plant", "noise", "disturbance", "drives", "events",
+          "faults")  # every table of a scenario; [scenario] (about the file) is known too but not listed
 
 
 def read_toml(p: Path, error: type[ScenarioError] = ScenarioError) -> tuple[str, dict[str, Any]]:
@@ -252,8 +252,8 @@ def parse_scenario(data: Mapping[str, Any], *, path: str = "<scenario>", text: s
         return ScenarioError(path, key, value, reason)
 
     for sec in data:
-        if sec not in _SECTIONS and sec != "scenario":
-            raise err(sec, data[sec], unknown_key_reason(sec, sorted(_SECTIONS), "section"))
+        if sec not in TABLES and sec != "scenario":
+            raise err(sec, data[sec], unknown_key_reason(sec, sorted(TABLES), "section"))
     for sec in (*SECTIONS, *OPEN_SECTIONS):
         if sec in data and not isinstance(data[sec], Mapping):
             raise err(sec, data[sec], "must be a table")

@@ -15,7 +15,7 @@ from typing import Any, Iterator, Mapping
 
 from controller.params import REQUIRED, Param, Section, unknown_key_reason
 from ddmr_errors import FileKeyError
-from hil.scenario import ScenarioError, standard_deviation_rule, read_toml
+from hil.scenario import TABLES, ScenarioError, read_toml, standard_deviation_rule
 
 from .sampling import sample_data
 from .table import METRIC_COLUMNS
@@ -24,7 +24,7 @@ FORMAT = "ddmr-hil-sweep/1"
 DISTRIBUTIONS: dict[str, tuple[str, ...]] = {
     "uniform": ("low", "high"), "normal": ("mean", "std"), "integers": ("low", "high"), "list": ("values",)}
 RANDOM = ("uniform", "normal", "integers")
-VARIABLE_SECTIONS = ("run", "trajectory", "start", "controller", "plant", "noise", "disturbance", "drives")
+VARIABLE_SECTIONS = tuple(t for t in TABLES if t not in ("events", "faults"))  # arrays of tables: not one key
 # keys a sweep sets itself: the controller comes from sweep.controllers, and
 # lockstep is what makes a sample repeatable over the full stack
 RESERVED_KEYS = {"controller.name": "list controllers in sweep.controllers",
