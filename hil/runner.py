@@ -857,8 +857,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                                           "bus": "in-process" if in_process else bus, "mode": mode,
                                           "transport": transport_name, "fmu_sha256": sim.plant.fmu_sha256,
                                           "dbc_sha256": dbc_sha256(), "schema_version": str(SCHEMA_VERSION),
-                                          # the frame codec that ran: native (C), generated (Python) or cantools
-                                          "wire_codec": codec.path,
+                                          # which ran: the frame codec (native, generated, cantools), the plant step
+                                          "wire_codec": codec.path, "plant_step": sim.plant.step_path,
                                           "control_period": repr(scenario.control_period),
                                           "cpu_affinity": pinned.describe()})
         guard = frame_log.guard = sim.guard
