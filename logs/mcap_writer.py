@@ -28,10 +28,10 @@ from mcap.records import (
     MetadataIndex, Schema, Statistics, SummaryOffset,
 )
 
-__all__ = ["ChunkedWriter", "MAGIC"]
+__all__ = ["ChunkedWriter", "MAGIC", "MESSAGE_HEAD"]
 
 MAGIC = b"\x89MCAP0\r\n"
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
+MESSAGE_HEAD = _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 _MESSAGE_LENGTH_BASE = _MESSAGE_HEAD.size - 9  # the record length counts what follows opcode and length
 _FOOTER_HEAD = struct.Struct("<BQQQ")
 
@@ -74,13 +74,16 @@ class ChunkedWriter:
         self._attachments = 0
         self._metadata = 0
         self._chunks = 0
-        self._new_chunk()
+        # The open chunk's records (before compression) and its message index, channel id ->
+        # [log time, offset, log time, offset, ...]: the same two objects for the writer's life
+        # (emptied when a chunk is written), so logs.rowwriter's channel states append to them.
+        self.chunk_buffer = bytearray()
+        self.chunk_index: dict[int, list[int]] = {}
 
-    def _new_chunk(self) -> None:
-        self._parts: list[bytes] = []  # the open chunk's records, in order
-        # bytes of the chunk's records so far (before compression): the next record's offset in it
-        self.pending_bytes = 0
-        self._index: dict[int, list[int]] = {}  # channel id -> [log time, offset, log time, offset, ...]
+    @property
+    def pending_bytes(self) -> int:
+        """Bytes of the open chunk's records so far: the next record's offset in it."""
+        return len(self.chunk_buffer)
 
     # -- records outside the hot path ---------------------------------------
     def _write_records(self, *records) -> int:
@@ -95,9 +98,7 @@ class ChunkedWriter:
     def _chunk_record(self, record) -> None:
         builder = RecordBuilder()
         record.write(builder)
-        data = builder.end()
-        self._parts.append(data)
-        self.pending_bytes += len(data)
+        self.chunk_buffer += builder.end()
 
     def start(self, profile: str = "", library: str = "") -> None:
         self._stream.write(MAGIC)
@@ -121,29 +122,30 @@ class ChunkedWriter:
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
         # Only the message index is kept per message: times and counts of a chunk
         # (and so of the file) are taken from it when the chunk is finished.
-        index = self._index.get(channel_id)
+        buf = self.chunk_buffer
+        index = self.chunk_index.get(channel_id)
         if index is None:
-            index = self._index[channel_id] = []
-        index += (log_time, self.pending_bytes)
-        head = _MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_LENGTH_BASE + len(data), channel_id, sequence,
+            index = self.chunk_index[channel_id] = []
+        index += (log_time, len(buf))
+        buf += _MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_LENGTH_BASE + len(data), channel_id, sequence,
                                   log_time, publish_time)
-        self._parts += (head, data)
-        self.pending_bytes += _MESSAGE_HEAD.size + len(data)
+        buf += data
 
     # -- chunks -------------------------------------------------------------------
     def _finish_chunk(self) -> None:
-        if not self._index:
+        index = self.chunk_index
+        if not index:
             return  # mcap's Writer keeps schemas and channels of an empty chunk for the next one
         self._chunks += 1
-        start_ns = min(min(flat[0::2]) for flat in self._index.values())
-        end_ns = max(max(flat[0::2]) for flat in self._index.values())
+        start_ns = min(min(flat[0::2]) for flat in index.values())
+        end_ns = max(max(flat[0::2]) for flat in index.values())
         counts = self._channel_counts
-        for channel_id, flat in self._index.items():
+        for channel_id, flat in index.items():
             counts[channel_id] = counts.get(channel_id, 0) + len(flat) // 2
         if self._start_ns is None or start_ns < self._start_ns:
             self._start_ns = start_ns
         self._end_ns = max(self._end_ns, end_ns)
-        raw = b"".join(self._parts)
+        raw = bytes(self.chunk_buffer)
         packed = raw if self._compress is None else self._compress(raw)
         chunk = Chunk(compression=self._compression, data=packed, message_start_time=start_ns,
                       message_end_time=end_ns, uncompressed_crc=zlib.crc32(raw),
@@ -153,7 +155,7 @@ class ChunkedWriter:
         index_start = start + length
         offsets: dict[int, int] = {}
         out = bytearray()
-        for channel_id, flat in self._index.items():
+        for channel_id, flat in index.items():
             offsets[channel_id] = index_start + len(out)
             n = len(flat)
             out += struct.pack(f"<BQHI{n}Q", Opcode.MESSAGE_INDEX, 6 + 8 * n, channel_id, 8 * n, *flat)
@@ -162,7 +164,8 @@ class ChunkedWriter:
             message_start_time=start_ns, message_end_time=end_ns, chunk_start_offset=start,
             chunk_length=length, message_index_offsets=offsets, message_index_length=len(out),
             compression=self._compression, compressed_size=len(packed), uncompressed_size=len(raw)))
-        self._new_chunk()
+        self.chunk_buffer.clear()
+        index.clear()
 
     def flush(self) -> None:
         self._finish_chunk()

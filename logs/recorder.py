@@ -31,7 +31,7 @@ import math
 import time
 import weakref
 from operator import is_
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -43,6 +43,7 @@ from mcap.writer import LIBRARY_IDENTIFIER
 
 from .mcap_writer import ChunkedWriter
 from .protorow import RowCodec, message_name, valid_field_names
+from .rowwriter import channel_state_class, layout
 from .topics import META_RUN, PROFILE, SCHEMA_VERSION
 
 __all__ = ["Recorder", "schema_for_message", "ENCODINGS"]
@@ -119,27 +120,34 @@ def _check_metadata(name: str, data: Mapping[str, str]) -> dict[str, str]:
 
 
 class _Channel:
-    __slots__ = ("id", "topic", "types", "closed_fields", "last_ns", "seq", "has_wall_time", "codec", "float_names",
+    __slots__ = ("id", "topic", "types", "closed_fields", "has_wall_time", "codec", "float_names",
                  "make", "pack", "numeric", "nfields",
-                 "fixed_values", "live")
+                 "fixed_values", "state")
 
     def __init__(self, channel_id: int, topic: str, types: dict[str, Any], closed_fields: bool,
-                 codec: RowCodec | None = None):
+                 codec: RowCodec | None, state: Any):
         self.codec = codec  # None: a JSON channel
         self.float_names = codec.float_names if codec is not None else ()
         self.make = codec.message_class if codec is not None else None  # the protobuf runtime's class
         self.pack = codec.pack if codec is not None else None  # the same bytes by struct, for a full row
         self.nfields = len(types)
         self.fixed_values = codec.fixed_values if codec is not None else None
-        self.live = None  # the sinks' log(data, log_ns) functions for this channel, in one callable
+        # sequence, last log time, live sinks and the append onto the chunk (logs.rowwriter)
+        self.state = state
         self.numeric = str not in types.values()  # then sum(values) screens for NaN and infinities
         self.id = channel_id
         self.topic = topic
         self.types = types  # field name -> bool/int/float/str or _ANY
         self.closed_fields = closed_fields  # True: fields outside `types` are an error
-        self.last_ns = 0
-        self.seq = 0
         self.has_wall_time = "wall_time" in types
+
+    @property
+    def seq(self) -> int:
+        return self.state.seq
+
+    @property
+    def last_ns(self) -> int:
+        return self.state.last_ns
 
 
 class _Sink:
@@ -149,11 +157,14 @@ class _Sink:
         self.stream = stream
         self.writer = writer
         self.closed = False
+        self.states: list[Any] = []  # the channels' states: told when the file is closed
 
     def close(self) -> None:
         if self.closed:
             return
         self.closed = True
+        for state in self.states:
+            state.closed = 1  # their fast paths hand every later call to the Recorder's (an error)
         try:
             self.writer.finish()
             self.stream.flush()
@@ -184,6 +195,10 @@ class Recorder:
       each gets open(topic, schema_name, schema_encoding, schema_data,
       message_encoding) per channel, returning log(data, log_ns) called with
       each message's bytes as written.
+    native: the channels' hot path (logs.rowwriter): None follows the
+      environment variable DDMR_HIL_NATIVE (auto: the C extension if built),
+      True requires the C extension, False takes the pure-Python twin. The
+      file is the same byte for byte either way.
 
     Not thread-safe: call it from one thread (the runner's loop).
     """
@@ -199,6 +214,7 @@ class Recorder:
         encoding: str = "protobuf",
         profile: str = PROFILE,
         sinks: Sequence[Any] = (),
+        native: bool | None = None,
     ):
         if not isinstance(chunk_size, int) or chunk_size < 1:
             raise ValueError(f"chunk_size must be a positive int (bytes), got {chunk_size!r}")
@@ -207,6 +223,8 @@ class Recorder:
         if encoding not in ENCODINGS:
             raise ValueError(f"encoding must be one of {list(ENCODINGS)}, got {encoding!r}")
         self.encoding = encoding
+        self._State = channel_state_class(native)
+        self.native = self._State.__module__ != __name__.rpartition(".")[0] + ".rowwriter"
         self._sinks = list(sinks)
         checked = {name: _check_metadata(name, data) for name, data in metadata.items()}
         self.path = Path(path)
@@ -300,7 +318,8 @@ class Recorder:
                 data=json.dumps(schema, separators=(",", ":")).encode(),
             )
             channel_id = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=schema_id)
-        channel = _Channel(channel_id, topic, types, closed_fields, codec)
+        kinds, tags = layout(list(types.values())) if codec is not None else ((), ())
+        channel = _Channel(channel_id, topic, types, closed_fields, codec, self._new_state(channel_id, topic, kinds, tags))
         if self._sinks:
             if codec is not None:
                 self._attach(channel, codec.full_name, "protobuf", codec.schema_data, "protobuf")
@@ -309,6 +328,15 @@ class Recorder:
                              json.dumps(schema, separators=(",", ":")).encode(), "json")
         self._channels[topic] = channel
         return channel
+
+    def _new_state(self, channel_id: int, topic: str, kinds: tuple[int, ...] = (), tags: tuple[bytes, ...] = ()):
+        # the state holds the recorder weakly (its slow paths and flush): no cycle, so a
+        # recorder nobody holds is still closed by its finalizer at once
+        writer = self._writer
+        state = self._State(channel_id, topic, writer.chunk_buffer, writer.chunk_index, self._chunk_size,
+                            weakref.ref(self), kinds, tags)
+        self._sink.states.append(state)
+        return state
 
     def _check_field(self, channel: _Channel, name: str, value: Any) -> None:
         """Slow path of write(): a value whose type is not exactly the declared one."""
@@ -401,6 +429,47 @@ class Recorder:
                 self._count_nonfinite(topic, message)
         self._append(channel, log_ns, data, publish_ns)
 
+    def row_writer(self, topic: str, field_names: Sequence[str],
+                   kinds: Sequence[type]) -> Callable[..., None]:
+        """A writer of whole rows of one topic: ``writer(sim_time, *values)``, the values of
+        every field in the order of ``field_names``, each of its kind (float, int, bool, str).
+
+        The record is the one ``write(topic, sim_time, dict(zip(field_names, values)))``
+        writes, byte for byte, with no dict: where the C extension is built (see ``native``)
+        one C call packs the protobuf row and appends it to the chunk. A value not of exactly
+        its kind goes the way write() takes it (an int for a float field is written; a str
+        for a float field is write()'s error, naming the topic, field and value). The channel
+        opens now, with these fields (or, if it is open, must have exactly them); a JSON
+        recorder's writer calls write().
+        """
+        self._check_open()
+        names, kinds = tuple(field_names), tuple(kinds)
+        if len(names) != len(kinds) or len(set(names)) != len(names):
+            raise ValueError(f"topic {topic!r}: row_writer needs one kind per field and no field twice, "
+                             f"got fields {names} and kinds {kinds}")
+        bad = [k for k in kinds if k not in _JSON_TYPE_OF]
+        if bad:
+            raise ValueError(f"topic {topic!r}: kind {bad[0]!r} is not one of float, int, bool, str")
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._open_channel(topic, {n: k() for n, k in zip(names, kinds)}, False)
+        if tuple(channel.types) != names or tuple(channel.types.values()) != kinds:
+            raise ValueError(
+                f"topic {topic!r}: row_writer fields {dict(zip(names, (k.__name__ for k in kinds)))} are not the "
+                f"channel's {({n: getattr(k, '__name__', 'any') for n, k in channel.types.items()})}")
+        if channel.codec is None:  # a JSON channel: write() encodes it
+            return lambda sim_time, *values: self._row_slow(topic, sim_time, *values)
+        return channel.state.row
+
+    def _row_slow(self, topic: str, sim_time: float, *values: Any) -> None:
+        """A row writer's call that its fast path does not take: write() of the same row."""
+        self._check_open()
+        channel = self._channels[topic]
+        if len(values) != len(channel.types):
+            raise ValueError(f"topic {topic!r}: a row of {len(values)} values, but the channel has "
+                             f"{len(channel.types)} fields ({', '.join(channel.types)})")
+        self.write(topic, sim_time, dict(zip(channel.types, values)))
+
     def write_encoded(self, topic: str, sim_time: float, data: bytes, *, schema_name: str, schema_data: bytes,
                       schema_encoding: str = "protobuf", message_encoding: str = "protobuf") -> None:
         """Record one message already encoded (e.g. a Foxglove well-known schema from
@@ -408,15 +477,34 @@ class Recorder:
         Log time and publish time are the sim time, not decreasing per topic."""
         channel = self._channels.get(topic)
         if channel is None:
-            self._check_open()
-            schema_id = self._writer.register_schema(name=schema_name, encoding=schema_encoding, data=schema_data)
-            channel_id = self._writer.register_channel(topic=topic, message_encoding=message_encoding,
-                                                       schema_id=schema_id)
-            channel = self._channels[topic] = _Channel(channel_id, topic, {}, True)
-            if self._sinks:
-                self._attach(channel, schema_name, schema_encoding, schema_data, message_encoding)
-        elif self._sink.closed:
-            self._check_open()
+            channel = self._open_encoded(topic, schema_name, schema_data, schema_encoding, message_encoding)
+        self._encoded_slow(topic, sim_time, data)
+
+    def _open_encoded(self, topic: str, schema_name: str, schema_data: bytes, schema_encoding: str,
+                      message_encoding: str) -> _Channel:
+        self._check_open()
+        schema_id = self._writer.register_schema(name=schema_name, encoding=schema_encoding, data=schema_data)
+        channel_id = self._writer.register_channel(topic=topic, message_encoding=message_encoding, schema_id=schema_id)
+        channel = self._channels[topic] = _Channel(channel_id, topic, {}, True, None, self._new_state(channel_id, topic))
+        if self._sinks:
+            self._attach(channel, schema_name, schema_encoding, schema_data, message_encoding)
+        return channel
+
+    def encoded_writer(self, topic: str, *, schema_name: str, schema_data: bytes, schema_encoding: str = "protobuf",
+                       message_encoding: str = "protobuf") -> Callable[[float, bytes], None]:
+        """write_encoded(topic, ...) as one call writer(sim_time, data) (the channel opens now).
+
+        The same records as write_encoded; one C call a message where the C extension is
+        built (see ``native``)."""
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._open_encoded(topic, schema_name, schema_data, schema_encoding, message_encoding)
+        return channel.state.encoded
+
+    def _encoded_slow(self, topic: str, sim_time: float, data: bytes) -> None:
+        """write_encoded on an open channel (and what encoded_writer's fast path does not take)."""
+        self._check_open()
+        channel = self._channels[topic]
         log_ns = round(sim_time * 1e9)
         if log_ns < channel.last_ns:
             raise ValueError(f"topic {topic!r}: sim_time {sim_time!r} s is before the previous message's "
@@ -424,27 +512,21 @@ class Recorder:
         self._append(channel, log_ns, data, log_ns)
 
     def _append(self, channel: _Channel, log_ns: int, data: bytes, publish_ns: int) -> None:
-        """One encoded message onto its channel: the file, the live sinks, the chunk flush."""
-        writer = self._writer
-        writer.add_message(channel.id, log_ns, data, publish_ns, channel.seq)
-        if channel.live is not None:
-            channel.live(data, log_ns)
-        channel.seq += 1
-        channel.last_ns = log_ns
-        if writer.pending_bytes >= self._chunk_size:
-            self.flush()
+        """One encoded message onto its channel: the file, the live sinks, the chunk flush
+        (the channel's state does all three, as row writers do)."""
+        channel.state.append(log_ns, data, publish_ns)
 
     def _attach(self, channel: _Channel, schema_name: str, schema_encoding: str, schema_data: bytes,
                 message_encoding: str) -> None:
         logs = [sink.open(channel.topic, schema_name, schema_encoding, schema_data, message_encoding)
                 for sink in self._sinks]
         if len(logs) == 1:
-            channel.live = logs[0]
+            channel.state.live = logs[0]
         else:
             def live(data: bytes, log_ns: int) -> None:
                 for log in logs:
                     log(data, log_ns)
-            channel.live = live
+            channel.state.live = live
 
     def _count_nonfinite(self, topic: str, message: Mapping[str, Any]) -> None:
         for value in message.values():
@@ -492,5 +574,9 @@ class Recorder:
         return self._durable
 
     def nonfinite_counts(self) -> dict[str, int]:
-        """Per topic, how many non-finite float values were written as null."""
-        return dict(self._nonfinite)
+        """Per topic, how many non-finite float values were written (NaN, infinities)."""
+        out = dict(self._nonfinite)
+        for topic, c in self._channels.items():
+            if c.state.nonfinite:  # counted by the row writers' fast path
+                out[topic] = out.get(topic, 0) + c.state.nonfinite
+        return out
