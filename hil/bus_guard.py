@@ -142,3 +142,10 @@ class BusGuard:
     def count_record(self) -> dict[str, int]:
         """The running counts, for /drive/status."""
         return {name: self.counts[kind] for kind, name in COUNT_NAMES.items()}
+
+    COUNT_FIELDS = tuple(COUNT_NAMES.values())  # count_record's keys, in order
+
+    def count_values(self) -> tuple[int, ...]:
+        """count_record()'s values, for a row writer."""
+        counts = self.counts
+        return tuple(counts[kind] for kind in COUNT_NAMES)

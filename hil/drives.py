@@ -33,6 +33,17 @@ class DriveStatus:
     timeouts: int = 0
     accepted: int = 0
 
+    # /drive/status's own fields, in record order (as_record's keys; values(t) in this order)
+    FIELDS = ("t", "cmd_age", "timeout", "enable", "saturated", "crc_failures", "counter_gaps", "duplicates",
+              "stale_frames", "timeouts", "accepted")
+    KINDS = (float, float) + (int,) * 9
+
+    def values(self, t: float) -> tuple:
+        """as_record(t)'s values, for a row writer."""
+        return (t, min(self.cmd_age, 1e9), int(self.timeout), int(self.enable), int(self.saturated),
+                self.crc_failures, self.counter_gaps, self.duplicates, self.stale_frames, self.timeouts,
+                self.accepted)
+
     def as_record(self, t: float) -> dict[str, float]:
         return {"t": t, "cmd_age": min(self.cmd_age, 1e9), "timeout": int(self.timeout), "enable": int(self.enable),
                 "saturated": int(self.saturated), "crc_failures": self.crc_failures,

@@ -48,7 +48,7 @@ from hil.node import ControllerNode, Pose, build_controller
 from hil.outdir import lock_out_dir
 from hil.pacing import Lateness
 from hil.scenario import DEFAULT_BUS, Scenario
-from hil.sim import SimSide, StepOut
+from hil.sim import Rows, SimSide, StepOut, dict_rows
 from logs.topics import BUS_DROPS, SCHEMA_VERSION
 
 Record = Callable[[str, float, dict], None]
@@ -286,14 +286,33 @@ class _Decodes:
         self._memo.clear()
 
 
+CAN_RAW_FIELDS = ("t", "wall_time", "arbitration_id", "is_extended", "is_fd", "dlc", "data", "sender", "sender_pid",
+                  "sender_node", "direction")
+CAN_RAW_KINDS = (float, float, int, bool, bool, int, str, str, int, int, str)
+ODOMETRY_FIELDS = ("t", "direction", "link", "raw", "time_usec", "x", "y", "psi", "v", "w")
+ODOMETRY_KINDS = (float, str, str, str, int, float, float, float, float, float)
+
+
 class _FrameLog:
-    """Records each CAN frame raw and DBC-decoded, as its receiver got it."""
+    """Records each CAN frame raw and DBC-decoded, as its receiver got it.
+
+    rows: the row writers' factory (hil.sim.Rows; default: dicts to record)."""
 
     def __init__(self, record: Record | None, decode: Callable[[can.Message], Decoded | None],
-                 guard: BusGuard | None = None):
+                 guard: BusGuard | None = None, rows: Rows | None = None):
         self.record, self.decode, self.guard = record, decode, guard
         self.sent = 0
         self.received = 0
+        self._rows = rows or (dict_rows(record) if record is not None else None)
+        self._raw = self._rows("/can/raw", CAN_RAW_FIELDS, CAN_RAW_KINDS) if self._rows is not None else None
+        self._decoded: dict[str, tuple[tuple[str, ...], Callable[..., None]]] = {}  # frame name -> (signals, writer)
+
+    def _decoded_writer(self, dec: Decoded) -> tuple[tuple[str, ...], Callable[..., None]]:
+        names = tuple(dec.signals)
+        fields = ("t", *names, "crc_ok", "direction")
+        entry = (names, self._rows(f"/can/{dec.name}", fields, (float,) * (len(names) + 1) + (int, str)))
+        self._decoded[dec.name] = entry
+        return entry
 
     def __call__(self, frames: list[can.Message], t: float, sender: str, direction: str) -> None:
         """sender: who sent them as far as the link knows; a received frame whose true
@@ -305,27 +324,53 @@ class _FrameLog:
         if self.record is None:
             return
         guard = self.guard if direction == "rx" else None
+        raw, decoded, now = self._raw, self._decoded, time.time
         for msg in frames:
             node = getattr(msg, "sender", None)  # the bus's word on who sent it, where it knows
-            self.record("/can/raw", t, {
-                "t": t, "wall_time": time.time(), "arbitration_id": msg.arbitration_id,
-                "is_extended": bool(msg.is_extended_id), "is_fd": bool(msg.is_fd), "dlc": msg.dlc,
-                "data": bytes(msg.data).hex(), "sender": guard.label(msg, sender) if guard else sender,
-                "sender_pid": node.pid if node is not None else 0,
-                "sender_node": node.node_id if node is not None else 0, "direction": direction})
+            raw(t, t, now(), msg.arbitration_id, bool(msg.is_extended_id), bool(msg.is_fd), msg.dlc,
+                bytes(msg.data).hex(), guard.label(msg, sender) if guard else sender,
+                node.pid if node is not None else 0, node.node_id if node is not None else 0, direction)
             dec = self.decode(msg)
             if dec is not None:
-                self.record(f"/can/{dec.name}", t, {"t": t, **{k: float(v) for k, v in dec.signals.items()},
-                                                      "crc_ok": int(dec.crc_ok), "direction": direction})
+                signals = dec.signals
+                entry = decoded.get(dec.name)
+                if entry is None or entry[0] != tuple(signals):
+                    entry = self._decoded_writer(dec)
+                entry[1](t, t, *map(float, signals.values()), int(dec.crc_ok), direction)
 
 
-def _record_pose(record: Record, codec, t: float, buf: bytes) -> Pose:
-    """Log the pose frame as sent (raw, for replay) and as the controller decodes it."""
+def _record_pose(write: Callable[..., None], codec, t: float, buf: bytes) -> Pose:
+    """Log the pose frame as sent (raw, for replay) and as the controller decodes it.
+    write: the /mavlink/ODOMETRY row writer (ODOMETRY_FIELDS)."""
     p = codec.decode(buf)
-    record("/mavlink/ODOMETRY", t, {"t": t, "direction": "tx", "link": "pose", "raw": buf.hex(),
-                                    "time_usec": round(p.t * 1e6), "x": p.x, "y": p.y, "psi": p.psi,
-                                    "v": p.v, "w": p.w})
+    write(t, t, "tx", "pose", buf.hex(), round(p.t * 1e6), p.x, p.y, p.psi, p.v, p.w)
     return Pose(p.t, p.x, p.y, p.psi, p.v, p.w)
+
+
+class _DictRows:
+    """One topic's dict records as row-writer calls, for records whose fields are known only
+    from the first one (the controller's state: a baseline leaves some out): while a record
+    has exactly the first one's fields, in its order, it goes as a row; else as the dict
+    (write()'s checks, and its error for a field the channel does not have)."""
+
+    def __init__(self, topic: str, record: Record, rows: Rows):
+        self.topic, self.record, self.rows = topic, record, rows
+        self.fields: tuple[str, ...] | None = None
+        self.write: Callable[..., None] | None = None
+
+    def __call__(self, t: float, msg: dict) -> None:
+        if self.fields is None:
+            self.fields = tuple(msg)
+            kinds = tuple(map(type, msg.values()))
+            if all(k in (float, int, bool, str) for k in kinds):  # else (numpy scalars) write() derives them
+                try:
+                    self.write = self.rows(self.topic, self.fields, kinds)
+                except ValueError:  # the channel is open with other fields or types: write() checks each
+                    self.write = None
+        if self.write is not None and tuple(msg) == self.fields:
+            self.write(t, *msg.values())
+        else:
+            self.record(self.topic, t, msg)
 
 
 def _expected_answers(decode: Callable[[can.Message], Decoded | None], frames: list[can.Message],
@@ -348,13 +393,16 @@ class InProcessTransport:
 
     name = "in-process"
 
-    def __init__(self, scenario: Scenario, record: Record):
+    def __init__(self, scenario: Scenario, record: Record, rows: Rows | None = None):
         from hil.mavlink import PoseCodec
 
         self.sc = scenario
         self.pose_codec = PoseCodec()
         self.decode: Callable[[can.Message], Decoded | None] = FrameCodec().decode  # the runner's, per step
         self.record = record
+        rows = rows or dict_rows(record)
+        self._odometry = rows("/mavlink/ODOMETRY", ODOMETRY_FIELDS, ODOMETRY_KINDS)
+        self._state = _DictRows("/controller/state", record, rows)
         self.node: ControllerNode | None = None
         self._pose: Pose | None = None
 
@@ -377,7 +425,7 @@ class InProcessTransport:
         self._pose = None
         if send_pose:
             buf = self.pose_codec.encode(so.t, so.pose.x, so.pose.y, so.pose.psi, so.pose.v, so.pose.w)
-            self._pose = _record_pose(self.record, self.pose_codec, so.t, buf)
+            self._pose = _record_pose(self._odometry, self.pose_codec, so.t, buf)
         answers = []
         for m in frames:
             dec = self.decode(m)
@@ -385,7 +433,7 @@ class InProcessTransport:
                 continue
             cmd = self.node.on_frame(dec, self._pose_for)
             if cmd is not None:
-                self.record("/controller/state", self.node.t, self.node.state_record())
+                self._state(self.node.t, self.node.state_record())
                 answers.append(cmd)
         return answers
 
@@ -412,10 +460,11 @@ class ProcessTransport:
 
     def __init__(self, scenario: Scenario, record: Record, *, bus: str, gcs: str | None,
                  scenario_path: Path | None, start_timeout: float = START_TIMEOUT_S, external_pose_url: str | None = None,
-                 guard: BusGuard | None = None, record_late: Record | None = None):
+                 guard: BusGuard | None = None, record_late: Record | None = None, rows: Rows | None = None):
         from hil.mavlink import PoseCodec
 
         self.sc, self.record = scenario, record
+        self._odometry = (rows or dict_rows(record))("/mavlink/ODOMETRY", ODOMETRY_FIELDS, ODOMETRY_KINDS)
         self.record_late = record_late or record  # for the controller's telemetry (see _Deferred.record_late)
         self.guard = guard
         self.bus_spec = bus
@@ -501,7 +550,7 @@ class ProcessTransport:
     def _send(self, so: StepOut, frames: list[can.Message], send_pose: bool) -> None:
         if send_pose:
             buf = self.pose_tx.send(so.t, so.pose.x, so.pose.y, so.pose.psi, so.pose.v, so.pose.w)
-            _record_pose(self.record, self.pose_codec, so.t, buf)
+            _record_pose(self._odometry, self.pose_codec, so.t, buf)
         send_many = getattr(self.bus, "send_many", None)
         if send_many is not None and len(frames) > 1:
             send_many(frames)  # the step's frames back to back: one broker hop, not one per frame
@@ -768,7 +817,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     error: str | None = None
     codec = FrameCodec()
     decode = _Decodes(codec)
-    frame_log = _FrameLog(rec if recorder is not None else None, decode)
+    rows: Rows = deferred.row_writer
+    frame_log = _FrameLog(rec if recorder is not None else None, decode, rows=rows if recorder is not None else None)
     faults = scenario.faults
     if faults.frames:
         to_controller = FrameInjector(faults, rec, "to_controller")
@@ -788,9 +838,9 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                 spath = tmp_scenario = Path(name)
             # the controller waits for each step's pose in lockstep only: it must know the mode run here
             spath.write_text(scenario.text if mode == scenario.mode else scenario.with_overrides(mode=mode).text)
-            transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath)
+            transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath, rows=rows)
             transport.launch()
-        sim = SimSide(scenario, rec, codec=codec)
+        sim = SimSide(scenario, rec, codec=codec, rows=rows)
         if recorder is not None:
             recorder.add_metadata("scenario", {"path": str(scenario.path), "name": scenario.name, "toml": scenario.text})
             recorder.add_metadata("run", {"version": package_version(), "controller": scenario.controller_name,
@@ -803,11 +853,11 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         guard = frame_log.guard = sim.guard
         guard.decode = decode  # the guard reads the step's frames decoded once, as the rest does
         if in_process:
-            transport = InProcessTransport(scenario, rec)
+            transport = InProcessTransport(scenario, rec, rows)
         elif external_pose_url is not None:
             transport = ProcessTransport(scenario, rec, bus=bus, gcs=None, scenario_path=None,
                                          external_pose_url=external_pose_url, guard=guard,
-                                         record_late=deferred.record_late)
+                                         record_late=deferred.record_late, rows=rows)
         else:  # launched above
             transport.guard, transport.record_late = guard, deferred.record_late
         realtime = mode == "realtime" and transport.exchange_realtime is not None
@@ -1023,9 +1073,13 @@ class _Deferred:
     is kept, so log times stay monotone.
     """
 
-    def __init__(self, write: Record | None):
+    def __init__(self, write: Any | None):
+        """write: the record function (topic, t, msg), with row_writer(topic, fields, kinds)
+        (logs.scene.FoxgloveTopics over the Recorder); None: nothing is recorded."""
         self._write = write
-        self._held: list[tuple[str, float, dict, bool]] = []
+        # (topic, t, msg or row values, how): how False: a record, True: a late record,
+        # else the topic's row writer (the values are its row)
+        self._held: list[tuple[str, float, Any, Any]] = []
         self._last: dict[str, float] = {}
         self.dropped_late = 0
 
@@ -1039,16 +1093,38 @@ class _Deferred:
         if self._write is not None:
             self._held.append((topic, t, msg, True))
 
+    def row_writer(self, topic: str, fields: Sequence[str], kinds: Sequence[type]) -> Callable[..., None]:
+        """hil.sim.Rows: the recorder's row writer of the topic, its rows held like records."""
+        if self._write is None:
+            return _ignore_row
+        writer = self._write.row_writer(topic, fields, kinds)
+        append = self._held.append
+
+        def hold(t: float, *values) -> None:
+            append((topic, t, values, writer))
+        return hold
+
     def flush(self) -> None:
-        if self._held:
-            write, held, self._held = self._write, self._held, []
-            last = self._last
-            for topic, t, msg, late in held:
-                if late and t < last.get(topic, -math.inf):
-                    self.dropped_late += 1
-                    continue
+        held = self._held
+        if held:
+            items = held.copy()
+            held.clear()  # the same list: the row writers' hold() append to it
+            write, last = self._write, self._last
+            for topic, t, msg, how in items:
+                if how is False:
+                    write(topic, t, msg)
+                elif how is True:
+                    if t < last.get(topic, -math.inf):
+                        self.dropped_late += 1
+                        continue
+                    write(topic, t, msg)
+                else:
+                    how(t, *msg)
                 last[topic] = t
-                write(topic, t, msg)
+
+
+def _ignore_row(t: float, *values) -> None:
+    pass
 
 
 def _safe_stop(sim: SimSide, k: int, scenario: Scenario, rec: Record, *, zero_now: bool = False) -> int:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import can
 import numpy as np
@@ -30,6 +30,24 @@ from hil.scenario import Scenario, ScenarioError
 from plant_fmu.plant import PARAMETERS, Plant, PlantParameterError
 
 Record = Callable[[str, float, dict], None]
+# rows(topic, field_names, kinds) -> writer(t, *values): a topic's records as positional rows
+# (logs.recorder.Recorder.row_writer, or the runner's held version of it)
+Rows = Callable[[str, Sequence[str], Sequence[type]], Callable[..., None]]
+
+PLANT_STATE_FIELDS = ("t", "x", "y", "psi", "v", "w", "omega_L", "omega_R", "tau_L", "tau_R", "tau_L_actuator",
+                      "tau_R_actuator", "xi_L", "xi_R", "scale_mass", "scale_inertia", "scale_friction")
+REFERENCE_FIELDS = ("t", "x_ref", "y_ref")
+
+
+def dict_rows(record: Record) -> Rows:
+    """Rows for a plain record function: each row becomes the dict it stands for."""
+    def rows(topic: str, names: Sequence[str], kinds: Sequence[type]) -> Callable[..., None]:
+        names = tuple(names)
+
+        def write(t: float, *values) -> None:
+            record(topic, t, dict(zip(names, values)))
+        return write
+    return rows
 
 
 @dataclass
@@ -42,11 +60,15 @@ class StepOut:
 
 
 class SimSide:
-    def __init__(self, scenario: Scenario, record: Record | None = None, *, codec: FrameCodec | None = None):
+    def __init__(self, scenario: Scenario, record: Record | None = None, *, codec: FrameCodec | None = None,
+                 rows: Rows | None = None):
+        """record: where the occasional records go (/events); rows: where the per-step ones go
+        (/plant/state, /reference, /drive/status), as rows (default: dicts to record)."""
         self.sc = scenario
         self.dt = scenario.control_period
         self._period_us = round(scenario.control_period * 1e6)
         self.record = record or (lambda topic, t, msg: None)
+        rows = rows or dict_rows(self.record)
         params = scenario.plant_params()
         try:
             self.plant = Plant(params)
@@ -70,6 +92,10 @@ class SimSide:
         self._out = self.plant.outputs()
         self._out_fresh = True  # _out is the plant's outputs now (as step() returned them)
         self._xi = 0.0
+        self._plant_row = rows("/plant/state", PLANT_STATE_FIELDS, (float,) * len(PLANT_STATE_FIELDS))
+        self._reference_row = rows("/reference", REFERENCE_FIELDS, (float,) * 3)
+        drive_fields = self.drives.status.FIELDS + self.guard.COUNT_FIELDS
+        self._drive_row = rows("/drive/status", drive_fields, self.drives.status.KINDS + (int,) * len(self.guard.COUNT_FIELDS))
 
     def close(self) -> None:
         self.plant.close()
@@ -132,16 +158,16 @@ class SimSide:
         tau_L, tau_R = self.drives.torques(t)
         xi = self._xi = self.xi(t)
         o = self._out
-        self.record("/plant/state", t, {
-            "t": t, "x": o.x, "y": o.y, "psi": o.psi, "v": o.v, "w": o.w, "omega_L": o.omega_L,
-            "omega_R": o.omega_R,
-            # tau_*: what the drives put into the actuators over [t_k, t_k+1), after the
-            # actuator's saturation; tau_*_actuator: the FMU's acting torque at t_k (lag)
-            "tau_L": min(max(tau_L, -self.tau_max), self.tau_max),
-            "tau_R": min(max(tau_R, -self.tau_max), self.tau_max),
-            "tau_L_actuator": o.tau_L_applied, "tau_R_actuator": o.tau_R_applied,
-            "xi_L": xi, "xi_R": xi, **self._scales})
+        tau_max = self.tau_max
+        scales = self._scales
+        # in PLANT_STATE_FIELDS order. tau_*: what the drives put into the actuators over
+        # [t_k, t_k+1), after the actuator's saturation; tau_*_actuator: the FMU's acting
+        # torque at t_k (lag)
+        self._plant_row(t, t, o.x, o.y, o.psi, o.v, o.w, o.omega_L, o.omega_R,
+                        min(max(tau_L, -tau_max), tau_max), min(max(tau_R, -tau_max), tau_max),
+                        o.tau_L_applied, o.tau_R_applied, xi, xi,
+                        scales["scale_mass"], scales["scale_inertia"], scales["scale_friction"])
         p, _, _ = self.trajectory.sample(t)
-        self.record("/reference", t, {"t": t, "x_ref": float(p[0]), "y_ref": float(p[1])})
-        self.record("/drive/status", t, {**self.drives.status.as_record(t), **self.guard.count_record()})
+        self._reference_row(t, t, float(p[0]), float(p[1]))
+        self._drive_row(t, *self.drives.status.values(t), *self.guard.count_values())
         self._out = self.plant.step(self.dt, tau_L, tau_R, xi_L=xi, xi_R=xi)

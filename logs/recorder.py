@@ -122,7 +122,7 @@ def _check_metadata(name: str, data: Mapping[str, str]) -> dict[str, str]:
 class _Channel:
     __slots__ = ("id", "topic", "types", "closed_fields", "has_wall_time", "codec", "float_names",
                  "make", "pack", "numeric", "nfields",
-                 "fixed_values", "state")
+                 "fixed_values", "state", "schema", "pending")
 
     def __init__(self, channel_id: int, topic: str, types: dict[str, Any], closed_fields: bool,
                  codec: RowCodec | None, state: Any):
@@ -134,6 +134,8 @@ class _Channel:
         self.fixed_values = codec.fixed_values if codec is not None else None
         # sequence, last log time, live sinks and the append onto the chunk (logs.rowwriter)
         self.state = state
+        self.schema: dict | None = None  # the jsonschema it was derived from
+        self.pending = True  # no schema and channel records in the file yet (Recorder._register)
         self.numeric = str not in types.values()  # then sum(values) screens for NaN and infinities
         self.id = channel_id
         self.topic = topic
@@ -289,7 +291,11 @@ class Recorder:
             raise ValueError(f"topic {topic!r}: invalid jsonschema: {exc.message}") from None
         self._registered[topic] = dict(schema)
 
-    def _open_channel(self, topic: str, message: Mapping[str, Any], with_wall_time: bool) -> _Channel:
+    def _open_channel(self, topic: str, message: Mapping[str, Any], with_wall_time: bool,
+                      register: bool = True) -> _Channel:
+        """The channel of a topic's first message (or of a row writer's fields). register=False:
+        its schema and channel records are written with its first message (a row writer
+        declared for a topic that never gets one leaves no trace in the file)."""
         self._check_open()
         if not isinstance(topic, str) or not topic:
             raise ValueError(f"topic must be a non-empty str, got {topic!r}")
@@ -309,25 +315,36 @@ class Recorder:
         if self.encoding == "protobuf" and types and _ANY not in types.values() and valid_field_names(types):
             codec = RowCodec(message_name(topic), types)
             closed_fields = True  # a protobuf message holds its declared fields only
+        kinds, tags = layout(list(types.values())) if codec is not None else ((), ())
+        channel = _Channel(0, topic, types, closed_fields, codec, self._new_state(0, topic, kinds, tags))
+        channel.schema = schema
+        self._channels[topic] = channel
+        if register:
+            self._register(channel)
+        return channel
+
+    def _register(self, channel: _Channel) -> None:
+        """The channel's schema and channel records, and its live sinks: it takes messages from here on."""
+        codec, topic = channel.codec, channel.topic
+        if codec is not None:
             schema_id = self._writer.register_schema(name=codec.full_name, encoding="protobuf",
                                                      data=codec.schema_data)
             channel_id = self._writer.register_channel(topic=topic, message_encoding="protobuf", schema_id=schema_id)
         else:
             schema_id = self._writer.register_schema(
                 name=topic.strip("/") or topic, encoding="jsonschema",
-                data=json.dumps(schema, separators=(",", ":")).encode(),
+                data=json.dumps(channel.schema, separators=(",", ":")).encode(),
             )
             channel_id = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=schema_id)
-        kinds, tags = layout(list(types.values())) if codec is not None else ((), ())
-        channel = _Channel(channel_id, topic, types, closed_fields, codec, self._new_state(channel_id, topic, kinds, tags))
+        channel.id = channel_id
+        channel.pending = False
+        channel.state.open(channel_id)
         if self._sinks:
             if codec is not None:
                 self._attach(channel, codec.full_name, "protobuf", codec.schema_data, "protobuf")
             else:
                 self._attach(channel, topic.strip("/") or topic, "jsonschema",
-                             json.dumps(schema, separators=(",", ":")).encode(), "json")
-        self._channels[topic] = channel
-        return channel
+                             json.dumps(channel.schema, separators=(",", ":")).encode(), "json")
 
     def _new_state(self, channel_id: int, topic: str, kinds: tuple[int, ...] = (), tags: tuple[bytes, ...] = ()):
         # the state holds the recorder weakly (its slow paths and flush): no cycle, so a
@@ -335,6 +352,7 @@ class Recorder:
         writer = self._writer
         state = self._State(channel_id, topic, writer.chunk_buffer, writer.chunk_index, self._chunk_size,
                             weakref.ref(self), kinds, tags)
+        state.closed = 2  # not open yet: every call goes to the Recorder's path until _register
         self._sink.states.append(state)
         return state
 
@@ -381,8 +399,9 @@ class Recorder:
         channel = self._channels.get(topic)
         if channel is None:
             channel = self._open_channel(topic, message, wall_time is not None)
-        elif self._sink.closed:
+        elif channel.pending or self._sink.closed:
             self._check_open()
+            self._register(channel)  # declared by row_writer: this is its first message
         types = channel.types
         # every value of exactly its declared type (one C-level pass), else check each
         exact = all(map(is_, map(type, message.values()), map(types.get, message)))
@@ -452,7 +471,7 @@ class Recorder:
             raise ValueError(f"topic {topic!r}: kind {bad[0]!r} is not one of float, int, bool, str")
         channel = self._channels.get(topic)
         if channel is None:
-            channel = self._open_channel(topic, {n: k() for n, k in zip(names, kinds)}, False)
+            channel = self._open_channel(topic, {n: k() for n, k in zip(names, kinds)}, False, register=False)
         if tuple(channel.types) != names or tuple(channel.types.values()) != kinds:
             raise ValueError(
                 f"topic {topic!r}: row_writer fields {dict(zip(names, (k.__name__ for k in kinds)))} are not the "
@@ -486,6 +505,8 @@ class Recorder:
         schema_id = self._writer.register_schema(name=schema_name, encoding=schema_encoding, data=schema_data)
         channel_id = self._writer.register_channel(topic=topic, message_encoding=message_encoding, schema_id=schema_id)
         channel = self._channels[topic] = _Channel(channel_id, topic, {}, True, None, self._new_state(channel_id, topic))
+        channel.id, channel.pending = channel_id, False
+        channel.state.open(channel_id)
         if self._sinks:
             self._attach(channel, schema_name, schema_encoding, schema_data, message_encoding)
         return channel
@@ -566,7 +587,7 @@ class Recorder:
 
     def counts(self) -> dict[str, int]:
         """Messages written per topic so far."""
-        return {topic: c.seq for topic, c in self._channels.items()}
+        return {topic: c.seq for topic, c in self._channels.items() if not c.pending}
 
     @property
     def durable_count(self) -> int:

@@ -329,7 +329,21 @@ static PyObject *State_append(State *self, PyObject *const *args, Py_ssize_t nar
     return finish_message(self, at, size, log_ns, pub_ns);
 }
 
+/* open(channel_id): the channel is registered in the file under this id: messages may come. */
+static PyObject *State_open(State *self, PyObject *arg) {
+    unsigned long id = PyLong_AsUnsignedLong(arg);
+    if (id == (unsigned long)-1 && PyErr_Occurred()) return NULL;
+    if (id > 0xFFFF) { PyErr_SetString(PyExc_ValueError, "channel id must fit in 16 bits"); return NULL; }
+    PyObject *obj = PyLong_FromUnsignedLong(id);
+    if (obj == NULL) return NULL;
+    Py_XSETREF(self->channel_obj, obj);
+    self->channel_id = (unsigned int)id;
+    self->closed = 0;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef State_methods[] = {
+    {"open", (PyCFunction)State_open, METH_O, "open(channel_id): registered under this id"},
     {"row", (PyCFunction)(void (*)(void))State_row, METH_FASTCALL,
      "row(t, *values): one row of every field, in field order"},
     {"encoded", (PyCFunction)(void (*)(void))State_encoded, METH_FASTCALL,

@@ -72,6 +72,11 @@ class PyChannelState:
         self._doubles = tuple(j for j, i in enumerate(fixed) if types[i] is float)
         self._all_fixed = not self._strings
 
+    def open(self, channel_id: int) -> None:
+        """The channel is registered in the file as channel_id: messages may come."""
+        self.channel_id = channel_id
+        self.closed = 0
+
     def _slow(self, method: str, *args):
         rec = self._recorder() if self._recorder is not None else None
         if rec is None:
@@ -154,7 +159,10 @@ _loaded: dict[str, Any] = {}
 
 def native_module(build: bool = False):
     """logs._row_native as ddmr_build gives it for DDMR_HIL_NATIVE (None: the Python twin)."""
-    import ddmr_build
+    try:
+        import ddmr_build
+    except ImportError:  # an installation without the builder: the Python twin
+        return None
 
     mode = ddmr_build.native_mode()
     key = f"{mode}:{build}"

@@ -1,7 +1,8 @@
 """Foxglove's well-known schemas in the run log: the robot's pose and the paths in 3D.
 
-``FoxgloveTopics`` sits between the runner and ``Recorder.write``: every
-record goes on to the recorder unchanged, and from the plant's ground truth
+``FoxgloveTopics`` sits between the runner and ``Recorder.write`` (and
+``Recorder.row_writer``): every record goes on to the recorder unchanged, and
+from the plant's ground truth
 (/plant/state: x, y, psi) and the reference (/reference: x_ref, y_ref) it
 also records, with the messages and schemas of ``foxglove-sdk``
 (``foxglove.messages``, protobuf):
@@ -139,6 +140,30 @@ class FoxgloveTopics:
         self._ref_path: list[tuple[float, float]] = []
         self._last_ref: tuple[float, float] | None = None
         self._ref_psi = 0.0
+        self._encoded: dict[str, Callable[[float, bytes], None]] = {}  # the recorder's, per topic
+
+    def row_writer(self, topic: str, field_names, kinds) -> Callable[..., None]:
+        """The recorder's row writer of ``topic`` (logs.recorder.Recorder.row_writer); for
+        /plant/state and /reference also the Foxglove topics derived from each row."""
+        write = self.recorder.row_writer(topic, field_names, kinds)
+        names = list(field_names)
+        if topic == PLANT_STATE and {"x", "y", "psi"} <= set(names):
+            ix, iy, ip = names.index("x"), names.index("y"), names.index("psi")
+            plant = self._plant_xy
+
+            def plant_row(t: float, *values) -> None:
+                write(t, *values)
+                plant(t, values[ix], values[iy], values[ip])
+            return plant_row
+        if topic == REFERENCE and {"x_ref", "y_ref"} <= set(names):
+            ix, iy = names.index("x_ref"), names.index("y_ref")
+            reference = self._reference_xy
+
+            def reference_row(t: float, *values) -> None:
+                write(t, *values)
+                reference(t, values[ix], values[iy])
+            return reference_row
+        return write
 
     def __call__(self, topic: str, t: float, msg: Mapping[str, Any]) -> None:
         self.write(topic, t, msg)
@@ -149,8 +174,12 @@ class FoxgloveTopics:
 
     # -- encoding -------------------------------------------------------------------
     def _emit(self, topic: str, t: float, data: bytes) -> None:
-        name, encoding, schema = self._schemas[topic]
-        self.recorder.write_encoded(topic, t, data, schema_name=name, schema_data=schema, schema_encoding=encoding)
+        write = self._encoded.get(topic)
+        if write is None:
+            name, encoding, schema = self._schemas[topic]
+            write = self._encoded[topic] = self.recorder.encoded_writer(topic, schema_name=name, schema_data=schema,
+                                                                        schema_encoding=encoding)
+        write(t, data)
         for sink in self.also:
             sink(topic, t, data, self._schemas[topic])
 
@@ -167,6 +196,9 @@ class FoxgloveTopics:
         x, y, psi = msg.get("x"), msg.get("y"), msg.get("psi")
         if x is None or y is None or psi is None:
             return
+        self._plant_xy(t, x, y, psi)
+
+    def _plant_xy(self, t: float, x: float, y: float, psi: float) -> None:
         if self.packer is not None:
             self._emit(FOXGLOVE_TF, t, self.packer.frame_transform(t, x, y, psi))
             self._emit(FOXGLOVE_ROBOT_POSE, t, self.packer.pose_in_frame(t, x, y, psi))
@@ -192,6 +224,9 @@ class FoxgloveTopics:
         x, y = msg.get("x_ref"), msg.get("y_ref")
         if x is None or y is None:
             return
+        self._reference_xy(t, x, y)
+
+    def _reference_xy(self, t: float, x: float, y: float) -> None:
         if self._last_ref is not None and (x, y) != self._last_ref:
             self._ref_psi = math.atan2(y - self._last_ref[1], x - self._last_ref[0])
         self._last_ref = (x, y)
