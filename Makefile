@@ -21,6 +21,8 @@ $(STAMP): pyproject.toml
 	  $(PY) -m pip install --quiet defusedxml pyserial pynmeagps
 	# the CAN bus broker in C (cached; nodes fall back to the Python broker without a compiler)
 	$(PY) -m hil.canbus.broker_build
+	# the recorder's hot path in C (cached; the Recorder falls back to its Python twin without it)
+	$(PY) -m logs.rowwriter
 	touch $(STAMP)
 
 # the main job: the seed paper's five studies over the full stack, judged, with a report
