@@ -10,7 +10,11 @@ three CAN frames raw and decoded, the ODOMETRY pose, the drive status),
 through the Recorder in each encoding: us per step and MB per minute of run
 at 100 Hz. Baselines measured in the same run: json encoding alone, and json +
 mcap's Writer.add_message without the Recorder (its per-field type check,
-time checks and chunk bookkeeping are the difference). The read-back rate is
+time checks and chunk bookkeeping are the difference). The row writers
+(Recorder.row_writer: positional values, no dict) are measured against
+write() for the same messages, through the C extension (logs._row_native)
+and through its pure-Python twin, per message and per step as the runner now
+records (FoxgloveTopics.row_writer and encoded writers). The read-back rate is
 load_run() plus table() of the topic: parse, CRC check, JSON decode, numpy
 columns. Last, the whole reading side on a 120 s run at 100 Hz (12001 steps,
 every topic of the contract): metrics, and the HTML report.
@@ -89,8 +93,25 @@ def _step_figures(tmp: Path) -> list[dict]:
                             write(topic, t, msg, wall_time=wall)
         return go
 
+    def rows(native: bool):
+        # as the runner records since the row writers: a row writer per topic (the Foxglove
+        # topics derived from /plant/state and /reference rows), positional values
+        def go():
+            name = f"rows_{'native' if native else 'python'}"
+            with Recorder(tmp / f"steps_{name}.mcap", native=native) as rec:
+                fox = FoxgloveTopics(rec)
+                writers = [(fox.row_writer(topic, list(msg), [type(v) for v in msg.values()]), tuple(msg.values()))
+                           for topic, _, msg, _ in records]
+                for k in range(steps):
+                    t = k * dt
+                    for write, values in writers:
+                        write(t, *values)
+        return go
+
     work = {"json": recorder("json"), "protobuf": recorder("protobuf"),
-            "protobuf_foxglove": recorder("protobuf", foxglove=True)}
+            "protobuf_foxglove": recorder("protobuf", foxglove=True), "rows_python": rows(False)}
+    if _native_available():
+        work["rows_native"] = rows(True)
     samples: dict[str, list[float]] = {name: [] for name in work}
     for _ in range(REPEATS):
         for name, fn in work.items():
@@ -100,16 +121,78 @@ def _step_figures(tmp: Path) -> list[dict]:
     for name in work:
         t = statistics.median(samples[name])
         size = (tmp / f"steps_{name}.mcap").stat().st_size
+        if name.startswith("rows_"):
+            figs.append({"name": f"logs.step.{name}.us_per_step", "value": t / steps * 1e6, "unit": "us",
+                         "what": f"one full-stack step's {len(records)} records by Recorder.row_writer "
+                                 f"({'C extension logs._row_native' if name == 'rows_native' else 'pure-Python twin'}), "
+                                 "+ /tf, /pose/*, /scene by FoxgloveTopics.row_writer, as the runner records now",
+                         "baseline": "logs.step.protobuf_foxglove.us_per_step"})
+            continue
         figs += [
             {"name": f"logs.step.{name}.us_per_step", "value": t / steps * 1e6, "unit": "us",
              "what": f"Recorder.write of one full-stack step's {len(records)} records ({name}, zstd"
-                     + ("; + /tf, /pose/*, /scene by logs.scene.FoxgloveTopics, as the runner records)"
-                        if name.endswith("foxglove") else ")"),
+                     + ("; + /tf, /pose/*, /scene by logs.scene.FoxgloveTopics, as the runner recorded before "
+                        "the row writers)" if name.endswith("foxglove") else ")"),
              **({"baseline": "logs.step.json.us_per_step"} if name != "json" else {})},
             {"name": f"logs.step.{name}.mb_per_min", "value": size / 1e6 / minutes, "unit": "MB/min",
              "what": f"file size per minute of run at 100 Hz ({name}, zstd, 64 KiB chunks)",
              **({"baseline": "logs.step.json.mb_per_min"} if name != "json" else {})},
         ]
+    return figs
+
+
+def _native_available() -> bool:
+    """logs._row_native can be had (built now if need be), unless DDMR_HIL_NATIVE=off."""
+    from logs.rowwriter import PyChannelState, channel_state_class
+
+    try:
+        return channel_state_class(True) is not PyChannelState
+    except Exception as e:  # no compiler, DDMR_HIL_NATIVE=off: the Python figures only
+        print(f"[bench_logs] no native row writer figures: {e}")
+        return False
+
+
+RAW = {"t": 0.5, "wall_time": 1.7e9, "arbitration_id": 0x101, "is_extended": False, "is_fd": False, "dlc": 8,
+       "data": "0011223344556677", "sender": "plant", "sender_pid": 0, "sender_node": 0, "direction": "tx"}
+
+
+def _row_figures(tmp: Path) -> list[dict]:
+    """Per message: Recorder.write against row_writer (Python twin, C extension), two shapes."""
+    native = _native_available()
+    shapes = {"floats20": MESSAGE, "can_raw": RAW}
+
+    def writer(shape: str, how: str):
+        msg = shapes[shape]
+        names, kinds, values = list(msg), [type(v) for v in msg.values()], tuple(msg.values())
+
+        def go():
+            with Recorder(tmp / f"row_{shape}_{how}.mcap", native=how == "native") as rec:
+                if how == "write":
+                    write = rec.write
+                    for k in range(MESSAGES):
+                        write("/topic", k * 0.01, msg)
+                else:
+                    row = rec.row_writer("/topic", names, kinds)
+                    for k in range(MESSAGES):
+                        row(k * 0.01, *values)
+        return go
+
+    hows = ["write", "python"] + (["native"] if native else [])
+    work = {(shape, how): writer(shape, how) for shape in shapes for how in hows}
+    samples: dict = {key: [] for key in work}
+    for _ in range(REPEATS):
+        for key, fn in work.items():
+            samples[key].append(_timed(fn))
+    figs = []
+    what = {"write": "Recorder.write(topic, t, dict)", "python": "Recorder.row_writer, the pure-Python twin",
+            "native": "Recorder.row_writer, the C extension logs._row_native"}
+    shape_what = {"floats20": "a 20-float message", "can_raw": "a /can/raw message (6 numbers, 2 bools, 3 strings)"}
+    for (shape, how), xs in samples.items():
+        figs.append({"name": f"logs.row_writer.{shape}.{how}.us_per_msg",
+                     "value": statistics.median(xs) / MESSAGES * 1e6, "unit": "us",
+                     "what": f"{what[how]}: {shape_what[shape]}, protobuf, zstd, 64 KiB chunks"
+                             + (" (baseline)" if how == "write" else ""),
+                     **({"baseline": f"logs.row_writer.{shape}.write.us_per_msg"} if how != "write" else {})})
     return figs
 
 
@@ -176,6 +259,7 @@ def run() -> list[dict]:
      t_read_json) = (statistics.median(samples[n]) for n in work)
     sizes = {"json": len(orjson_dumps(MESSAGE)), "protobuf": len(codec.encode(MESSAGE)), "struct": row.size}
     step_figs = _step_figures(tmp)
+    row_figs = _row_figures(tmp)
 
     long_run = write_synthetic_run(tmp / "long.mcap", duration_s=120.0, dt=0.01,
                                    events=[(50.0, "param_change", '{"mass": 1.5}')])
@@ -219,6 +303,7 @@ def run() -> list[dict]:
         {"name": "logs.read_back_json.us_per_msg", "value": us(t_read_json), "unit": "us",
          "what": "read-back cost per 20-float JSON message", "baseline": "logs.read_back.us_per_msg"},
         *step_figs,
+        *row_figs,
         {"name": "logs.metrics_120s_run.s", "value": t_metrics, "unit": "s",
          "what": f"load_run + compute_metrics of a 120 s, 100 Hz run ({total_messages} messages, all topics)"},
         {"name": "logs.report_120s_run.s", "value": t_report, "unit": "s",

@@ -18,11 +18,23 @@ Why it is shaped this way:
   the summary and footer; it also runs at interpreter exit (an exception or
   KeyboardInterrupt that ends the program still closes the file). A SIGKILL
   or a power cut loses at most the chunk in progress.
-- write() is the hot path (a dozen records a control step): one C-level pass
-  to check the value types against the channel's schema, one encode, one
-  append to the chunk (logs.mcap_writer: mcap's file format, checked byte for
-  byte against mcap's own Writer, at one struct.pack a message instead of
-  mcap's 4-5 us).
+- The hot path (about 17 records a control step) has two doors. write(topic,
+  t, dict): one C-level pass to check the value types against the channel's
+  schema, one encode, one append to the chunk (logs.mcap_writer: mcap's file
+  format, checked byte for byte against mcap's own Writer). row_writer(topic,
+  fields, kinds) -> writer(t, *values), declared once per topic: no dict, no
+  per-field dispatch; where the C extension logs._row_native is built (make
+  setup; DDMR_HIL_NATIVE=auto|on|off, see logs.rowwriter) one C call checks
+  the exact types, packs the protobuf row and appends the MCAP record. Its
+  records are write()'s to the byte (tests/test_logs_row_writer.py), and
+  anything unusual (a value of another type, a time going back, a closed
+  recorder) takes write()'s path, so it is written as write() writes it or
+  gets write()'s error naming the topic, field and value. encoded_writer is
+  the same for already-encoded messages (the Foxglove topics). The runner
+  records every per-step topic through row writers.
+- Each channel's sequence, last log time, live sinks and append live in one
+  channel state (logs.rowwriter), shared by both doors; a row writer's
+  channel is registered in the file with its first message.
 """
 from __future__ import annotations
 

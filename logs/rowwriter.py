@@ -64,7 +64,7 @@ class PyChannelState:
         self._types = types
         self._n = len(types)
         fixed = [i for i, k in enumerate(types) if k is not str]
-        self._strings = tuple((tags[i], i) for i, k in enumerate(types) if k is str)
+        self._strings = tuple((tags[i], i, {}) for i, k in enumerate(types) if k is str)
         self._fixed_at = fixed
         self._struct = struct.Struct("<" + "".join(f"{len(tags[i])}s{_FMT[types[i]]}" for i in fixed))
         self._template = [None] * (2 * len(fixed))
@@ -107,12 +107,18 @@ class PyChannelState:
             return self._slow("_row_slow", t, *values)
         if self._strings:
             parts = [head]
-            try:
-                for tag, i in self._strings:
-                    b = values[i].encode()
-                    parts += (tag, _varint(len(b)), b)
-            except UnicodeEncodeError:
-                return self._slow("_row_slow", t, *values)
+            for tag, i, cache in self._strings:
+                s = values[i]
+                piece = cache.get(s)
+                if piece is None:
+                    try:
+                        b = s.encode()
+                    except UnicodeEncodeError:  # a lone surrogate: write()'s error
+                        return self._slow("_row_slow", t, *values)
+                    piece = tag + _varint(len(b)) + b
+                    if len(cache) < 32:  # the few words a field repeats ("tx", "plant"), as protorow caches them
+                        cache[s] = piece
+                parts.append(piece)
             data = b"".join(parts)
         else:
             data = head
