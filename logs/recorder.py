@@ -55,7 +55,7 @@ from mcap.writer import LIBRARY_IDENTIFIER
 
 from .mcap_writer import ChunkedWriter
 from .protorow import RowCodec, message_name, valid_field_names
-from .rowwriter import channel_state_class, layout
+from .rowwriter import layout, native_choice
 from .topics import META_RUN, PROFILE, SCHEMA_VERSION
 
 __all__ = ["Recorder", "schema_for_message", "ENCODINGS"]
@@ -237,8 +237,8 @@ class Recorder:
         if encoding not in ENCODINGS:
             raise ValueError(f"encoding must be one of {list(ENCODINGS)}, got {encoding!r}")
         self.encoding = encoding
-        self._State = channel_state_class(native)
-        self.native = self._State.__module__ != __name__.rpartition(".")[0] + ".rowwriter"
+        self._State, self.native_module = native_choice(native)
+        self.native = self.native_module is not None  # the C hot path (logs._row_native) is in use
         self._sinks = list(sinks)
         checked = {name: _check_metadata(name, data) for name, data in metadata.items()}
         self.path = Path(path)

@@ -11,6 +11,9 @@
  * back, a closed recorder) goes to the recorder's Python path, which writes it or raises the
  * error write() raises. The pure-Python twin is logs.rowwriter.PyChannelState: the same bytes,
  * checked by tests/test_logs_row_writer.py.
+ *
+ * Also pose_in_frame and frame_transform: the Foxglove messages logs.scene records each step,
+ * the bytes of logs.scene._Packer (its Python twin).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -377,11 +380,111 @@ static PyTypeObject StateType = {
     .tp_members = State_members,
 };
 
+/* -- Foxglove's per-step messages (logs.scene._Packer's bytes, field numbers as foxglove-sdk's) -- */
+
+static const unsigned char WORLD_FRAME[] = {0x12, 5, 'w', 'o', 'r', 'l', 'd'}; /* PoseInFrame.frame_id */
+static const unsigned char TF_FRAMES[] = {0x12, 5, 'w', 'o', 'r', 'l', 'd',
+                                          0x1A, 9, 'b', 'a', 's', 'e', '_', 'l', 'i', 'n', 'k'};
+static const unsigned char POSE_HEAD[] = {0x1A, 2 + 27 + 2 + 36, 0x0A, 27}; /* pose { position { */
+
+static inline unsigned char *put_double_field(unsigned char *p, unsigned char tag, double d) {
+    uint64_t u;
+    memcpy(&u, &d, 8);
+    *p++ = tag;
+    put_u64(p, u);
+    return p + 8;
+}
+
+/* google.protobuf.Timestamp {seconds, nanos} of t (field 1 of both messages): -1 if t is not a
+ * float of a time >= 0 (the Python packer's domain) */
+static Py_ssize_t put_stamp(unsigned char *p, PyObject *t) {
+    long long ns;
+    if (log_time(t, &ns) < 0 || ns < 0) return -1;
+    unsigned char body[24], *q = body;
+    *q++ = 0x08;
+    q = put_varint(q, (uint64_t)(ns / 1000000000LL));
+    *q++ = 0x10;
+    q = put_varint(q, (uint64_t)(ns % 1000000000LL));
+    p[0] = 0x0A;
+    p[1] = (unsigned char)(q - body);
+    memcpy(p + 2, body, q - body);
+    return 2 + (q - body);
+}
+
+static int pose_args(PyObject *const *args, Py_ssize_t nargs, double *x, double *y, double *psi) {
+    if (nargs != 4) { PyErr_SetString(PyExc_TypeError, "expected (t, x, y, psi)"); return -1; }
+    *x = PyFloat_AsDouble(args[1]);
+    *y = PyFloat_AsDouble(args[2]);
+    *psi = PyFloat_AsDouble(args[3]);
+    return PyErr_Occurred() ? -1 : 0;
+}
+
+/* Vector3 {x, y, 0} (27 bytes); the quaternion's tag and length go between when wanted */
+static unsigned char *put_vec(unsigned char *p, double x, double y) {
+    p = put_double_field(p, 0x09, x);
+    p = put_double_field(p, 0x11, y);
+    return put_double_field(p, 0x19, 0.0);
+}
+
+static unsigned char *put_quat(unsigned char *p, double psi) {
+    p = put_double_field(p, 0x09, 0.0);
+    p = put_double_field(p, 0x11, 0.0);
+    p = put_double_field(p, 0x19, sin(psi / 2));
+    return put_double_field(p, 0x21, cos(psi / 2));
+}
+
+static PyObject *stamp_error(PyObject *t) {
+    PyErr_Format(PyExc_ValueError, "a Foxglove message's time must be a float >= 0 s, got %R", t);
+    return NULL;
+}
+
+/* pose_in_frame(t, x, y, psi): foxglove.PoseInFrame in "world" */
+static PyObject *pose_in_frame(PyObject *mod, PyObject *const *args, Py_ssize_t nargs) {
+    (void)mod;
+    double x, y, psi;
+    if (pose_args(args, nargs, &x, &y, &psi) < 0) return NULL;
+    unsigned char out[160], *p = out;
+    Py_ssize_t n = put_stamp(p, args[0]);
+    if (n < 0) return stamp_error(args[0]);
+    p += n;
+    memcpy(p, WORLD_FRAME, sizeof WORLD_FRAME); p += sizeof WORLD_FRAME;
+    memcpy(p, POSE_HEAD, sizeof POSE_HEAD); p += sizeof POSE_HEAD;
+    p = put_vec(p, x, y);
+    *p++ = 0x12; *p++ = 36;
+    p = put_quat(p, psi);
+    return PyBytes_FromStringAndSize((const char *)out, p - out);
+}
+
+/* frame_transform(t, x, y, psi): foxglove.FrameTransform world -> base_link */
+static PyObject *frame_transform(PyObject *mod, PyObject *const *args, Py_ssize_t nargs) {
+    (void)mod;
+    double x, y, psi;
+    if (pose_args(args, nargs, &x, &y, &psi) < 0) return NULL;
+    unsigned char out[160], *p = out;
+    Py_ssize_t n = put_stamp(p, args[0]);
+    if (n < 0) return stamp_error(args[0]);
+    p += n;
+    memcpy(p, TF_FRAMES, sizeof TF_FRAMES); p += sizeof TF_FRAMES;
+    *p++ = 0x22; *p++ = 27;
+    p = put_vec(p, x, y);
+    *p++ = 0x2A; *p++ = 36;
+    p = put_quat(p, psi);
+    return PyBytes_FromStringAndSize((const char *)out, p - out);
+}
+
+static PyMethodDef module_methods[] = {
+    {"pose_in_frame", (PyCFunction)(void (*)(void))pose_in_frame, METH_FASTCALL,
+     "pose_in_frame(t, x, y, psi): foxglove.PoseInFrame bytes (logs.scene._Packer's)"},
+    {"frame_transform", (PyCFunction)(void (*)(void))frame_transform, METH_FASTCALL,
+     "frame_transform(t, x, y, psi): foxglove.FrameTransform bytes (logs.scene._Packer's)"},
+    {NULL, NULL, 0, NULL}};
+
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT,
     .m_name = "_row_native",
     .m_doc = "The Recorder's per-message hot path (see logs/row_native.c).",
     .m_size = -1,
+    .m_methods = module_methods,
 };
 
 PyMODINIT_FUNC PyInit__row_native(void) {

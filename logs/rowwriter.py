@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import struct
+import sys
 from operator import is_
 from pathlib import Path
 from typing import Any, Callable
@@ -175,6 +176,19 @@ def native_module(build: bool = False):
     if key not in _loaded:
         _loaded[key] = ddmr_build.native_module(MODULE, [SOURCE], build=build)
     return _loaded[key]
+
+
+def native_choice(native: bool | None = None):
+    """(ChannelState class, the C module or None) for channel_state_class's ``native``."""
+    cls = channel_state_class(native)
+    return cls, (None if cls is PyChannelState else sys.modules.get(cls.__module__) or _module_of(cls))
+
+
+def _module_of(cls):
+    for mod in _loaded.values():
+        if mod is not None and getattr(mod, "ChannelState", None) is cls:
+            return mod
+    return None
 
 
 def channel_state_class(native: bool | None = None):

@@ -133,7 +133,9 @@ class FoxgloveTopics:
         fm = self.fm
         self._schemas = {topic: schema_of(getattr(fm, name)) for topic, name in SCHEMAS.items()}
         fast = _numbers_match(self._schemas[FOXGLOVE_TF], self._schemas[FOXGLOVE_ROBOT_POSE])
-        self.packer = _Packer() if fast else None
+        # the same bytes in C where the recorder runs its C hot path (logs._row_native)
+        native = getattr(recorder, "native_module", None)
+        self.packer = (native if native is not None else _Packer()) if fast else None
         self._next_scene = 0.0
         self._segment = 0
         self._robot_path: list[tuple[float, float]] = []

@@ -205,3 +205,21 @@ def test_live_sinks_and_encoded_messages(tmp_path):
     assert outs["python"] == outs["write"] and outs["native"] == outs["write"]
     records, _ = _records(tmp_path / "native.mcap", decode=False)
     assert [(r[0], r[4], r[1]) for r in records] == outs["native"][1]  # the sink saw every message as written
+
+
+def test_foxglove_pose_packers_in_c_write_the_python_packers_bytes():
+    # logs.scene records /tf and /pose/* with these; tests/test_foxglove.py checks the Python
+    # packer against foxglove-sdk's own encode
+    from logs.rowwriter import native_choice
+    from logs.scene import _Packer
+
+    _, native = native_choice(True)
+    packer = _Packer()
+    rng = random.Random(3)
+    times = [0.0, 1e-9, 0.5e-9, 1.5e-9, 0.01, 59.99, 1e6 + 0.123456789, 4e9]
+    for t in times + [rng.uniform(0, 1e4) for _ in range(300)]:
+        x, y, psi = rng.uniform(-1e3, 1e3), rng.choice([0.0, -0.0, rng.gauss(0, 5)]), rng.uniform(-10, 10)
+        assert native.pose_in_frame(t, x, y, psi) == packer.pose_in_frame(t, x, y, psi)
+        assert native.frame_transform(t, x, y, psi) == packer.frame_transform(t, x, y, psi)
+    with pytest.raises(ValueError, match=r"time must be a float >= 0 s, got -1.0"):
+        native.pose_in_frame(-1.0, 0.0, 0.0, 0.0)
