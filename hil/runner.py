@@ -466,6 +466,8 @@ class ProcessTransport:
         self.sc, self.record = scenario, record
         self._odometry = (rows or dict_rows(record))("/mavlink/ODOMETRY", ODOMETRY_FIELDS, ODOMETRY_KINDS)
         self.record_late = record_late or record  # for the controller's telemetry (see _Deferred.record_late)
+        self.late_rows: Rows | None = None  # its rows (_Deferred.late_row_writer), set with record_late
+        self._late_state: _DictRows | None = None
         self.guard = guard
         self.bus_spec = bus
         self.gcs = gcs
@@ -679,6 +681,11 @@ class ProcessTransport:
         on its topic (the controller answered another sim side's Sync, or the run stopped at a
         fault meanwhile) is dropped and counted, not a crash of the recorder."""
         topic, t = rec["topic"], rec["t"]
+        if topic == "/controller/state" and self.late_rows is not None:  # one a step: as a row
+            if self._late_state is None:
+                self._late_state = _DictRows(topic, self.record_late, self.late_rows)
+            self._late_state(t, rec["msg"])
+            return
         if topic == "/events" and rec["msg"].get("kind") == "stall":
             self.stalls += 1
         self.record_late(topic, t, rec["msg"])
@@ -858,8 +865,10 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
             transport = ProcessTransport(scenario, rec, bus=bus, gcs=None, scenario_path=None,
                                          external_pose_url=external_pose_url, guard=guard,
                                          record_late=deferred.record_late, rows=rows)
+            transport.late_rows = deferred.late_row_writer
         else:  # launched above
             transport.guard, transport.record_late = guard, deferred.record_late
+            transport.late_rows = deferred.late_row_writer
         realtime = mode == "realtime" and transport.exchange_realtime is not None
         transport.decode = decode
         with stop.interruptible():  # waiting for the controller to start: a signal ends it at once
@@ -1104,6 +1113,18 @@ class _Deferred:
             append((topic, t, values, writer))
         return hold
 
+    def late_row_writer(self, topic: str, fields: Sequence[str], kinds: Sequence[type]) -> Callable[..., None]:
+        """row_writer for the controller's records: a row stamped before what the log holds on
+        its topic is dropped and counted, as record_late does."""
+        if self._write is None:
+            return _ignore_row
+        late = _Late(self._write.row_writer(topic, fields, kinds))
+        append = self._held.append
+
+        def hold(t: float, *values) -> None:
+            append((topic, t, values, late))
+        return hold
+
     def flush(self) -> None:
         held = self._held
         if held:
@@ -1118,9 +1139,23 @@ class _Deferred:
                         self.dropped_late += 1
                         continue
                     write(topic, t, msg)
+                elif how.__class__ is _Late:
+                    if t < last.get(topic, -math.inf):
+                        self.dropped_late += 1
+                        continue
+                    how.write(t, *msg)
                 else:
                     how(t, *msg)
                 last[topic] = t
+
+
+class _Late:
+    """A held row of the controller's (see _Deferred.late_row_writer)."""
+
+    __slots__ = ("write",)
+
+    def __init__(self, write: Callable[..., None]):
+        self.write = write
 
 
 def _ignore_row(t: float, *values) -> None:
