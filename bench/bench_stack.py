@@ -62,10 +62,11 @@ COMPONENTS = {
     "bus_send": "full stack: bus.send (or the socket bus's send_many) of WheelFeedback and Sync",
     "bus_wait": "full stack: bus.recv until the TorqueCommand: the controller process's step + bus hops",
     "telemetry": "full stack: reading the controller's /controller/state JSON line from its pipe",
-    "recording": "Recorder.write of every record of the step, and holding them until the wait for the "
-                 "controller (full stack: with the ODOMETRY decode that only the log needs)",
-    "frame_log": "the CAN frame log's records: each frame raw and DBC-decoded (the decode of the frames it "
-                 "reads first is charged here)",
+    "recording": "writing every record of the step (the row writers' flush of the held rows, Recorder.write "
+                 "of the rest; Foxglove's topics) and holding them until the wait for the controller "
+                 "(full stack: with the ODOMETRY decode that only the log needs)",
+    "frame_log": "the CAN frame log's records: each frame raw and DBC-decoded, held as rows (the decode of "
+                 "the frames it reads first is charged here)",
     "runner_glue": "the transport's exchange()/send() own lines, the frame fault injectors (idle here)",
 }
 

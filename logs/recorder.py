@@ -413,7 +413,8 @@ class Recorder:
             channel = self._open_channel(topic, message, wall_time is not None)
         elif channel.pending or self._sink.closed:
             self._check_open()
-            self._register(channel)  # declared by row_writer: this is its first message
+            if channel.pending:
+                self._register(channel)  # declared by row_writer: this is its first message
         types = channel.types
         # every value of exactly its declared type (one C-level pass), else check each
         exact = all(map(is_, map(type, message.values()), map(types.get, message)))
@@ -506,9 +507,8 @@ class Recorder:
         """Record one message already encoded (e.g. a Foxglove well-known schema from
         foxglove-sdk) on a channel of its own schema; the channel opens on the first call.
         Log time and publish time are the sim time, not decreasing per topic."""
-        channel = self._channels.get(topic)
-        if channel is None:
-            channel = self._open_encoded(topic, schema_name, schema_data, schema_encoding, message_encoding)
+        if topic not in self._channels:
+            self._open_encoded(topic, schema_name, schema_data, schema_encoding, message_encoding)
         self._encoded_slow(topic, sim_time, data)
 
     def _open_encoded(self, topic: str, schema_name: str, schema_data: bytes, schema_encoding: str,

@@ -322,6 +322,11 @@ static PyObject *State_append(State *self, PyObject *const *args, Py_ssize_t nar
     if (log_ns == -1 && PyErr_Occurred()) return NULL;
     long long pub_ns = PyLong_AsLongLong(args[2]);
     if (pub_ns == -1 && PyErr_Occurred()) return NULL;
+    if (log_ns < 0 || pub_ns < 0) {
+        PyErr_Format(PyExc_ValueError, "topic %R: log time %lld ns and publish time %lld ns must be >= 0",
+                     self->topic, log_ns, pub_ns);
+        return NULL;
+    }
     Py_buffer view;
     if (PyObject_GetBuffer(args[1], &view, PyBUF_SIMPLE) < 0) return NULL;
     Py_ssize_t at = reserve(self, view.len);

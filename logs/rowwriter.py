@@ -135,6 +135,9 @@ class PyChannelState:
         self._add(log_ns, data, log_ns)
 
     def append(self, log_ns: int, data: bytes, publish_ns: int) -> None:
+        if log_ns < 0 or publish_ns < 0:
+            raise ValueError(f"topic {self.topic!r}: log time {log_ns} ns and publish time {publish_ns} ns "
+                             "must be >= 0")
         self._add(log_ns, data, publish_ns)
 
     def _add(self, log_ns: int, data: bytes, publish_ns: int) -> None:

@@ -223,3 +223,12 @@ def test_foxglove_pose_packers_in_c_write_the_python_packers_bytes():
         assert native.frame_transform(t, x, y, psi) == packer.frame_transform(t, x, y, psi)
     with pytest.raises(ValueError, match=r"time must be a float >= 0 s, got -1.0"):
         native.pose_in_frame(-1.0, 0.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_a_negative_wall_time_is_an_error_naming_the_topic(tmp_path, native):
+    with Recorder(tmp_path / "w.mcap", native=native) as rec:
+        rec.write("/x", 0.0, {"t": 0.0}, wall_time=1.0)
+        with pytest.raises(ValueError, match=r"topic '/x': log time 1000000000 ns and publish time -1000000000 ns"):
+            rec.write("/x", 1.0, {"t": 1.0}, wall_time=-1.0)
+        assert rec.counts() == {"/x": 1}
