@@ -40,6 +40,7 @@ from logs.scene import FoxgloveTopics
 FOXGLOVE_TOPICS = set(_FOXGLOVE_SCHEMAS)
 from logs.reader import load_run
 from logs.recorder import Recorder
+from logs.topics import CAN_RAW, PLANT_STATE
 from logs.report import write_report
 from logs.synthetic import write_synthetic_run
 
@@ -160,19 +161,21 @@ def _row_figures(tmp: Path) -> list[dict]:
     """Per message: Recorder.write against row_writer (Python twin, C extension), two shapes."""
     native = _native_available()
     shapes = {"floats20": MESSAGE, "can_raw": RAW}
+    topics = {"floats20": PLANT_STATE, "can_raw": CAN_RAW}
 
     def writer(shape: str, how: str):
         msg = shapes[shape]
         names, kinds, values = list(msg), [type(v) for v in msg.values()], tuple(msg.values())
+        topic = topics[shape]
 
         def go():
             with Recorder(tmp / f"row_{shape}_{how}.mcap", native=how == "native") as rec:
                 if how == "write":
                     write = rec.write
                     for k in range(MESSAGES):
-                        write("/topic", k * 0.01, msg)
+                        write(topic, k * 0.01, msg)
                 else:
-                    row = rec.row_writer("/topic", names, kinds)
+                    row = rec.row_writer(topic, names, kinds)
                     for k in range(MESSAGES):
                         row(k * 0.01, *values)
         return go

@@ -27,6 +27,7 @@ from hil.drives import VirtualDrives
 from hil.frames import TORQUE_ID, Decoded, FrameCodec
 from hil.node import Pose
 from hil.scenario import Scenario, ScenarioError
+from logs.topics import DRIVE_STATUS, PLANT_STATE, REFERENCE
 from plant_fmu.plant import PARAMETERS, Plant, PlantParameterError
 
 Record = Callable[[str, float, dict], None]
@@ -92,10 +93,10 @@ class SimSide:
         self._out = self.plant.outputs()
         self._out_fresh = True  # _out is the plant's outputs now (as step() returned them)
         self._xi = 0.0
-        self._plant_row = rows("/plant/state", PLANT_STATE_FIELDS, (float,) * len(PLANT_STATE_FIELDS))
-        self._reference_row = rows("/reference", REFERENCE_FIELDS, (float,) * 3)
+        self._plant_row = rows(PLANT_STATE, PLANT_STATE_FIELDS, (float,) * len(PLANT_STATE_FIELDS))
+        self._reference_row = rows(REFERENCE, REFERENCE_FIELDS, (float,) * 3)
         drive_fields = self.drives.status.FIELDS + self.guard.COUNT_FIELDS
-        self._drive_row = rows("/drive/status", drive_fields, self.drives.status.KINDS + (int,) * len(self.guard.COUNT_FIELDS))
+        self._drive_row = rows(DRIVE_STATUS, drive_fields, self.drives.status.KINDS + (int,) * len(self.guard.COUNT_FIELDS))
 
     def close(self) -> None:
         self.plant.close()
