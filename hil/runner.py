@@ -50,8 +50,8 @@ from hil.outdir import lock_out_dir
 from hil.pacing import Lateness
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import Rows, SimSide, StepOut, dict_rows
-from logs.topics import (BUS_DROPS, CAN_RAW, CONTROLLER_STATE, EVENTS, MAVLINK_ODOMETRY, READY, SCHEMA_VERSION,
-                         can_topic)
+from logs.topics import (BUS_DROPS, CAN_RAW, CONTROLLER_STATE, EVENTS, MAVLINK_ODOMETRY, READY, RUN_SUMMARY,
+                         SCHEMA_VERSION, can_topic)
 
 Record = Callable[[str, float, dict], None]
 SAFE_STOP_S = 1.0  # s of sim time recorded after a controller failure
@@ -704,7 +704,7 @@ class ProcessTransport(_BusTransport):
                     return
             rec = self._read_record(self.sc.answer_timeout, waiting_for="a step", t=t)
             self._take(rec)
-            if rec["topic"] == "/controller/state":
+            if rec["topic"] == CONTROLLER_STATE:
                 states -= 1
 
     def _take(self, rec: dict[str, Any]) -> None:
@@ -717,7 +717,7 @@ class ProcessTransport(_BusTransport):
                 self._late_state = _DictRows(topic, self.record_late, self.late_rows)
             self._late_state(t, rec["msg"])
             return
-        if topic == "/events" and rec["msg"].get("kind") == "stall":
+        if topic == EVENTS and rec["msg"].get("kind") == "stall":
             self.stalls += 1
         self.record_late(topic, t, rec["msg"])
 
@@ -758,7 +758,7 @@ class ProcessTransport(_BusTransport):
                 rec = orjson.loads(line)
             except orjson.JSONDecodeError:  # a line cut by a killed process
                 continue
-            if rec["topic"] == BUS_DROPS or (rec["topic"] == "/events" and rec["msg"].get("kind") == "bus_drop"):
+            if rec["topic"] == BUS_DROPS or (rec["topic"] == EVENTS and rec["msg"].get("kind") == "bus_drop"):
                 # the controller's last drop count, read as it ended: logged when the run ends, since a
                 # safe stop may have logged later events meanwhile (a late record would not be kept)
                 rec["t"] = rec["msg"]["t"] = max(rec["t"], self.end_time)
@@ -947,12 +947,12 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                 decode.next_step()
                 so = sim.outgoing(k)
                 for action in process_actions(faults, t_prev, so.t):
-                    rec("/events", so.t, {"t": so.t, "kind": "injected", "detail": f"controller {action}"})
+                    rec(EVENTS, so.t, {"t": so.t, "kind": "injected", "detail": f"controller {action}"})
                     if action == "restart":
-                        rec("/events", so.t, {"t": so.t, "kind": "controller_restart", "detail": "by fault injection"})
+                        rec(EVENTS, so.t, {"t": so.t, "kind": "controller_restart", "detail": "by fault injection"})
                     transport.fault(action, so.t)
                 for change in link_changes(faults, t_prev, so.t):  # the gcs link is cut in the controller process
-                    rec("/events", so.t, {"t": so.t, "kind": "injected", "detail": f"link {change}"})
+                    rec(EVENTS, so.t, {"t": so.t, "kind": "injected", "detail": f"link {change}"})
                 t_prev = so.t
                 out_frames = to_controller(k, so.t, [so.feedback, so.sync])
                 guard.sent(out_frames)
@@ -996,7 +996,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         if sim is not None and e.frames:
             frame_log(e.frames, sim.time(k), "controller", "rx")  # the offending frames too, never applied
         if sim is not None and e.reason in SAFE_STOP_REASONS:
-            rec("/events", sim.time(k), {"t": sim.time(k), "kind": "fault", "detail": error})
+            rec(EVENTS, sim.time(k), {"t": sim.time(k), "kind": "fault", "detail": error})
             k = _safe_stop(sim, k, scenario, rec, zero_now=e.reason not in ("controller_died", "controller_hung"))
     except Exception as e:  # a bus that does not open, a bad setting found late: the log says so, then it goes up
         exit_reason, error = "error", f"{type(e).__name__}: {e}"
@@ -1020,8 +1020,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         deferred.flush()
         if recorder is not None:
             if error and exit_reason not in SAFE_STOP_REASONS:
-                recorder.write("/events", sim_time, {"t": sim_time, "kind": "fault", "detail": error})
-            recorder.write("/run/summary", sim_time, {"real_time_factor": sim_time / wall if wall > 0 else 0.0, "steps": k,
+                recorder.write(EVENTS, sim_time, {"t": sim_time, "kind": "fault", "detail": error})
+            recorder.write(RUN_SUMMARY, sim_time, {"real_time_factor": sim_time / wall if wall > 0 else 0.0, "steps": k,
                                            "wall_time_s": wall, "sim_time_s": sim_time, "exit_reason": exit_reason,
                                            "frames_sent": frame_log.sent, "frames_received": frame_log.received,
                                            "stalls": getattr(transport, "stalls", 0),
@@ -1117,7 +1117,7 @@ def _guard_realtime(guard: BusGuard, got: list[can.Message], so: StepOut, rec: R
             continue
         dropped.append(msg)
         if guard.counts[fault.kind] == 1:
-            rec("/events", so.t, {"t": so.t, "kind": "fault", "detail": f"{fault.kind.replace('_', ' ')}: "
+            rec(EVENTS, so.t, {"t": so.t, "kind": "fault", "detail": f"{fault.kind.replace('_', ' ')}: "
                                   f"{fault.detail} (counted in /drive/status from now on)"})
     if dropped:
         frame_log(dropped, so.t, "controller", "rx")
@@ -1224,7 +1224,7 @@ def _safe_stop(sim: SimSide, k: int, scenario: Scenario, rec: Record, *, zero_no
     end = min(scenario.steps, k + n)
     if zero_now:
         sim.drives.stop()
-    rec("/events", sim.time(k), {"t": sim.time(k), "kind": "safe_stop",
+    rec(EVENTS, sim.time(k), {"t": sim.time(k), "kind": "safe_stop",
                                  "detail": "commands not trusted: torque zeroed at once" if zero_now else
                                  f"no controller: drives time out after {scenario.drive_timeout} s"})
     for j in range(k, end):

@@ -27,7 +27,7 @@ from hil.drives import VirtualDrives
 from hil.frames import TORQUE_ID, Decoded, FrameCodec
 from hil.node import Pose
 from hil.scenario import Scenario, ScenarioError
-from logs.topics import DRIVE_STATUS, PLANT_STATE, REFERENCE
+from logs.topics import DRIVE_STATUS, EVENTS, PLANT_STATE, REFERENCE
 from plant_fmu.plant import PARAMETERS, Plant, PlantParameterError
 
 Record = Callable[[str, float, dict], None]
@@ -123,7 +123,7 @@ class SimSide:
             if ev.disturbance:
                 self.disturbance_on = ev.disturbance == "on"
             kind = "param_change" if ev.set else f"disturbance_{ev.disturbance}"
-            self.record("/events", t, {"t": t, "kind": kind, "detail": ev.describe()})
+            self.record(EVENTS, t, {"t": t, "kind": kind, "detail": ev.describe()})
 
     def outgoing(self, k: int) -> StepOut:
         t = self.time(k)
