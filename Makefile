@@ -24,6 +24,8 @@ $(STAMP): pyproject.toml
 	# the compiled hot paths (cached; the pure-Python paths run without a compiler or with DDMR_HIL_NATIVE=off)
 	$(PY) -m hil.wire_native
 	$(PY) -m plant_fmu.fmi_native
+	# the recorder's hot path in C (cached; the Recorder falls back to its Python twin without it)
+	$(PY) -m logs.rowwriter
 	touch $(STAMP)
 
 # the main job: the seed paper's five studies over the full stack, judged, with a report

@@ -15,7 +15,8 @@ ROOT = Path(__file__).resolve().parents[1]
 CIRCLE = ROOT / "scenarios" / "circle.toml"
 # the calls that take a topic first: Recorder.write, the runner's and sim side's record, the
 # controller process's telemetry emit, the reader's table / has
-TOPIC_CALLS = {"record", "record_late", "rec", "write", "emit", "table", "has"}
+TOPIC_CALLS = {"record", "record_late", "rec", "write", "emit", "table", "has",
+               "rows", "_rows", "row_writer", "late_row_writer", "encoded_writer", "_DictRows"}  # row writers
 
 
 def undeclared_topics(source: str, filename: str = "<source>") -> list[str]:
