@@ -95,17 +95,41 @@ def _require_compiler(not_found: type[Exception]) -> list[str]:
 
 @functools.lru_cache(maxsize=8)
 def _identity(cc: tuple[str, ...]) -> str:
+    real = os.path.realpath(cc[0])
+    # `cc --version` costs 5-30 ms, at every process's first native module: a lone compiler
+    # binary's answer is kept on disk under its path, size and times (an upgrade replaces the
+    # file, so they change). A wrapper with arguments ("ccache gcc") is asked every time: its
+    # own file does not change when the compiler behind it does.
+    memo = None
+    if len(cc) == 1:
+        try:
+            st = os.stat(real)
+            stamp = f"{real}\0{st.st_size}\0{st.st_mtime_ns}\0{st.st_ctime_ns}\0{st.st_ino}"
+            memo = default_cache_root() / "compilers" / hashlib.sha256(stamp.encode()).hexdigest()[:24]
+            return memo.read_text()
+        except OSError:
+            pass
     try:
         out = subprocess.run([*cc, "--version"], capture_output=True, text=True, timeout=30)
         first = (out.stdout or out.stderr).strip().splitlines()[:1]
     except (OSError, subprocess.TimeoutExpired):
         first = []
-    return f"{os.path.realpath(cc[0])} {shlex.join(cc[1:])} | {first[0] if first else 'unknown version'}"
+    identity = f"{real} {shlex.join(cc[1:])} | {first[0] if first else 'unknown version'}"
+    if memo is not None and first:
+        try:
+            memo.parent.mkdir(parents=True, exist_ok=True)
+            tmp = memo.with_name(f".{memo.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}")
+            tmp.write_text(identity)
+            os.replace(tmp, memo)
+        except OSError:
+            pass
+    return identity
 
 
 def compiler_identity(cc: Sequence[str] | None = None) -> str:
     """What names the compiler in a build key: its resolved path, its extra arguments and the
-    first line of its ``--version`` (e.g. "cc (Debian 12.2.0-14) 12.2.0"); once per process."""
+    first line of its ``--version`` (e.g. "cc (Debian 12.2.0-14) 12.2.0"); asked once per process
+    and, for a lone compiler binary, once per binary (kept in ``<cache>/compilers/``)."""
     cc = list(cc) if cc is not None else find_compiler()
     return "no compiler" if cc is None else _identity(tuple(cc))
 

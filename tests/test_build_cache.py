@@ -142,3 +142,22 @@ def test_a_compile_error_names_the_command_and_leaves_nothing(tmp_path):
         ddmr_build.native_module("tests._bad", [src], build=True, cache_root=tmp_path)
     family = tmp_path / "native" / "tests._bad"
     assert not [p for p in family.rglob("*") if p.is_file() and p.name != ".last-used"]
+
+
+def test_the_compiler_version_is_asked_once_per_binary_and_again_after_an_upgrade(tmp_path, monkeypatch):
+    monkeypatch.setenv("DDMR_HIL_CACHE", str(tmp_path / "cache"))
+    asked = tmp_path / "asked.log"
+    cc = tmp_path / "cc"
+
+    def install(version: str) -> None:
+        cc.write_text(f'#!/bin/sh\necho asked >> "{asked}"\necho "fakecc {version}"\n')
+        cc.chmod(0o755)
+
+    install("1.0")
+    assert ddmr_build.compiler_identity([str(cc)]).endswith("fakecc 1.0") and _runs(asked) == 1
+    ddmr_build._identity.cache_clear()  # a new process
+    assert ddmr_build.compiler_identity([str(cc)]).endswith("fakecc 1.0") and _runs(asked) == 1  # from the cache
+    time.sleep(0.01)
+    install("2.0-upgraded")  # the binary replaced: size and times change
+    ddmr_build._identity.cache_clear()
+    assert ddmr_build.compiler_identity([str(cc)]).endswith("fakecc 2.0-upgraded") and _runs(asked) == 2
