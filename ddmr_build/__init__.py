@@ -239,6 +239,9 @@ def cached_build(family: str, key: str, build: Callable[[Path], None], *, ready:
 # native hot paths: C extension modules with a pure-Python twin
 
 
+_LOADED: dict[tuple[str, str, str], ModuleType] = {}  # (name, build key, cache root) -> the loaded module
+
+
 def native_mode() -> str:
     """``$DDMR_HIL_NATIVE``: ``auto`` (default: the native module if it is built), ``on`` (build it
     if needed; an error if it cannot be) or ``off`` (the pure-Python path everywhere)."""
@@ -264,9 +267,18 @@ def native_module(name: str, sources: Sequence[Path], *, build: bool = False, ex
 
     $DDMR_HIL_NATIVE: ``off`` -> None; ``auto`` -> the cached build if there is one (compiled now
     only with build=True; None without a compiler); ``on`` -> compiled if needed, BuildError if it
-    cannot be. ``make setup`` builds every native module, so a checkout set up by it runs native."""
+    cannot be. Sources not installed (a wheel without them) are the pure-Python twin under
+    ``auto``, a BuildError under ``on``. A module is loaded once per process (and put in
+    sys.modules under ``name``). ``make setup`` builds every native module, so a checkout set
+    up by it runs native."""
     mode = native_mode()
     if mode == "off":
+        return None
+    sources = [Path(s) for s in sources]
+    missing = [s for s in sources if not s.is_file()]
+    if missing:  # an installation without the C sources: the pure-Python twin
+        if mode == "on":
+            raise BuildError(f"${NATIVE_ENV}=on but {name}'s C source {missing[0]} is not installed")
         return None
     cc = find_compiler()
     if cc is None:
@@ -278,6 +290,9 @@ def native_module(name: str, sources: Sequence[Path], *, build: bool = False, ex
     short = name.rsplit(".", 1)[-1]
     file_name = short + importlib.machinery.EXTENSION_SUFFIXES[0]
     key = _extension_key(name, sources, extra_key, cc)
+    memo = (name, key, str(cache_root))
+    if memo in _LOADED:  # once per process: every codec and recorder asks
+        return _LOADED[memo]
     family = f"native/{name}"  # a family per module: one module's builds never push out another's
     if not (Path(cache_root or default_cache_root()) / family / key / file_name).is_file() and not (build or mode == "on"):
         return None
@@ -294,4 +309,5 @@ def native_module(name: str, sources: Sequence[Path], *, build: bool = False, ex
         raise BuildError(f"cannot load the native module {name} from {folder / file_name}")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    _LOADED[memo] = sys.modules[name] = module
     return module

@@ -20,31 +20,18 @@ from __future__ import annotations
 from pathlib import Path
 from types import ModuleType
 
+import ddmr_build
+
 SOURCE = Path(__file__).resolve().with_name("wire_native.c")
 MODULE = "hil._wire_native"
 ENV = "DDMR_HIL_NATIVE"
-
-_cache: dict[str, ModuleType | None] = {}
-
 
 def module(*, build: bool = False) -> ModuleType | None:
     """hil._wire_native as DDMR_HIL_NATIVE selects it, or None for the pure-Python path.
 
     Raises ddmr_build.BuildError when DDMR_HIL_NATIVE=on and it cannot be built.
     """
-    try:
-        import ddmr_build
-    except ImportError:  # no builder in this checkout: the pure-Python path
-        return None
-    mode = ddmr_build.native_mode()
-    if mode in _cache and not (build and _cache[mode] is None):
-        return _cache[mode]
-    if mode == "auto" and not SOURCE.is_file():  # an install without the C source: the Python path
-        _cache[mode] = None
-        return None
-    mod = ddmr_build.native_module(MODULE, [SOURCE], build=build)
-    _cache[mode] = mod
-    return mod
+    return ddmr_build.native_module(MODULE, [SOURCE], build=build)
 
 
 def required() -> ModuleType:
@@ -67,11 +54,6 @@ def build() -> ModuleType | None:
 
 
 def main() -> int:
-    try:
-        import ddmr_build
-    except ImportError:
-        print("wire codecs: python (no ddmr_build)")
-        return 0
     try:
         mod = build()
     except ddmr_build.BuildError as e:

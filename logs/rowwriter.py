@@ -30,6 +30,8 @@ from operator import is_
 from pathlib import Path
 from typing import Any, Callable
 
+import ddmr_build
+
 from .mcap_writer import MESSAGE_HEAD
 from .protorow import _varint
 
@@ -164,34 +166,15 @@ class PyChannelState:
         rec.flush()
 
 
-_loaded: dict[str, Any] = {}
-
-
 def native_module(build: bool = False):
     """logs._row_native as ddmr_build gives it for DDMR_HIL_NATIVE (None: the Python twin)."""
-    try:
-        import ddmr_build
-    except ImportError:  # an installation without the builder: the Python twin
-        return None
-
-    mode = ddmr_build.native_mode()
-    key = f"{mode}:{build}"
-    if key not in _loaded:
-        _loaded[key] = ddmr_build.native_module(MODULE, [SOURCE], build=build)
-    return _loaded[key]
+    return ddmr_build.native_module(MODULE, [SOURCE], build=build)
 
 
 def native_choice(native: bool | None = None):
     """(ChannelState class, the C module or None) for channel_state_class's ``native``."""
     cls = channel_state_class(native)
-    return cls, (None if cls is PyChannelState else sys.modules.get(cls.__module__) or _module_of(cls))
-
-
-def _module_of(cls):
-    for mod in _loaded.values():
-        if mod is not None and getattr(mod, "ChannelState", None) is cls:
-            return mod
-    return None
+    return cls, (None if cls is PyChannelState else sys.modules.get(cls.__module__))
 
 
 def channel_state_class(native: bool | None = None):
@@ -202,16 +185,12 @@ def channel_state_class(native: bool | None = None):
         return PyChannelState
     mod = native_module(build=native is True)
     if mod is None and native is True:
-        import ddmr_build
-
         raise ddmr_build.BuildError(f"{MODULE} is not available (DDMR_HIL_NATIVE={ddmr_build.native_mode()})")
     return mod.ChannelState if mod is not None else PyChannelState
 
 
 def build() -> str:
     """Build (or find cached) logs._row_native; returns which path the Recorder takes."""
-    import ddmr_build
-
     mod = native_module(build=True)
     mode = ddmr_build.native_mode()
     return (f"logs._row_native: {'C extension ' + str(getattr(mod, '__file__', '')) if mod is not None else 'pure Python'}"

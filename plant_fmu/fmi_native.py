@@ -16,34 +16,18 @@ from __future__ import annotations
 from pathlib import Path
 from types import ModuleType
 
+import ddmr_build
+
 SOURCE = Path(__file__).resolve().with_name("fmi_native.c")
 MODULE = "plant_fmu._fmi_native"
-
-_cache: dict[str, ModuleType | None] = {}
 
 
 def module(*, build: bool = False) -> ModuleType | None:
     """plant_fmu._fmi_native as DDMR_HIL_NATIVE selects it, or None for the ctypes path."""
-    try:
-        import ddmr_build
-    except ImportError:  # no builder in this checkout: the ctypes path
-        return None
-    mode = ddmr_build.native_mode()
-    if mode in _cache and not (build and _cache[mode] is None):
-        return _cache[mode]
-    if mode == "auto" and not SOURCE.is_file():  # an install without the C source: the Python path
-        _cache[mode] = None
-        return None
-    mod = _cache[mode] = ddmr_build.native_module(MODULE, [SOURCE], build=build)
-    return mod
+    return ddmr_build.native_module(MODULE, [SOURCE], build=build)
 
 
 def main() -> int:
-    try:
-        import ddmr_build
-    except ImportError:
-        print("plant step: ctypes (no ddmr_build)")
-        return 0
     try:
         mod = module(build=True)
     except ddmr_build.BuildError as e:

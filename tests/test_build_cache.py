@@ -126,6 +126,9 @@ def test_native_mode_errors_name_the_variable(tmp_path, monkeypatch):
     with pytest.raises(UserError, match=r"\$DDMR_HIL_NATIVE = 'sometimes': must be one of auto, on, off"):
         ddmr_build.native_mode()
     monkeypatch.setenv(ddmr_build.NATIVE_ENV, "on")
+    with pytest.raises(ddmr_build.BuildError, match=r"tests\._nothing's C source .*x\.c is not installed"):
+        ddmr_build.native_module("tests._nothing", [tmp_path / "x.c"], cache_root=tmp_path)
+    (tmp_path / "x.c").write_text("int x;\n")
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     with pytest.raises(ddmr_build.CompilerNotFoundError, match="no C compiler") as err:
         ddmr_build.native_module("tests._nothing", [tmp_path / "x.c"], cache_root=tmp_path)

@@ -17,7 +17,6 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from hil.runner import run_scenario
 from hil.scenario import parse_scenario
-from logs import rowwriter
 
 REPO = Path(__file__).resolve().parents[1]
 WALL = {"wall_time", "wall_time_s", "real_time_factor", "sender_pid"}
@@ -50,11 +49,11 @@ def _messages(path: Path):
 
 def _run(tmp_path: Path, monkeypatch, mode: str, **kw):
     monkeypatch.setenv("DDMR_HIL_NATIVE", mode)
-    rowwriter._loaded.clear()
     res = run_scenario(_scenario(kw.pop("duration")), out_dir=tmp_path / mode, **kw)
     assert res.ok, res.error
-    loaded = rowwriter._loaded.get(f"{mode}:False")
-    assert (loaded is not None) == (mode == "on")  # the run took the C path, or did not
+    with open(res.mcap_path, "rb") as f:
+        run_meta = [m.metadata for m in make_reader(f).iter_metadata() if m.name == "run"][-1]  # the run's own (the first: the schema version)
+    assert run_meta["record_rows"] == ("native" if mode == "on" else "python")  # the run took the C path, or not
     return res
 
 
