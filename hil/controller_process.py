@@ -12,9 +12,12 @@ controller takes the newest feedback (its counter must be k mod 16, else it is
 stale) and the pose stamped t_k, and answers TorqueCommand k.
 
 With ``--telemetry-fd N`` it writes one JSON line per record to that file
-descriptor (the runner's pipe): ``{"topic", "t", "msg"}`` for its internal
-state each step and every ground-station MAVLink message, and a first line
-``{"topic": "/ready", ...}`` once its bus and links are open.
+descriptor (the runner's pipe): ``{"topic", "t", "msg"}`` for every event and
+ground-station MAVLink message, and a first line ``{"topic": "/ready", ...}``
+once its bus and links are open. Its internal state each step
+(/controller/state) goes as such an object line when its fields differ from
+the previous state line's, else as the compact JSON array ``[t, *values]`` in
+those fields' order (a third of the bytes; no field names to write or parse).
 """
 from __future__ import annotations
 
@@ -42,10 +45,22 @@ class Telemetry:
 
     def __init__(self, fd: int | None):
         self._f = os.fdopen(fd, "wb", buffering=1 << 16) if fd is not None else None
+        self._state_fields: tuple[str, ...] | None = None  # those of the last /controller/state object line
 
     def emit(self, topic: str, t: float, msg: dict[str, Any]) -> None:
         if self._f is not None:
             self._f.write(orjson.dumps({"topic": topic, "t": t, "msg": msg}) + b"\n")
+
+    def emit_state(self, t: float, msg: dict[str, Any]) -> None:
+        """The step's /controller/state: ``[t, *values]`` when its fields are the last object
+        line's, in order (the runner reads them by those names), else an object line."""
+        if self._f is not None:
+            fields = tuple(msg)
+            if fields == self._state_fields:
+                self._f.write(orjson.dumps([t, *msg.values()]) + b"\n")
+            else:
+                self._state_fields = fields
+                self.emit(CONTROLLER_STATE, t, msg)
 
     def flush(self) -> None:
         if self._f is not None:
@@ -198,7 +213,7 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
                 continue
             t = node.t
             check_drops()
-            telemetry.emit(CONTROLLER_STATE, t, node.state_record())
+            telemetry.emit_state(t, node.state_record())
             telemetry.flush()
             frames_sent += 1  # before the send: the runner may end this process as soon as the frame is out
             bus.send(cmd)

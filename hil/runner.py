@@ -378,6 +378,22 @@ class _DictRows:
         else:
             self.record(self.topic, t, msg)
 
+    def row(self, t: float, fields: tuple[str, ...], values: Sequence[Any]) -> None:
+        """The record dict(zip(fields, values)), without making the dict when it goes as a row."""
+        if self.write is not None and fields == self.fields:
+            self.write(t, *values)
+        else:
+            self(t, dict(zip(fields, values)))
+
+
+def _state_values(line: bytes) -> list[Any]:
+    """The values of a compact /controller/state line ``[t, *values]``; null (orjson's
+    non-finite float) back to NaN, as it was sent."""
+    values = orjson.loads(line)
+    if None in values:
+        values = [math.nan if v is None else v for v in values]
+    return values
+
 
 def _expected_answers(decode: Callable[[can.Message], Decoded | None], frames: list[can.Message],
                       newest: int | None, step_modulo: int) -> tuple[list[int], int | None]:
@@ -611,6 +627,7 @@ class ProcessTransport(_BusTransport):
         self._tele_fd: int | None = None
         self._launched = False  # launch() spawned the process; start() waits for it
         self._buf = b""
+        self._state_fields: tuple[str, ...] = ()  # of the last /controller/state object line (see _parse)
 
     # -- start-up and process faults ----------------------------------------
     def launch(self) -> None:
@@ -671,6 +688,9 @@ class ProcessTransport(_BusTransport):
         return lines[-1] if lines else ""
 
     def _read_record(self, timeout: float, *, waiting_for: str, t: float | None = None) -> dict[str, Any]:
+        return self._parse(self._read_line(timeout, waiting_for=waiting_for, t=t))
+
+    def _read_line(self, timeout: float, *, waiting_for: str, t: float | None = None) -> bytes:
         deadline = time.monotonic() + timeout
         while b"\n" not in self._buf:
             left = deadline - time.monotonic()
@@ -689,11 +709,20 @@ class ProcessTransport(_BusTransport):
                 raise RunError("controller process closed its telemetry", sim_time=t, reason="controller_died")
             self._buf += chunk
         line, self._buf = self._buf.split(b"\n", 1)
+        return line
+
+    def _parse(self, line: bytes) -> dict[str, Any]:
+        """One telemetry line as its record {"topic", "t", "msg"} (orjson.JSONDecodeError if cut)."""
+        if line[:1] == b"[":  # a /controller/state in the fields of the last object line of the topic
+            values = _state_values(line)
+            return {"topic": CONTROLLER_STATE, "t": values[0], "msg": dict(zip(self._state_fields, values[1:]))}
         rec = orjson.loads(line)
         # orjson writes a non-finite float as null: it comes back as NaN, as it was sent
         msg = rec.get("msg")
         if msg and None in msg.values():
-            rec["msg"] = {k: math.nan if v is None else v for k, v in msg.items()}
+            rec["msg"] = msg = {k: math.nan if v is None else v for k, v in msg.items()}
+        if rec.get("topic") == CONTROLLER_STATE:
+            self._state_fields = tuple(msg)
         return rec
 
     def _drain_telemetry(self, t: float, *, states: int) -> None:
@@ -705,7 +734,13 @@ class ProcessTransport(_BusTransport):
                 ready, _, _ = select.select([self._tele_fd], [], [], 0)
                 if not ready:
                     return
-            rec = self._read_record(self.sc.answer_timeout, waiting_for="a step", t=t)
+            line = self._read_line(self.sc.answer_timeout, waiting_for="a step", t=t)
+            if line[:1] == b"[" and self._late_state is not None:  # the step's state, as a row at once
+                values = _state_values(line)
+                self._late_state.row(values[0], self._state_fields, values[1:])
+                states -= 1
+                continue
+            rec = self._parse(line)
             self._take(rec)
             if rec["topic"] == CONTROLLER_STATE:
                 states -= 1
@@ -758,7 +793,7 @@ class ProcessTransport(_BusTransport):
         *lines, self._buf = self._buf.split(b"\n")
         for line in lines:
             try:
-                rec = orjson.loads(line)
+                rec = self._parse(line)
             except orjson.JSONDecodeError:  # a line cut by a killed process
                 continue
             if rec["topic"] == BUS_DROPS or (rec["topic"] == EVENTS and rec["msg"].get("kind") == "bus_drop"):

@@ -167,7 +167,8 @@ def test_a_stalled_controller_answers_only_the_newest_sync_and_reports_the_stall
                     break
                 buf += chunk
                 *lines, buf = buf.split(b"\n")
-                out += [json.loads(ln) for ln in lines if ln]
+                # object lines; a compact /controller/state line ("[t, *values]") is not looked at here
+                out += [json.loads(ln) for ln in lines if ln.startswith(b"{")]
         return out
 
     try:

@@ -1,0 +1,63 @@
+"""The controller process's telemetry lines, as the runner reads them back.
+
+/controller/state goes as a compact ``[t, *values]`` line while its fields stay those of
+the last object line; the runner must record from it exactly the record the object line
+stands for (every field, int kept int, NaN kept NaN), and an object line again after the
+fields change. Written through the real Telemetry into a real pipe, read by the real
+ProcessTransport.
+"""
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import orjson
+
+from hil.controller_process import Telemetry
+from hil.runner import ProcessTransport
+from hil.scenario import load_scenario
+from hil.sim import dict_rows
+from logs.topics import CONTROLLER_STATE, EVENTS
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _same(a, b) -> bool:
+    """Equal, NaN equal to NaN, and of the same type (an int stays an int)."""
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return type(a) is type(b) and a == b
+
+
+def test_compact_state_lines_record_what_the_object_lines_stand_for():
+    sc = load_scenario(REPO / "scenarios" / "circle.toml")
+    states = [{"t": 0.01 * k, "ex": 0.1 * k + 1e-17, "s_v": -3.25, "tau_L": math.nan if k == 2 else 1.5,
+               "armed": 1, "stale": k % 2} for k in range(4)]
+    states.append({"t": 0.04, "ex": 1.0, "armed": 0, "stale": 0})  # other fields (a plugin's): an object line
+    states.append({"t": 0.05, "ex": math.inf, "armed": 1, "stale": 0})
+    r, w = os.pipe()
+    tele = Telemetry(w)
+    tele.emit(EVENTS, 0.0, {"t": 0.0, "kind": "controller", "detail": "armed"})
+    for s in states:
+        tele.emit_state(s["t"], s)
+    tele.flush()
+    raw = os.read(r, 1 << 16)
+    lines = raw.split(b"\n")[:-1]
+    assert [ln[:1] for ln in lines] == [b"{", b"{", b"[", b"[", b"[", b"{", b"["]
+    assert orjson.loads(lines[2]) == [0.01, *states[1].values()]  # no field names in the compact line
+
+    got: list[tuple[str, float, dict]] = []
+    tr = ProcessTransport(sc, lambda *a: got.append(a), bus="virtual:x", gcs=None, scenario_path=None,
+                          record_late=lambda *a: got.append(a))
+    tr.late_rows = dict_rows(lambda *a: got.append(a))
+    tr._tele_fd, tr._buf = r, raw
+    tr._drain_telemetry(0.05, states=len(states))
+    os.close(r)
+    tele.close()
+    assert [(topic, t) for topic, t, _ in got] == [(EVENTS, 0.0)] + [(CONTROLLER_STATE, s["t"]) for s in states]
+    for (_, _, msg), want in zip(got[1:], states):
+        # inf goes as orjson's null, like NaN: it comes back NaN, as the object line always had it
+        want = {k: math.nan if isinstance(v, float) and math.isinf(v) else v for k, v in want.items()}
+        assert list(msg) == list(want)
+        assert all(_same(msg[k], want[k]) for k in want), (msg, want)
