@@ -21,7 +21,6 @@ zero the torque), records it, closes the log and reports the cause.
 """
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
@@ -1101,6 +1100,8 @@ class _Stop:
         self.signum: int | None = None
         self._interruptible = False
         self._old: dict[int, Any] = {}
+        self._interruptible_block = _Interruptible(self)
+        self._deferred_block = _SignalDeferred(self)
 
     def install(self) -> "_Stop":
         import threading
@@ -1125,24 +1126,51 @@ class _Stop:
         if self.signum is not None:
             raise KeyboardInterrupt
 
-    @contextlib.contextmanager
-    def interruptible(self):
-        self.check()
-        self._interruptible = True
-        try:
-            yield
-        finally:
-            self._interruptible = False
+    def interruptible(self) -> "_Interruptible":
+        """A block a signal ends at once (a wait)."""
+        return self._interruptible_block
 
-    @contextlib.contextmanager
-    def deferred(self):
-        was, self._interruptible = self._interruptible, False
-        try:
-            yield
-        finally:
-            self._interruptible = was
-        if was:
-            self.check()
+    def deferred(self) -> "_SignalDeferred":
+        """A block inside an interruptible one that a signal does not cut (a log write): it acts
+        at the block's end."""
+        return self._deferred_block
+
+
+# Plain context managers, not contextlib's: two blocks a step, and a generator-based one costs
+# ~1.5 us of Python on each entry and exit.
+class _Interruptible:
+    __slots__ = ("stop",)
+
+    def __init__(self, stop: _Stop):
+        self.stop = stop
+
+    def __enter__(self) -> None:
+        self.stop.check()
+        self.stop._interruptible = True
+
+    def __exit__(self, *exc) -> bool:
+        self.stop._interruptible = False
+        return False
+
+
+class _SignalDeferred:
+    __slots__ = ("stop", "_was")
+
+    def __init__(self, stop: _Stop):
+        self.stop = stop
+        self._was: list[bool] = []  # a stack: the blocks may nest
+
+    def __enter__(self) -> None:
+        stop = self.stop
+        self._was.append(stop._interruptible)
+        stop._interruptible = False
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        stop = self.stop
+        was = stop._interruptible = self._was.pop()
+        if was and exc_type is None:  # the signal that came meanwhile acts now
+            stop.check()
+        return False
 
 
 def _guard_realtime(guard: BusGuard, got: list[can.Message], so: StepOut, rec: Record,
