@@ -64,6 +64,7 @@ class BusGuard:
         self._started_pids: set[int] = set()  # every controller process of this run (restarts)
         self.controller_node: int | None = None
         self._answers: dict[int, bytes] = {}
+        self._answers_ascending = True  # every step went into _answers after a smaller one (see check)
         self._sent: set[tuple[int, bytes]] = set()
         self.counts: Counter[str] = Counter()
 
@@ -124,10 +125,20 @@ class BusGuard:
         data = bytes(msg.data)
         first = self._answers.get(step)
         if first is None:
-            self._answers[step] = data
-            if len(self._answers) > _KEEP_STEPS:
-                for k in [k for k in self._answers if k < newest_step - _KEEP_STEPS]:
-                    del self._answers[k]
+            answers = self._answers
+            if answers and self._answers_ascending and step < next(reversed(answers)):
+                self._answers_ascending = False  # an older step answered late: the order is lost
+            answers[step] = data
+            if len(answers) > _KEEP_STEPS:
+                oldest_kept = newest_step - _KEEP_STEPS
+                if self._answers_ascending:
+                    # in step order: the steps to forget are the first ones (one a step,
+                    # instead of a pass over all _KEEP_STEPS of them)
+                    while answers and (k := next(iter(answers))) < oldest_kept:
+                        del answers[k]
+                else:
+                    for k in [k for k in answers if k < oldest_kept]:
+                        del answers[k]
             return None
         if first != data:
             return self._fault(CONFLICTING_COMMAND, f"a second, different TorqueCommand for step {step}"

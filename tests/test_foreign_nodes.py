@@ -201,3 +201,40 @@ def test_on_a_bus_without_senders_a_forger_is_caught_by_its_second_command(tmp_p
     # the forger wins each step until the controller's own answer to one of them arrives
     t_fault = [t for k, t in zip(log.table("/events")["kind"], log.table("/events")["t"]) if k == "fault"][0]
     assert not forged[st["t"] > t_fault].any() and t_fault < 1.0
+
+
+def test_the_second_command_check_remembers_exactly_the_last_64_steps_also_out_of_order():
+    """The guard forgets answered steps older than the newest step sent less 64 (once it holds
+    more than 64); late answers of older steps, same or different, are checked against an
+    independent model of that rule: the same faults at the same frames, the same steps held."""
+    import random
+
+    from hil.bus_guard import _KEEP_STEPS
+    from hil.frames import answered_step
+
+    codec = FrameCodec()
+    rng = random.Random(3)
+    guard = BusGuard(codec)
+    held: dict[int, bytes] = {}  # the model
+    conflicts = 0
+    for k in range(3000):
+        frames = [codec.torque_command(0.1, 0.0, enable=True, step=k % codec.step_modulo)]
+        if rng.random() < 0.05:  # a late copy of an older step's answer, the same or a different one
+            j = max(0, k - rng.randrange(1, 120))
+            frames.append(codec.torque_command(0.1 if rng.random() < 0.5 else 0.3, 0.0, enable=True,
+                                               step=j % codec.step_modulo))
+        for m in frames:
+            m.is_rx = True
+            step = answered_step(k, int(codec.decode(m).signals["step"]), codec.step_modulo)
+            want = None
+            if step not in held:
+                held[step] = bytes(m.data)
+                if len(held) > _KEEP_STEPS:
+                    held = {s: d for s, d in held.items() if s >= k - _KEEP_STEPS}
+            elif held[step] != bytes(m.data):
+                want = "conflicting_command"
+            fault = guard.check(m, k)
+            assert (fault.kind if fault else None) == want, (k, step)
+            conflicts += want is not None
+            assert sorted(guard._answers) == sorted(held), k
+    assert conflicts > 10  # the late different answers were there to find
