@@ -644,6 +644,7 @@ class ProcessTransport(_BusTransport):
                "--gcs", self.gcs or "none", "--arm", "--telemetry-fd", str(w)]
         self.proc = subprocess.Popen(cmd, pass_fds=(w,), stdin=subprocess.DEVNULL, stderr=subprocess.PIPE)
         os.close(w)
+        os.set_blocking(r, False)  # _read_line reads what is there, and waits in select only if nothing is
         self._tele_fd, self._buf = r, b""
         self._launched = True
 
@@ -690,18 +691,24 @@ class ProcessTransport(_BusTransport):
         return self._parse(self._read_line(timeout, waiting_for=waiting_for, t=t))
 
     def _read_line(self, timeout: float, *, waiting_for: str, t: float | None = None) -> bytes:
-        deadline = time.monotonic() + timeout
+        """The next telemetry line (the pipe is non-blocking: see launch)."""
+        deadline = None
         while b"\n" not in self._buf:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise RunError(f"controller process silent during {waiting_for} for {timeout} s", sim_time=t,
-                               reason="controller_hung")
-            ready, _, _ = select.select([self._tele_fd], [], [], min(left, 0.5))
-            if not ready:
-                if self.proc.poll() is not None:
+            try:
+                # what the pipe holds, without a select first: in a step the line is there already
+                # (the controller writes it before its TorqueCommand)
+                chunk = os.read(self._tele_fd, 1 << 16)
+            except BlockingIOError:
+                if deadline is None:
+                    deadline = time.monotonic() + timeout
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise RunError(f"controller process silent during {waiting_for} for {timeout} s", sim_time=t,
+                                   reason="controller_hung") from None
+                ready, _, _ = select.select([self._tele_fd], [], [], min(left, 0.5))
+                if not ready and self.proc.poll() is not None:
                     self._check_alive(t if t is not None else 0.0)
                 continue
-            chunk = os.read(self._tele_fd, 1 << 16)
             if not chunk:
                 self.proc.wait(timeout=5)
                 self._check_alive(t if t is not None else 0.0)

@@ -51,6 +51,7 @@ def test_compact_state_lines_record_what_the_object_lines_stand_for():
     tr = ProcessTransport(sc, lambda *a: got.append(a), bus="virtual:x", gcs=None, scenario_path=None,
                           record_late=lambda *a: got.append(a))
     tr.late_rows = dict_rows(lambda *a: got.append(a))
+    os.set_blocking(r, False)  # as ProcessTransport.launch leaves its pipe
     tr._tele_fd, tr._buf = r, raw
     tr._drain_telemetry(0.05, states=len(states))
     os.close(r)
