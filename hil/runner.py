@@ -21,7 +21,6 @@ zero the torque), records it, closes the log and reports the cause.
 """
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
@@ -378,6 +377,22 @@ class _DictRows:
         else:
             self.record(self.topic, t, msg)
 
+    def row(self, t: float, fields: tuple[str, ...], values: Sequence[Any]) -> None:
+        """The record dict(zip(fields, values)), without making the dict when it goes as a row."""
+        if self.write is not None and fields == self.fields:
+            self.write(t, *values)
+        else:
+            self(t, dict(zip(fields, values)))
+
+
+def _state_values(line: bytes) -> list[Any]:
+    """The values of a compact /controller/state line ``[t, *values]``; null (orjson's
+    non-finite float) back to NaN, as it was sent."""
+    values = orjson.loads(line)
+    if None in values:
+        values = [math.nan if v is None else v for v in values]
+    return values
+
 
 def _expected_answers(decode: Callable[[can.Message], Decoded | None], frames: list[can.Message],
                       newest: int | None, step_modulo: int) -> tuple[list[int], int | None]:
@@ -611,6 +626,7 @@ class ProcessTransport(_BusTransport):
         self._tele_fd: int | None = None
         self._launched = False  # launch() spawned the process; start() waits for it
         self._buf = b""
+        self._state_fields: tuple[str, ...] = ()  # of the last /controller/state object line (see _parse)
 
     # -- start-up and process faults ----------------------------------------
     def launch(self) -> None:
@@ -628,6 +644,7 @@ class ProcessTransport(_BusTransport):
                "--gcs", self.gcs or "none", "--arm", "--telemetry-fd", str(w)]
         self.proc = subprocess.Popen(cmd, pass_fds=(w,), stdin=subprocess.DEVNULL, stderr=subprocess.PIPE)
         os.close(w)
+        os.set_blocking(r, False)  # _read_line reads what is there, and waits in select only if nothing is
         self._tele_fd, self._buf = r, b""
         self._launched = True
 
@@ -671,29 +688,47 @@ class ProcessTransport(_BusTransport):
         return lines[-1] if lines else ""
 
     def _read_record(self, timeout: float, *, waiting_for: str, t: float | None = None) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout
+        return self._parse(self._read_line(timeout, waiting_for=waiting_for, t=t))
+
+    def _read_line(self, timeout: float, *, waiting_for: str, t: float | None = None) -> bytes:
+        """The next telemetry line (the pipe is non-blocking: see launch)."""
+        deadline = None
         while b"\n" not in self._buf:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise RunError(f"controller process silent during {waiting_for} for {timeout} s", sim_time=t,
-                               reason="controller_hung")
-            ready, _, _ = select.select([self._tele_fd], [], [], min(left, 0.5))
-            if not ready:
-                if self.proc.poll() is not None:
+            try:
+                # what the pipe holds, without a select first: in a step the line is there already
+                # (the controller writes it before its TorqueCommand)
+                chunk = os.read(self._tele_fd, 1 << 16)
+            except BlockingIOError:
+                if deadline is None:
+                    deadline = time.monotonic() + timeout
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise RunError(f"controller process silent during {waiting_for} for {timeout} s", sim_time=t,
+                                   reason="controller_hung") from None
+                ready, _, _ = select.select([self._tele_fd], [], [], min(left, 0.5))
+                if not ready and self.proc.poll() is not None:
                     self._check_alive(t if t is not None else 0.0)
                 continue
-            chunk = os.read(self._tele_fd, 1 << 16)
             if not chunk:
                 self.proc.wait(timeout=5)
                 self._check_alive(t if t is not None else 0.0)
                 raise RunError("controller process closed its telemetry", sim_time=t, reason="controller_died")
             self._buf += chunk
         line, self._buf = self._buf.split(b"\n", 1)
+        return line
+
+    def _parse(self, line: bytes) -> dict[str, Any]:
+        """One telemetry line as its record {"topic", "t", "msg"} (orjson.JSONDecodeError if cut)."""
+        if line[:1] == b"[":  # a /controller/state in the fields of the last object line of the topic
+            values = _state_values(line)
+            return {"topic": CONTROLLER_STATE, "t": values[0], "msg": dict(zip(self._state_fields, values[1:]))}
         rec = orjson.loads(line)
         # orjson writes a non-finite float as null: it comes back as NaN, as it was sent
         msg = rec.get("msg")
         if msg and None in msg.values():
-            rec["msg"] = {k: math.nan if v is None else v for k, v in msg.items()}
+            rec["msg"] = msg = {k: math.nan if v is None else v for k, v in msg.items()}
+        if rec.get("topic") == CONTROLLER_STATE:
+            self._state_fields = tuple(msg)
         return rec
 
     def _drain_telemetry(self, t: float, *, states: int) -> None:
@@ -705,7 +740,13 @@ class ProcessTransport(_BusTransport):
                 ready, _, _ = select.select([self._tele_fd], [], [], 0)
                 if not ready:
                     return
-            rec = self._read_record(self.sc.answer_timeout, waiting_for="a step", t=t)
+            line = self._read_line(self.sc.answer_timeout, waiting_for="a step", t=t)
+            if line[:1] == b"[" and self._late_state is not None:  # the step's state, as a row at once
+                values = _state_values(line)
+                self._late_state.row(values[0], self._state_fields, values[1:])
+                states -= 1
+                continue
+            rec = self._parse(line)
             self._take(rec)
             if rec["topic"] == CONTROLLER_STATE:
                 states -= 1
@@ -758,7 +799,7 @@ class ProcessTransport(_BusTransport):
         *lines, self._buf = self._buf.split(b"\n")
         for line in lines:
             try:
-                rec = orjson.loads(line)
+                rec = self._parse(line)
             except orjson.JSONDecodeError:  # a line cut by a killed process
                 continue
             if rec["topic"] == BUS_DROPS or (rec["topic"] == EVENTS and rec["msg"].get("kind") == "bus_drop"):
@@ -1068,6 +1109,8 @@ class _Stop:
         self.signum: int | None = None
         self._interruptible = False
         self._old: dict[int, Any] = {}
+        self._interruptible_block = _Interruptible(self)
+        self._deferred_block = _SignalDeferred(self)
 
     def install(self) -> "_Stop":
         import threading
@@ -1092,24 +1135,51 @@ class _Stop:
         if self.signum is not None:
             raise KeyboardInterrupt
 
-    @contextlib.contextmanager
-    def interruptible(self):
-        self.check()
-        self._interruptible = True
-        try:
-            yield
-        finally:
-            self._interruptible = False
+    def interruptible(self) -> "_Interruptible":
+        """A block a signal ends at once (a wait)."""
+        return self._interruptible_block
 
-    @contextlib.contextmanager
-    def deferred(self):
-        was, self._interruptible = self._interruptible, False
-        try:
-            yield
-        finally:
-            self._interruptible = was
-        if was:
-            self.check()
+    def deferred(self) -> "_SignalDeferred":
+        """A block inside an interruptible one that a signal does not cut (a log write): it acts
+        at the block's end."""
+        return self._deferred_block
+
+
+# Plain context managers, not contextlib's: two blocks a step, and a generator-based one costs
+# ~1.5 us of Python on each entry and exit.
+class _Interruptible:
+    __slots__ = ("stop",)
+
+    def __init__(self, stop: _Stop):
+        self.stop = stop
+
+    def __enter__(self) -> None:
+        self.stop.check()
+        self.stop._interruptible = True
+
+    def __exit__(self, *exc) -> bool:
+        self.stop._interruptible = False
+        return False
+
+
+class _SignalDeferred:
+    __slots__ = ("stop", "_was")
+
+    def __init__(self, stop: _Stop):
+        self.stop = stop
+        self._was: list[bool] = []  # a stack: the blocks may nest
+
+    def __enter__(self) -> None:
+        stop = self.stop
+        self._was.append(stop._interruptible)
+        stop._interruptible = False
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        stop = self.stop
+        was = stop._interruptible = self._was.pop()
+        if was and exc_type is None:  # the signal that came meanwhile acts now
+            stop.check()
+        return False
 
 
 def _guard_realtime(guard: BusGuard, got: list[can.Message], so: StepOut, rec: Record,
