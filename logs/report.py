@@ -94,7 +94,8 @@ def _minmax(t: np.ndarray, y: np.ndarray, max_points: int = MAX_PLOT_POINTS) -> 
 
 def _png(fig) -> str:
     # every figure here is one column of axes; a figure title needs room above the first one
-    _fixed_margins(fig, len(fig.axes), top=0.7 if fig.get_suptitle() else 0.4)
+    if fig.get_layout_engine() is None:  # a caller's own layout (the sweep report's) stays
+        _fixed_margins(fig, len(fig.axes), top=0.7 if fig.get_suptitle() else 0.4)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
     return base64.b64encode(buf.getvalue()).decode("ascii")
