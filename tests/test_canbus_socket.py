@@ -120,6 +120,23 @@ def test_frame_reaches_every_other_node_not_the_sender(chan_dir):
         assert b.recv(0) is None and c.recv(0) is None  # exactly once
 
 
+def test_a_short_receive_timeout_is_kept_and_a_frame_still_ends_it(chan_dir):
+    # the kernel keeps SO_RCVTIMEO in jiffies: a 1 ms timeout once waited 6-8 ms (HZ 250), and a
+    # real-time step waiting for the controller until its next step was due went out that late.
+    # The quickest of 20 waits is what the timer gives (load only adds to some of them).
+    path = str(chan_dir / "c")
+    with UnixSocketBus(path) as a, UnixSocketBus(path) as b:
+        waits = []
+        for _ in range(20):
+            t0 = time.perf_counter()
+            assert b.recv(0.001) is None
+            waits.append(time.perf_counter() - t0)
+        assert 0.001 <= min(waits) < 0.004, f"recv(timeout=1 ms) waited {min(waits) * 1e3:.2f} ms at the least"
+        a.send(msg(0x11, b"\x05"))
+        got = b.recv(0.05)
+        assert got is not None and got.arbitration_id == 0x11 and bytes(got.data) == b"\x05"
+
+
 def test_a_node_that_leaves_with_unread_input_loses_none_of_what_it_sent(chan_dir):
     # The kernel resets a Unix socket closed with unread input; the broker then lost the
     # records of that node it had not read yet (0 of 200 arrived). shutdown() half-closes

@@ -104,6 +104,7 @@ F_ESI = 0x20
 
 _SUN_PATH_MAX = 107  # sockaddr_un.sun_path is 108 bytes including the NUL
 _DONTWAIT = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
+_RCVTIMEO_MIN_S = 0.1  # shorter receive timeouts wait in select (SO_RCVTIMEO rounds up to jiffies: ~8 ms)
 LEAVE_TIMEOUT_S = 2.0  # how long shutdown() waits for the broker to take what this node sent
 _NOSIGNAL = socket.MSG_NOSIGNAL
 _ZERO64 = bytes(64)
@@ -597,6 +598,8 @@ class UnixSocketBus(can.BusABC):
         return [self._decode(record, off) for off in range(0, n, FRAME_SIZE)]
 
     def _set_rcvtimeo(self, timeout: Optional[float]) -> None:
+        """A blocking recv's timeout, for waits of _RCVTIMEO_MIN_S and longer (lockstep's answer
+        timeout): one system call a frame instead of select + recv."""
         if timeout == self._rcvtimeo:
             return
         if timeout is None:
@@ -623,6 +626,13 @@ class UnixSocketBus(can.BusABC):
             while True:
                 try:
                     if nonblocking:
+                        record = self._sock.recv(_MAX_RECORD, _DONTWAIT)
+                    elif timeout is not None and timeout < _RCVTIMEO_MIN_S:
+                        # a short wait (real time: until the next step is due) by select, whose timer
+                        # is exact: the kernel keeps SO_RCVTIMEO in jiffies, so a 0.2 ms timeout
+                        # waited 8 ms here (HZ 250), a step's lateness at 1 kHz
+                        if not select.select((self._sock,), (), (), timeout)[0]:
+                            return None, False
                         record = self._sock.recv(_MAX_RECORD, _DONTWAIT)
                     else:
                         # SO_RCVTIMEO makes a blocking recv time out: one system call, not poll + recv.
