@@ -61,11 +61,11 @@ def table_rows(out: Path, spec: "SweepSpec", samples: "list[Sample]", current: M
     return rows
 
 
-def write_table(rows: list[dict], out: Path, columns: Sequence[str]) -> tuple[Path, Path | None]:
-    """results.csv (floats as repr: they read back exactly), and results.parquet if pyarrow is there."""
+def write_csv(path: Path, rows: list[dict], columns: Sequence[str]) -> Path:
+    """One row per dict, in ``columns``: floats as repr (they read back exactly), bools as
+    true/false, None as empty; written to a temporary file and renamed into place."""
     import csv
 
-    path = out / "results.csv"
     tmp = path.with_suffix(".csv.tmp")
     with open(tmp, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
@@ -75,6 +75,12 @@ def write_table(rows: list[dict], out: Path, columns: Sequence[str]) -> tuple[Pa
                                                        else repr(r[c]) if isinstance(r[c], float) else r[c])
                         for c in columns])
     tmp.replace(path)
+    return path
+
+
+def write_table(rows: list[dict], out: Path, columns: Sequence[str]) -> tuple[Path, Path | None]:
+    """results.csv (write_csv), and results.parquet if pyarrow is there."""
+    path = write_csv(out / "results.csv", rows, columns)
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq

@@ -60,7 +60,6 @@ table) and report.html.
 """
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
@@ -79,7 +78,7 @@ from hil.scenario import ScenarioError, read_toml
 from .pool import Pool, make_pool
 from .progress import Progress
 from .spec import Quantity, check_key, flatten, parse_quantity
-from .table import METRIC_COLUMNS
+from .table import METRIC_COLUMNS, write_csv
 
 FORMAT = "ddmr-hil-tune/1"
 SAMPLERS = ("tpe", "cmaes")
@@ -673,16 +672,7 @@ def _write_outputs(spec: TuneSpec, out: Path, studies: Mapping[str, Any], outcom
     gain_cols = [f"gain.{n}" for n in dict.fromkeys(g.name for c in spec.controllers for g in spec.gains[c])]
     cols = ["controller", "trial", "state", "value", "start", *gain_cols,
             *(f"{ts.name}.{spec.metric}" for ts in spec.scenarios), "failed_runs", "wall_s"]
-    table = out / "trials.csv"
-    tmp = table.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="", encoding="utf-8") as f:
-        w = csv.writer(f)
-        w.writerow(cols)
-        for r in rows:
-            w.writerow(["" if r.get(k) is None else repr(r[k]) if isinstance(r[k], float)
-                        else str(r[k]).lower() if isinstance(r[k], bool) else r[k] for k in cols])
-    tmp.replace(table)
-    outcome.table_path = table
+    outcome.table_path = write_csv(out / "trials.csv", rows, cols)
 
     header = (f"# ddmr-hil tune {spec.path}: the tuned gains, {spec.trials} trials per controller "
               f"(sampler {spec.sampler}, seed {spec.seed}, batch {spec.batch})\n"
@@ -707,7 +697,7 @@ def _write_outputs(spec: TuneSpec, out: Path, studies: Mapping[str, Any], outcom
     if report and rows:
         from logs.tune_report import write_tune_report
 
-        outcome.report_path = write_tune_report(out / "tune.json", table, out / "report.html")
+        outcome.report_path = write_tune_report(out / "tune.json", outcome.table_path, out / "report.html")
 
 
 def load_gains(path: str | Path, error: Callable[..., Exception] | None = None) -> dict[str, dict[str, Any]]:
