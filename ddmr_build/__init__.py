@@ -240,6 +240,7 @@ def cached_build(family: str, key: str, build: Callable[[Path], None], *, ready:
 
 
 _LOADED: dict[tuple[str, str, str], ModuleType] = {}  # (name, build key, cache root) -> the loaded module
+_ASKED: dict[tuple, ModuleType | None] = {}  # native_module's answers, by what decides them (see there)
 
 
 def native_mode() -> str:
@@ -275,11 +276,29 @@ def native_module(name: str, sources: Sequence[Path], *, build: bool = False, ex
     if mode == "off":
         return None
     sources = [Path(s) for s in sources]
-    missing = [s for s in sources if not s.is_file()]
-    if missing:  # an installation without the C sources: the pure-Python twin
+    try:
+        stamps = tuple((str(s), st.st_mtime_ns, st.st_size) for s in sources for st in (s.stat(),))
+    except OSError:  # an installation without the C sources: the pure-Python twin
+        missing = next(s for s in sources if not s.is_file())
         if mode == "on":
-            raise BuildError(f"${NATIVE_ENV}=on but {name}'s C source {missing[0]} is not installed")
+            raise BuildError(f"${NATIVE_ENV}=on but {name}'s C source {missing} is not installed") from None
         return None
+    # the answer for the same sources (by their stat), mode and compiler setting: callers ask per
+    # codec, pose link or recorder, and the build key below reads and hashes every source
+    asked = (name, mode, stamps, extra_key, str(cache_root), os.environ.get("CC", ""),
+             os.environ.get("DDMR_HIL_CACHE", ""))
+    if asked in _ASKED and not (build and _ASKED[asked] is None):
+        return _ASKED[asked]
+    module = _native_module(name, sources, mode, build=build, extra_key=extra_key, cache_root=cache_root)
+    if module is not None:  # a module now loaded answers the asks that found none before
+        for k in [k for k, v in _ASKED.items() if k[0] == name and v is None]:
+            del _ASKED[k]
+    _ASKED[asked] = module
+    return module
+
+
+def _native_module(name: str, sources: list[Path], mode: str, *, build: bool, extra_key: str,
+                   cache_root: Path | None) -> ModuleType | None:
     cc = find_compiler()
     if cc is None:
         if mode == "on":
