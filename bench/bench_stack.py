@@ -435,7 +435,9 @@ def _pinning_figures(runs: dict[str, dict]) -> list[dict]:
     return figs
 
 
-COMMAND_DURATION = 1.0  # s of sim time of the timed `ddmr-hil run` commands (100 Hz)
+# s of sim time of the timed `ddmr-hil run` commands (100 Hz): the goal's own 120 s circle, not a shorter run,
+# since the report's time grows with the log (a 1 s run's exit, 1.2 s, stood for a 120 s run's 3 s)
+COMMAND_DURATION = RATES["100hz"][1]
 
 
 def _command_runs(failures: list[str]) -> dict[str, dict]:
@@ -512,16 +514,16 @@ def _framework_figures(runs: dict[str, dict], breakdowns: dict[str, dict[str, di
     return figs
 
 
-def _command_goal(runs: dict[str, dict], commands: dict[str, dict]) -> list[dict]:
-    full, c = runs.get(_key("100hz", "socket", True)), commands.get("report")
-    if not (full and full["ok"] and full["loop_cpu"] and c):
+def _command_goal(commands: dict[str, dict]) -> list[dict]:
+    """The whole command as timed, end to end: no part of it composed from another run."""
+    c = commands.get("report")
+    if not c:
         return []
-    total = c["to_first_step"] + full["loop_cpu"]["wall"] + c["to_exit"]
-    rtf = full["sim_time"] / total
+    rtf = COMMAND_DURATION / c["total"]
     return [{"name": "stack.goal.command_rtf_100hz", "value": rtf, "unit": "x",
-             "what": f"whole `ddmr-hil run` of the {full['sim_time']:g} s circle at 100 Hz, start-up and report "
-                     f"included, composed from this run's parts: {c['to_first_step']:.2f} s to the first step + "
-                     f"{full['loop_cpu']['wall']:.2f} s of steps (the full-stack run) + {c['to_exit']:.2f} s to exit; "
+             "what": f"whole `ddmr-hil run` of the {COMMAND_DURATION:g} s circle at 100 Hz (controller process, "
+                     f"report), timed from the spawn to the exit: {c['to_first_step']:.2f} s to the first step + "
+                     f"{c['loop']:.2f} s of steps + {c['to_exit']:.2f} s to exit = {c['total']:.2f} s; "
                      f"goal >= 25x: {'MET' if rtf >= 25 else 'NOT MET'}"}]
 
 
@@ -670,7 +672,7 @@ def run() -> list[dict]:
             figs += _controller_profile_figures(profile, prof_run["controller_profile"]["steps"])
         figs += _memory_figures(runs)
         figs += _framework_figures(runs, breakdowns)
-        figs += _command_goal(runs, commands)
+        figs += _command_goal(commands)
         figs += _goal_figures(runs, breakdowns)
         try:
             figs += _paper_figure()
