@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= out
 
-.PHONY: setup run test test-vcan bench clean
+.PHONY: setup bytecode run test test-vcan bench clean
 
 setup: $(STAMP)
 
@@ -28,11 +28,16 @@ $(STAMP): pyproject.toml
 	$(PY) -m logs.rowwriter
 	touch $(STAMP)
 
+# the project's bytecode, compiled ahead (only what changed): where PYTHONDONTWRITEBYTECODE is set, as on CI,
+# every process would otherwise compile its imports from source at each start (0.2 s a process, two a run)
+bytecode: setup
+	$(PY) -m compileall -q -j 0 hil controller logs plant_fmu ddmr_build ddmr_errors bench
+
 # the main job: the seed paper's five studies over the full stack, judged, with a report
-run: setup
+run: setup bytecode
 	$(VENV)/bin/ddmr-hil paper -o $(OUT)/paper
 
-test: setup
+test: setup bytecode
 	$(PY) -m pytest -q
 
 # the SocketCAN tests (marked socketcan, in these files) on vcan0 in a throwaway Linux VM
@@ -43,7 +48,7 @@ test-vcan: setup
 	.ci/vcan-vm --skip-if-unavailable --timeout 1200 -e DDMR_REQUIRE_SOCKETCAN=1 -- \
 	  $(PY) -m pytest -q -m socketcan -p no:cacheprovider $(SOCKETCAN_TESTS)
 
-bench: setup
+bench: setup bytecode
 	$(PY) -m bench --json bench.json
 
 clean:
