@@ -8,14 +8,27 @@ the step: drives, FMU, encoding). A step whose lateness reaches a whole period
 
 Kept as an array of doubles (8 bytes a step), summarised once at the end of the
 run into /run/summary; exact percentiles, no sketch.
+
+:class:`Pacer` decides when each step's receive window closes and holds the
+next step until it is due. The work between a window's close and the next
+send (guard, frame log, drives, FMU, the next step's outputs) would otherwise
+make every step late by that much (the median lateness at 1 kHz was that
+work, ~230 us): the window closes early by the recent maximum of that work
+plus a wake-up allowance, at most half the slot, and the send waits, sleeping
+then spinning for the last stretch, until its due time. A command arriving
+after its step's window closed is taken in the next step's window, as one
+after the slot's end was before.
 """
 from __future__ import annotations
 
+import collections
+import time
 from array import array
+from typing import Callable
 
 import numpy as np
 
-__all__ = ["Lateness"]
+__all__ = ["Lateness", "Pacer"]
 
 
 class Lateness:
@@ -38,3 +51,65 @@ class Lateness:
                 "lateness_p999_s": float(p999), "lateness_max_s": float(late.max()),
                 "missed_deadlines": int(np.count_nonzero(late >= self.slot_s)),
                 "deadline_slot_s": float(self.slot_s)}
+
+
+class Pacer:
+    """Real time: when step k's receive window ends, and step k's wait until it is due.
+
+    ``window_end(k)`` is step k+1's due time less the margin, the largest
+    measured advance (window end to the next send's readiness) of the last
+    ``history`` steps plus ``allowance_s`` (a wake-up's lateness on a busy
+    machine), capped at ``max_fraction`` of the slot so that the controller
+    always has the rest; ``initial_fraction`` of the slot until a step is
+    measured. ``wait_due(k)`` returns when step k is due (or at once if it is
+    already late): a sleep to ``spin_s`` before the due time, then a spin, since
+    a sleep wakes 0.1-0.3 ms late on this kind of machine.
+    """
+
+    def __init__(self, wall0: float, slot_s: float, *, history: int = 200, allowance_s: float = 100e-6,
+                 max_fraction: float = 0.5, initial_fraction: float = 0.25, spin_s: float = 300e-6,
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep):
+        self.wall0, self.slot_s = wall0, slot_s
+        self.allowance_s, self.spin_s = allowance_s, spin_s
+        self.max_margin_s = max_fraction * slot_s
+        self.margin_s = min(initial_fraction * slot_s, self.max_margin_s)
+        self._advance: collections.deque[float] = collections.deque(maxlen=history)
+        self._margins = array("d")
+        self._ended: float | None = None  # the last window's end (its target: the wake-up counts as advance)
+        self.advance_max_s = 0.0
+        self._clock, self._sleep = clock, sleep
+
+    def due(self, k: int) -> float:
+        return self.wall0 + k * self.slot_s
+
+    def window_end(self, k: int) -> float:
+        """When step k's receive window closes: step k+1's due time less the margin."""
+        end = self.due(k + 1) - self.margin_s
+        self._ended = end
+        self._margins.append(self.margin_s)
+        return end
+
+    def wait_due(self, k: int) -> float:
+        """Measure the advance since the last window's end, then wait until step k is due; returns now."""
+        clock = self._clock
+        now = clock()
+        if self._ended is not None:
+            advance = now - self._ended
+            self._advance.append(advance)
+            self.advance_max_s = max(self.advance_max_s, advance)
+            self.margin_s = min(max(self._advance) + self.allowance_s, self.max_margin_s)
+        due = self.due(k)
+        if due - now > self.spin_s:
+            self._sleep(due - now - self.spin_s)
+            now = clock()
+        while now < due:
+            now = clock()
+        return now
+
+    def summary(self) -> dict[str, float]:
+        """The receive windows' early close (s): median and largest, for /run/summary."""
+        if not len(self._margins):
+            return {}
+        m = np.frombuffer(self._margins, dtype=np.float64)
+        return {"window_margin_p50_s": float(np.percentile(m, 50.0)), "window_margin_max_s": float(m.max()),
+                "advance_max_s": self.advance_max_s}

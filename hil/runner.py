@@ -46,7 +46,7 @@ from hil.faults import FrameInjector, link_changes, process_actions
 from hil.frames import SYNC_ID, TORQUE_ID, Decoded, FrameCodec, dbc_sha256
 from hil.node import ControllerNode, Pose, build_controller
 from hil.outdir import lock_out_dir
-from hil.pacing import Lateness
+from hil.pacing import Lateness, Pacer
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import Rows, SimSide, StepOut, dict_rows
 from logs.topics import (BUS_DROPS, CAN_RAW, CONTROLLER_STATE, EVENTS, MAVLINK_ODOMETRY, READY, RUN_SUMMARY,
@@ -917,6 +917,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     looping = False
     pinned = _Pinned(None)
     lateness: Lateness | None = None  # real time only
+    pacer: Pacer | None = None
     tmp_scenario: Path | None = None
     stop = _Stop().install()
     k = 0
@@ -986,7 +987,9 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         steps = scenario.steps
         bar = _progress(progress, steps, scenario.name)
         wall0 = time.monotonic()
-        lateness = Lateness(wall0, scenario.control_period / scenario.speed) if realtime else None
+        if realtime:
+            lateness = Lateness(wall0, scenario.control_period / scenario.speed)
+            pacer = Pacer(wall0, scenario.control_period / scenario.speed)
         t_prev = -1.0
         _mark("first_step")
         try:
@@ -1012,10 +1015,10 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
 
                 send_pose = not faults.link_down("pose", so.t)
                 with stop.interruptible():  # only the wait for the answer: a signal ends it at once
-                    if realtime:
-                        until = wall0 + (k + 1) * scenario.control_period / scenario.speed
-                        lateness.mark(k, time.monotonic())
-                        got = transport.exchange_realtime(so, out_frames, send_pose, until, while_waiting)
+                    if realtime:  # out when due; the window closes early enough for the advance
+                        lateness.mark(k, pacer.wait_due(k))
+                        got = transport.exchange_realtime(so, out_frames, send_pose, pacer.window_end(k),
+                                                          while_waiting)
                     else:
                         got = transport.exchange(so, out_frames, send_pose, while_waiting)
                 if realtime:
@@ -1075,6 +1078,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                                            "stalls": getattr(transport, "stalls", 0),
                                            "telemetry_dropped": deferred.dropped_late,
                                            **(lateness.summary() if lateness is not None else {}),
+                                           **(pacer.summary() if pacer is not None else {}),
                                            **(sim.guard.count_record() if sim is not None else {})})
             counts = recorder.counts()
             recorder.close()

@@ -89,6 +89,10 @@ METRIC_DOCS: list[tuple[str, str, str]] = [
      "None in lockstep"),
     ("realtime.missed_deadlines", "1", "real-time runs: steps whose lateness reached a whole slot (period / speed)"),
     ("realtime.steps", "1", "real-time runs: steps the lateness was measured on"),
+    ("realtime.window_margin_p50_s, window_margin_max_s", "s",
+     "real-time runs: how much before the next step's due time each step's receive window closed (the "
+     "measured advance of the recent steps plus a wake-up allowance, at most half the slot: hil/pacing.py "
+     "Pacer); a command arriving later is taken in the next step; None for logs without it"),
     ("steps", "1", "control steps, from /run/summary (the /plant/state row count if absent)"),
     ("sim_time_s", "s", "simulated duration, from /run/summary (last - first /plant/state t if absent)"),
     ("wall_time_s", "s", "wall-clock duration, from /run/summary"),
@@ -404,8 +408,9 @@ def _summary(run: Run, plant: Mapping[str, np.ndarray]) -> dict[str, Any]:
             out["exit_reason"] = None if last["exit_reason"] is None else str(last["exit_reason"])
         if last.get("lateness_steps"):
             lateness = {f"lateness_{p}_s": _num(last.get(f"lateness_{p}_s")) for p in ("p50", "p99", "p999", "max")}
+            margins = {f"window_margin_{p}_s": _num(last.get(f"window_margin_{p}_s")) for p in ("p50", "max")}
             out["realtime"] = {"steps": int(last["lateness_steps"]), "missed_deadlines": int(last["missed_deadlines"]),
-                               **lateness}
+                               **lateness, **margins}
     if out["real_time_factor"] is None:
         wall = _float(plant, "wall_time")
         if wall is not None and wall.size > 1 and np.isfinite(wall[[0, -1]]).all() and wall[-1] > wall[0]:

@@ -1,5 +1,6 @@
 """Real-time step lateness (hil/pacing.py): exact percentiles and missed deadlines."""
 import numpy as np
+import pytest
 
 from hil.pacing import Lateness
 
@@ -22,3 +23,56 @@ def test_lateness_is_the_send_time_against_the_slot_with_exact_percentiles():
 
 def test_no_steps_no_figures():
     assert Lateness(0.0, 0.01).summary() == {"lateness_steps": 0, "missed_deadlines": 0}
+
+
+class _Clock:
+    """A clock the test advances: the sleeps it is asked for, the spins' reads, and the work."""
+
+    def __init__(self, t: float):
+        self.t = t
+        self.slept: list[float] = []
+
+    def __call__(self) -> float:
+        self.t += 1e-6  # a read costs a microsecond: a spin ends
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.slept.append(s)
+        self.t += s + 150e-6  # a sleep wakes 150 us late
+
+
+def test_pacer_closes_the_window_by_the_measured_advance_and_sends_when_due():
+    from hil.pacing import Pacer
+
+    slot = 0.001
+    clock = _Clock(10.0)
+    pacer = Pacer(10.0, slot, allowance_s=100e-6, spin_s=300e-6, clock=clock, sleep=clock.sleep)
+    assert pacer.window_end(-1) == 10.0 - 0.25 * slot  # before any measure: a quarter slot
+    work = [200e-6, 260e-6, 180e-6, 240e-6, 230e-6]
+    sent = []
+    for k, w in enumerate(work):
+        sent.append(pacer.wait_due(k))
+        end = pacer.window_end(k)
+        # the margin is the largest advance seen so far plus the allowance (the window's end is
+        # next due time less it); the first step's window used the quarter slot
+        assert end == pytest.approx(10.0 + (k + 1) * slot - pacer.margin_s, abs=1e-12)
+        clock.t = max(clock.t, end) + w  # the window runs to its end, then the advance
+    late = np.array(sent) - (10.0 + np.arange(len(work)) * slot)
+    assert (late >= 0).all() and late.max() < 5e-6  # sent when due: the spin took the sleep's 150 us
+    assert pacer.margin_s == pytest.approx(max(work) + 100e-6, abs=5e-6)
+    s = pacer.summary()
+    assert s["advance_max_s"] == pytest.approx(max(work), abs=5e-6)
+    assert s["window_margin_max_s"] == pytest.approx(max(work) + 100e-6, abs=5e-6)
+
+
+def test_pacer_margin_is_capped_at_half_the_slot_and_a_late_step_goes_at_once():
+    from hil.pacing import Pacer
+
+    slot = 0.001
+    clock = _Clock(0.0)
+    pacer = Pacer(0.0, slot, clock=clock, sleep=clock.sleep)
+    pacer.window_end(0)
+    clock.t = 0.0024  # step 1 was due at 1 ms; its window (step 0's) had ended at 0.75 ms: 1.65 ms of advance
+    now = pacer.wait_due(1)
+    assert now == pytest.approx(0.0024, abs=2e-6) and clock.slept == []  # already late: no wait
+    assert pacer.margin_s == 0.5 * slot
