@@ -274,6 +274,33 @@ def _soe_grids(window: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
 _SOE_CACHE: dict[tuple[float, int, int, int], tuple[np.ndarray, np.ndarray, float]] = {}
 
 
+class FitStore:
+    """Where soe_fit keeps its results between processes: the caller's (this package does no I/O).
+
+    ``load(key)`` returns (r, c, err) exactly as :func:`soe_fit` computed them for that key, or None;
+    ``save(key, r, c, err)`` keeps them. Every controller start fits (the runner's scenario check
+    and the controller process each build one), and the fit's first cost is mostly scipy's import
+    (0.2-0.3 s), so a store the orchestration installs (hil: on disk, under the build cache) saves
+    that at every start but the first.
+    """
+
+    def load(self, key: tuple[float, int, int, int]) -> tuple[np.ndarray, np.ndarray, float] | None:
+        return None
+
+    def save(self, key: tuple[float, int, int, int], r: np.ndarray, c: np.ndarray, err: float) -> None:
+        pass
+
+
+_FIT_STORE = FitStore()
+
+
+def set_fit_store(store: FitStore) -> FitStore:
+    """Install the store soe_fit reads before fitting and writes after; returns the previous one."""
+    global _FIT_STORE
+    previous, _FIT_STORE = _FIT_STORE, store
+    return previous
+
+
 def soe_fit(alpha: float, window: int = SOE_WINDOW, horizon: int = SOE_HORIZON,
             per_decade: int = SOE_PER_DECADE) -> tuple[np.ndarray, np.ndarray, float]:
     """Rates r_i and coefficients c_i with w_j ~= sum_i c_i r_i^(j - n0) for n0 <= j <= J_max.
@@ -290,11 +317,15 @@ def soe_fit(alpha: float, window: int = SOE_WINDOW, horizon: int = SOE_HORIZON,
     relative error of the fitted weights on a denser grid (every j up to
     40 n0, 10000 log-spaced j up to J_max), or inf if beyond J_max (to 1e5
     J_max) a fitted weight exceeds SOE_BEYOND = 10 times the true one. Cached per (alpha, n0, J_max,
-    per_decade); ~20 ms the first time (the lstsq on one BLAS thread), plus
-    scipy's import.
+    per_decade) in the process and in the installed :class:`FitStore` (set_fit_store); ~20 ms the
+    first time (the lstsq on one BLAS thread), plus scipy's import.
     """
     key = (float(alpha), int(window), int(horizon), int(per_decade))
     hit = _SOE_CACHE.get(key)
+    if hit is None:
+        hit = _FIT_STORE.load(key)
+        if hit is not None:
+            _SOE_CACHE[key] = hit
     if hit is not None:
         return hit
     from scipy import linalg
@@ -326,6 +357,7 @@ def soe_fit(alpha: float, window: int = SOE_WINDOW, horizon: int = SOE_HORIZON,
         err = max(err, float("inf"))
     out = (r, c, err)
     _SOE_CACHE[key] = out
+    _FIT_STORE.save(key, r, c, err)
     return out
 
 

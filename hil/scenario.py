@@ -22,7 +22,12 @@ from typing import Any, Mapping
 
 from controller.params import REQUIRED, Param, Section, unknown_key_reason
 from ddmr_errors import FileKeyError
+from hil import fit_store
 from hil.faults import Faults, parse_faults
+
+# every run and controller process loads its scenario here first: from now on the fractional
+# operator's fits are kept on disk (scipy's import and the fit, 0.2-0.3 s a process, once)
+fit_store.install()
 
 DEFAULT_BUS = "socket:"  # the project's own bus on a fresh per-run channel
 
