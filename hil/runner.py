@@ -918,6 +918,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     pinned = _Pinned(None)
     lateness: Lateness | None = None  # real time only
     pacer: Pacer | None = None
+    ahead = None  # the report's writer, started ahead (hil.report_ahead)
     tmp_scenario: Path | None = None
     stop = _Stop().install()
     k = 0
@@ -983,6 +984,11 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         if probe is not None:
             _install(probe, _instance_points(sim, transport))
             probe.loop_started(transport)
+        if report and mcap_path is not None and not realtime:
+            from hil.report_ahead import ReportAhead
+
+            ahead = ReportAhead()  # its imports run on another CPU while this run steps
+            ahead.start(pinned.cpu)
         looping = True
         steps = scenario.steps
         bar = _progress(progress, steps, scenario.name)
@@ -1051,6 +1057,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
             k = _safe_stop(sim, k, scenario, rec, zero_now=e.reason not in ("controller_died", "controller_hung"))
     except Exception as e:  # a bus that does not open, a bad setting found late: the log says so, then it goes up
         exit_reason, error = "error", f"{type(e).__name__}: {e}"
+        if ahead is not None:
+            ahead.close()  # no report: the error goes up
         raise
     finally:
         wall = time.perf_counter() - t0
@@ -1086,10 +1094,13 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     result = RunResult(out, mcap_path, k, sim_time, wall, exit_reason, error, counts, signum=stop.signum)
     if report and mcap_path is not None:
         from logs.reader import LogError
-        from logs.report import write_report
 
+        if ahead is None:
+            from hil.report_ahead import ReportAhead
+
+            ahead = ReportAhead()  # not started: writes the report in this process
         try:
-            write_report([mcap_path], out)
+            ahead.write([mcap_path], out)
         except LogError as e:
             if result.ok:
                 raise
