@@ -18,7 +18,10 @@ from pathlib import Path
 from ddmr_errors import EXIT_RUN_FAILED, UserError
 from hil import GCS_DEFAULT, STANDALONE_BUS
 
-COMMAND_MODULES = ("hil.replay", "hil.paper", "hil.sweep", "hil.tune", "hil.schema_doc")
+# commands that live in their own module, by name: only the one asked for is imported (the whole
+# set costs ~0.4 s of imports, paid by every `ddmr-hil run` and controller process before this)
+COMMAND_MODULES = {"replay": "hil.replay", "paper": "hil.paper", "sweep": "hil.sweep", "tune": "hil.tune",
+                   "schema": "hil.schema_doc"}
 DEFAULT_SCENARIO = "circle.toml"  # of the scenarios shipped with the package (hil.resources)
 
 BUS_HELP = ("CAN bus: socket:PATH|NAME (default; the project's own Unix-socket bus, a fresh channel per run), "
@@ -27,7 +30,9 @@ BUS_HELP = ("CAN bus: socket:PATH|NAME (default; the project's own Unix-socket b
 BUS_OPTION_HELP = "KEY=VALUE keyword argument of the bus interface, e.g. bitrate=500000 (repeatable)"
 
 
-def _parser() -> argparse.ArgumentParser:
+def _parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The command line; ``command``: the one about to run (its module alone is imported when it
+    is one of COMMAND_MODULES, none when it is built in), or None for all (help, a bad command)."""
     ap = argparse.ArgumentParser(prog="ddmr-hil", description="Co-simulation and HIL stack for differential-drive robots.")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -98,10 +103,18 @@ def _parser() -> argparse.ArgumentParser:
 
     # Commands that live in their own module: each has add_parser(subparsers) and
     # run(args) -> exit status (set as the parser's handler).
-    for name in COMMAND_MODULES:
-        if importlib.util.find_spec(name) is not None:
-            importlib.import_module(name).add_parser(sub)
+    builtin = set(sub.choices)
+    for name, module in COMMAND_MODULES.items():
+        if command in builtin or (command in COMMAND_MODULES and command != name):
+            continue
+        if importlib.util.find_spec(module) is not None:
+            importlib.import_module(module).add_parser(sub)
     return ap
+
+
+def _command_of(argv: list[str]) -> str | None:
+    """The command word, when it is argv's first word (as argparse requires before the command's own)."""
+    return argv[0] if argv and not argv[0].startswith("-") else None
 
 
 _SIGNAL_SEEN: list[int] = []  # the signal that interrupted this process's run, for its exit status
@@ -135,7 +148,8 @@ def _interrupted(res) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = _parser(_command_of(argv)).parse_args(argv)
     if args.command in ("run", "plant", "demo"):
         _sigterm_as_interrupt()
     try:
