@@ -339,5 +339,35 @@ def _run(args) -> int:
     return 0
 
 
+# Commands after which the process ends at once when main() returns: their logs are closed and
+# their processes ended by then, and the interpreter's teardown (~80 ms with numpy, python-can,
+# mcap and fmpy loaded) would be pure exit time of every run. Not for the others (a sweep's Dask
+# cluster ends in an atexit handler).
+FAST_EXIT_COMMANDS = ("run", "controller", "plant", "demo")
+
+
+def entry() -> None:
+    """The ``ddmr-hil`` command (and ``python -m hil.cli``)."""
+    argv = sys.argv[1:]
+    status = main(argv)
+    if _command_of(argv) in FAST_EXIT_COMMANDS:
+        exit_now(status)
+    sys.exit(status)
+
+
+def exit_now(status: int) -> None:
+    """End the process with ``status`` now: stdio flushed, no interpreter teardown."""
+    import os
+
+    if "logging" in sys.modules:
+        sys.modules["logging"].shutdown()
+    for f in (sys.stdout, sys.stderr):
+        try:
+            f.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

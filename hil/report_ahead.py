@@ -50,7 +50,9 @@ class ReportAhead:
         proc, self._proc = self._proc, None
         if proc is not None:
             try:
-                proc.stdin.write((json.dumps({"runs": [str(p) for p in runs], "out": str(out)}) + "\n").encode())
+                cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+                proc.stdin.write((json.dumps({"runs": [str(p) for p in runs], "out": str(out), "cpus": cpus})
+                                  + "\n").encode())
                 proc.stdin.close()
                 reply = json.loads(proc.stdout.readline() or b"null")
             except (OSError, ValueError):

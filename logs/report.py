@@ -18,6 +18,7 @@ import base64
 import html
 import io
 import math
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -250,6 +251,46 @@ def _plot_estimates(data: list[_RunData]) -> str | None:
     return _png(fig)
 
 
+def _draw(plots: list, jobs: int) -> list[str | None]:
+    """Each plot's PNG (base64), drawn by ``jobs`` processes: this one and forked children, each
+    taking every jobs-th plot (the data is read already and shared by the fork). A child that
+    fails leaves its plots to this process, so an error shows as it would have."""
+    jobs = max(1, min(int(jobs), len(plots)))
+    if jobs == 1 or not hasattr(os, "fork"):
+        return [f() for f in plots]
+    import pickle
+
+    children = []
+    for j in range(1, jobs):
+        r, w = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the child: draw its share, hand it over, and end without any cleanup of the parent's
+            status = 1
+            try:
+                os.close(r)
+                with os.fdopen(w, "wb") as pipe:
+                    pickle.dump([plots[i]() for i in range(j, len(plots), jobs)], pipe)
+                status = 0
+            finally:
+                os._exit(status)
+        os.close(w)
+        children.append((j, pid, r))
+    out: list[str | None] = [None] * len(plots)
+    for i in range(0, len(plots), jobs):
+        out[i] = plots[i]()
+    for j, pid, r in children:
+        with os.fdopen(r, "rb") as pipe:
+            raw = pipe.read()
+        _, status = os.waitpid(pid, 0)
+        share = range(j, len(plots), jobs)
+        got = pickle.loads(raw) if status == 0 and raw else None
+        if not (isinstance(got, list) and len(got) == len(share)):
+            got = [plots[i]() for i in share]
+        for i, png in zip(share, got):
+            out[i] = png
+    return out
+
+
 def _img(title: str, png: str | None) -> str:
     if png is None:
         return ""
@@ -326,11 +367,13 @@ td.u{color:#666}figure{margin:1em 0}img{max-width:100%}figcaption{font-size:12px
 
 
 def write_report(runs: Sequence[str | Path], out_dir: str | Path, *, labels: Sequence[str] | None = None,
-                 transient_s: float = 10.0, recovery_band_m: float = 0.05) -> Path:
+                 transient_s: float = 10.0, recovery_band_m: float = 0.05, jobs: int = 1) -> Path:
     """Write out_dir/metrics.json and out_dir/report.html for ``runs``; return the HTML path.
 
     labels: one per run (default: file names without extension, numbered
-    when they repeat). Raises logs.reader.LogError for an unreadable run.
+    when they repeat). jobs: processes drawing the figures (forked once the
+    data is read; the same PNGs). Raises logs.reader.LogError for an
+    unreadable run.
     """
     paths = [Path(p) for p in runs]
     if not paths:
@@ -350,17 +393,18 @@ def write_report(runs: Sequence[str | Path], out_dir: str | Path, *, labels: Seq
     write_metrics_json(dict(zip(labels, metrics)), out / "metrics.json")
 
     data = [_RunData(r, lb) for r, lb in zip(loaded, labels)]
-    figures = [
-        ("Path in the plane against the reference", _plot_xy(data)),
-        ("Position error and running MSE", _plot_error(data)),
-        ("Wheel torques (solid: applied, dashed: commanded)", _plot_pairs(
+    plots = [
+        ("Path in the plane against the reference", lambda: _plot_xy(data)),
+        ("Position error and running MSE", lambda: _plot_error(data)),
+        ("Wheel torques (solid: applied, dashed: commanded)", lambda: _plot_pairs(
             data, [("tau_L", "tau_L", "tau_L [N m]", "left wheel"), ("tau_R", "tau_R", "tau_R [N m]", "right wheel")],
             ("applied", "commanded"), "Wheel torques")),
-        ("Linear and angular velocity against their references", _plot_pairs(
+        ("Linear and angular velocity against their references", lambda: _plot_pairs(
             data, [("v", "v_ref", "v [m/s]", "linear velocity"), ("w", "w_ref", "w [rad/s]", "angular velocity")],
             ("(plant)", "(controller)"), "Velocities")),
-        ("Adaptive estimates", _plot_estimates(data)),
+        ("Adaptive estimates", lambda: _plot_estimates(data)),
     ]
+    figures = list(zip([t for t, _ in plots], _draw([f for _, f in plots], jobs)))
     title = "ddmr-hil report: " + ", ".join(labels)
     body = [f"<h1>{html.escape(title)}</h1>",
             f"<p>Steady-state figures (_ss) leave out the first {format_number(float(transient_s))} s. "

@@ -5,7 +5,8 @@ their first figure another 0.1 s; a run pays that after its last step,
 in its exit. The runner starts this process as the run begins, on a CPU the
 run does not use, so that the imports and a first small figure happen while
 the run steps; after the last step it sends one JSON line on stdin,
-``{"runs": [path, ...], "out": folder}``, and reads one back: ``{"ok": true}``,
+``{"runs": [path, ...], "out": folder, "cpus": [...]}`` (the CPUs now free, on
+which the figures are drawn by up to three processes), and reads one back: ``{"ok": true}``,
 ``{"ok": false, "log_error": message}`` (the run's log could not be read: the
 same LogError as in-process), or ``{"ok": false, "error": message}`` (anything
 else; the runner then writes the report itself, so that the error shows as it
@@ -16,7 +17,10 @@ to handle, not this process's.
 from __future__ import annotations
 
 import json
+import os
 import sys
+
+MAX_JOBS = 3  # processes drawing the five figures: beyond three, the forks cost more than they share
 
 
 def _warm_up() -> None:
@@ -44,7 +48,12 @@ def serve(stdin=sys.stdin, stdout=sys.stdout) -> int:
 
     try:
         req = json.loads(line)
-        write_report([str(p) for p in req["runs"]], str(req["out"]))
+        jobs = 1
+        if req.get("cpus") and hasattr(os, "sched_setaffinity"):
+            # the run is over: the CPUs it kept busy are free for the figures
+            os.sched_setaffinity(0, [int(c) for c in req["cpus"]])
+            jobs = min(len(req["cpus"]), MAX_JOBS)
+        write_report([str(p) for p in req["runs"]], str(req["out"]), jobs=jobs)
         reply = {"ok": True}
     except LogError as e:
         reply = {"ok": False, "log_error": str(e)}
@@ -56,4 +65,8 @@ def serve(stdin=sys.stdin, stdout=sys.stdout) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(serve())
+    status = serve()
+    sys.stdout.flush()
+    # the report is written and its files closed: the interpreter's teardown (matplotlib's, ~0.1 s)
+    # would only keep the runner waiting
+    os._exit(status)

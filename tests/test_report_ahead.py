@@ -55,3 +55,26 @@ def test_a_run_that_wants_no_report_ends_the_worker(tmp_path):
     proc = ahead._proc
     ahead.close()
     assert proc.returncode == 0 and not list(tmp_path.iterdir())
+
+
+def test_figures_drawn_by_forked_processes_are_the_same_bytes(log, tmp_path):
+    write_report([log], tmp_path / "one", jobs=1)
+    write_report([log], tmp_path / "three", jobs=3)
+    assert (tmp_path / "three" / "report.html").read_bytes() == (tmp_path / "one" / "report.html").read_bytes()
+
+
+def test_a_forked_drawer_that_fails_leaves_its_figures_to_the_parent(log, tmp_path, monkeypatch):
+    from logs import report
+
+    parent = os.getpid()
+    real = report._plot_error
+
+    def fails_in_a_child(data):
+        if os.getpid() != parent:
+            raise RuntimeError("a child's figure failed")
+        return real(data)
+
+    write_report([log], tmp_path / "one", jobs=1)
+    monkeypatch.setattr(report, "_plot_error", fails_in_a_child)  # the second figure: a child's share
+    write_report([log], tmp_path / "two", jobs=2)
+    assert (tmp_path / "two" / "report.html").read_bytes() == (tmp_path / "one" / "report.html").read_bytes()
