@@ -21,6 +21,7 @@ zero the torque), records it, closes the log and reports the cause.
 """
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
@@ -919,6 +920,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     lateness: Lateness | None = None  # real time only
     pacer: Pacer | None = None
     ahead = None  # the report's writer, started ahead (hil.report_ahead)
+    frozen = False  # the GC's generations frozen for a real-time loop
     tmp_scenario: Path | None = None
     stop = _Stop().install()
     k = 0
@@ -997,6 +999,12 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
             lateness = Lateness(wall0, scenario.control_period / scenario.speed)
             pacer = Pacer(wall0, scenario.control_period / scenario.speed)
         t_prev = -1.0
+        if realtime:
+            # start-up's objects (imports, FMU, codecs: ~10^5) out of the cyclic GC's reach for the
+            # loop: a full collection there would walk them all (tens of ms; the first gen-1 one took
+            # 1.6 ms at 1 kHz). Given back at the end (unfreeze): nothing frozen outlives the run.
+            gc.freeze()
+            frozen = True
         _mark("first_step")
         try:
             for k in range(steps):
@@ -1064,6 +1072,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         wall = time.perf_counter() - t0
         if looping:
             _mark("last_step")
+        if frozen:
+            gc.unfreeze()
         if probe is not None and transport is not None and looping:
             probe.loop_ended(transport)
         if transport is not None:
