@@ -74,6 +74,12 @@ def run() -> list[dict]:
         v = rt.get(f"lateness_{key}_s")
         figs.append({"name": f"realtime.1khz.lateness_{key}_us", "value": 1e6 * v if v is not None else -1.0,
                      "unit": "us", "what": f"{what}: step lateness, {key}"})
+    for key in ("p50", "max"):
+        v = rt.get(f"window_margin_{key}_s")
+        if v is not None:
+            figs.append({"name": f"realtime.1khz.window_margin_{key}_us", "value": 1e6 * v, "unit": "us",
+                         "what": f"{what}: how early each step's receive window closed before the next step was "
+                                 f"due (the measured advance plus a wake-up allowance; hil/pacing.py), {key}"})
     figs.append({"name": "realtime.goal.1khz", "value": 1.0 if met else 0.0, "unit": "met",
                  "what": f"goal: zero missed deadlines and p99.9 lateness < {GOAL_P999_FRACTION:.0%} of the period "
                          f"({GOAL_P999_FRACTION * period * 1e6:.0f} us) at 1 kHz: "
