@@ -26,6 +26,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m plant_fmu.fmi_native
 	# the recorder's hot path in C (cached; the Recorder falls back to its Python twin without it)
 	$(PY) -m logs.rowwriter
+	# the reader's chunk scan and row decoder in C (cached; logs.reader falls back to its Python path without it)
+	$(PY) -m logs.read_native
 	touch $(STAMP)
 
 # the project's bytecode, compiled ahead (only what changed): where PYTHONDONTWRITEBYTECODE is set, as on CI,

@@ -30,6 +30,7 @@ import json
 import os
 import struct
 import heapq
+import zlib
 from array import array
 from collections.abc import Iterable, Iterator
 from io import BytesIO
@@ -45,10 +46,11 @@ from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_strea
 
 from ddmr_errors import UserError
 
+from . import read_native
 from .protorow import RowCodec, runtime_class
 from .topics import LOG_TIME_COLUMN, META_RUN, SCHEMA_VERSION
 
-__all__ = ["LogError", "Run", "load_run"]
+__all__ = ["LogError", "Run", "load_run", "native_module"]
 
 _MAGIC = b"\x89MCAP0\r\n"
 _RECORD_PREFIX = 9  # opcode (1) + length (8)
@@ -62,14 +64,21 @@ class LogError(UserError, ValueError):
 BATCH_ROWS = 4096  # messages decoded at once by table(): bounds its transient Python objects
 
 
+def native_module():
+    """logs._read_native as DDMR_HIL_NATIVE selects it (None: the pure-Python path)."""
+    return read_native.module()
+
+
 class _Schema:
     """A schema record as the reader uses it: a jsonschema dict (for protobuf rows, the
-    one their fields make) and, for protobuf, the decoder of one message's bytes."""
-    __slots__ = ("json", "decode")
+    one their fields make), for protobuf the decoder of one message's bytes, and for rows
+    of logs.protorow's own layout their RowCodec (what the C decoder reads)."""
+    __slots__ = ("json", "decode", "codec")
 
-    def __init__(self, json_schema: dict | None, decode=None):
+    def __init__(self, json_schema: dict | None, decode=None, codec: RowCodec | None = None):
         self.json = json_schema
         self.decode = decode
+        self.codec = codec
 
 
 def _read_schema(record: Schema) -> _Schema:
@@ -81,7 +90,7 @@ def _read_schema(record: Schema) -> _Schema:
     if record.encoding == "protobuf":
         try:
             codec = RowCodec.from_schema(record.name, record.data)
-            return _Schema(codec.json_schema(), codec.decode)
+            return _Schema(codec.json_schema(), codec.decode, codec if codec._segments is not None else None)
         except ValueError:  # not one flat message of scalars (e.g. a Foxglove schema): nested dicts
             pass
         except Exception:  # a schema the protobuf runtime does not accept
@@ -100,12 +109,13 @@ def _read_schema(record: Schema) -> _Schema:
 
 
 class _Topic:
-    __slots__ = ("channel", "schema", "decode", "log_ns", "segments")
+    __slots__ = ("channel", "schema", "decode", "codec", "log_ns", "segments")
 
     def __init__(self, channel: Channel, schema: _Schema | None):
         self.channel = channel
         self.schema = schema.json if schema is not None else None
         self.decode = schema.decode if schema is not None else None  # protobuf: bytes -> dict
+        self.codec = schema.codec if schema is not None else None
         self.log_ns = array("q")  # one int64 per message, in file order
         # where its messages are, in file order: a chunk's index in Run._chunks, or a message's
         # own data (a message outside any chunk)
@@ -128,12 +138,20 @@ class _Source:
             except OSError:
                 pass
 
-    def chunk_data(self, index: int, channel_id: int) -> Iterator[bytes]:
-        """The data of the chunk's messages on one channel, in order (the other records skipped unparsed)."""
+    def chunk_bytes(self, index: int) -> bytes:
+        """The chunk's records, decompressed (its CRC was checked by load_run)."""
         offset, length = self.chunks[index]
         chunk = _parse_record(os.pread(self.fd, length, offset))
-        stream, size = get_chunk_data_stream(chunk, validate_crc=False)  # its CRC was checked by load_run
-        buf = stream.read(size)
+        data = _chunk_records(chunk, check_crc=False)
+        if data is None:
+            stream, size = get_chunk_data_stream(chunk, validate_crc=False)  # raises mcap's error
+            data = stream.read(size)
+        return data
+
+    def chunk_data(self, index: int, channel_id: int) -> Iterator[bytes]:
+        """The data of the chunk's messages on one channel, in order (the other records skipped unparsed)."""
+        buf = self.chunk_bytes(index)
+        size = len(buf)
         pos = 0
         while pos + _RECORD_PREFIX <= size:
             opcode = buf[pos]
@@ -455,6 +473,27 @@ def _scan_records(fd: int, size: int) -> tuple[list[tuple[int, int, int]], bool]
     return records, False
 
 
+def _chunk_records(chunk: Chunk, check_crc: bool = True) -> bytes | None:
+    """The chunk's records decompressed as mcap's get_chunk_data_stream does, its CRC checked;
+    None where that raises (the caller then lets mcap raise its own error)."""
+    try:
+        if chunk.compression == "zstd":
+            import zstandard
+
+            data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+        elif chunk.compression == "lz4":
+            import lz4.frame
+
+            data = lz4.frame.decompress(chunk.data)
+        else:
+            data = chunk.data
+    except Exception:
+        return None
+    if check_crc and chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        return None
+    return data
+
+
 def _parse_record(raw: bytes):
     """One MCAP record from its bytes (opcode, length, body), with mcap's own parser."""
     return next(iter(StreamReader(BytesIO(raw), skip_magic=True, emit_chunks=True).records))
@@ -572,6 +611,25 @@ def _parse(path: Path, source: _Source, records: list[tuple[int, int, int]], com
         elif not entry.segments or entry.segments[-1] != segment:
             entry.segments.append(segment)
 
+    native = native_module()
+
+    def index_natively(record: Chunk, offset: int, length: int) -> bool:
+        """The chunk indexed by the C scan (True), or not (False): one that holds other records
+        than messages (schemas, channels), is corrupt or torn, goes through mcap's parser."""
+        data = _chunk_records(record)
+        index = native.index_chunk(data) if data is not None else None
+        if index is None:
+            return False
+        segment = len(source.chunks)
+        source.chunks.append((offset, length))
+        for channel_id, times in index.items():
+            entry = channels.get(channel_id)
+            if entry is None:
+                raise LogError(f"{path}: a message on channel {channel_id} comes before that channel's record")
+            entry.log_ns.frombytes(times)
+            entry.segments.append(segment)
+        return True
+
     def records_of_file():
         for opcode, offset, length in records:
             if opcode in _READ_OPCODES:
@@ -580,6 +638,8 @@ def _parse(path: Path, source: _Source, records: list[tuple[int, int, int]], com
     try:
         for offset, length, record in records_of_file():
             if isinstance(record, Chunk):
+                if native is not None and index_natively(record, offset, length):
+                    continue
                 try:
                     inner = breakup_chunk(record, validate_crc=True)
                 except Exception as exc:  # CRC mismatch, zstd error, short record
