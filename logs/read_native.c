@@ -4,7 +4,8 @@
  *
  * Both functions accept only what the pure-Python path reads the same way and say so otherwise:
  * index_chunk returns None for a chunk that is not plain Message records (schemas, channels,
- * a torn record: the Python path parses it with mcap and raises mcap's errors), and decode_rows
+ * a torn record: the Python path parses it with mcap and raises mcap's errors), decode_rows
+ * returns None for a chunk with a torn record (other records than messages are skipped), and it
  * hands back the data of every row it does not take as exactly the full layout (a field left out,
  * a NaN, invalid UTF-8, another encoder's order...), which the caller decodes with
  * RowCodec.decode, as the Python path does every row.
@@ -203,7 +204,7 @@ fail:
 }
 
 /* decode_rows(data, channel_id, fields, nslots, interned) -> (rows, columns, others) or None (a
- * chunk index_chunk would not take).
+ * chunk with a torn record, or trailing bytes).
  * fields: ((kind, tag bytes, slot), ...) in wire order; columns: nslots entries, bytes for a fixed
  * field, a list of str for a string; others: ((row, data), ...) of the rows not decoded here,
  * whose places in the columns hold 0 (None in a string list). */
@@ -247,12 +248,12 @@ static PyObject *decode_rows(PyObject *self, PyObject *const *args, Py_ssize_t n
     Py_ssize_t rows = 0, pos = 0;
     while (pos < size) {
         uint64_t len;
-        if (size - pos < PREFIX || buf[pos] != OP_MESSAGE || (len = rd64(buf + pos + 1)) < MSG_HEAD ||
-            len > (uint64_t)(size - pos - PREFIX)) {
+        if (size - pos < PREFIX || (len = rd64(buf + pos + 1)) > (uint64_t)(size - pos - PREFIX) ||
+            (buf[pos] == OP_MESSAGE && len < MSG_HEAD)) {
             result = Py_NewRef(Py_None);
             goto done;
         }
-        rows += rd16(buf + pos + PREFIX) == cid;
+        rows += buf[pos] == OP_MESSAGE && rd16(buf + pos + PREFIX) == cid;
         pos += PREFIX + (Py_ssize_t)len;
     }
     columns = PyList_New(nslots);
@@ -279,8 +280,9 @@ static PyObject *decode_rows(PyObject *self, PyObject *const *args, Py_ssize_t n
     for (pos = 0; pos < size;) {
         uint64_t len = rd64(buf + pos + 1);
         const unsigned char *body = buf + pos + PREFIX;
+        int message = buf[pos] == OP_MESSAGE;
         pos += PREFIX + (Py_ssize_t)len;
-        if (rd16(body) != cid) continue;
+        if (!message || rd16(body) != cid) continue;
         const unsigned char *data = body + MSG_HEAD;
         Py_ssize_t dlen = (Py_ssize_t)len - MSG_HEAD;
         int got = decode_one(fields, nf, r, data, dlen, interned, strs);

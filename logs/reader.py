@@ -32,7 +32,7 @@ import struct
 import heapq
 import zlib
 from array import array
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from io import BytesIO
 from operator import itemgetter
 from pathlib import Path
@@ -47,7 +47,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_strea
 from ddmr_errors import UserError
 
 from . import read_native
-from .protorow import RowCodec, runtime_class
+from .protorow import JSON_TYPE, RowCodec, runtime_class
 from .topics import LOG_TIME_COLUMN, META_RUN, SCHEMA_VERSION
 
 __all__ = ["LogError", "Run", "load_run", "native_module"]
@@ -308,13 +308,102 @@ class Run:
                                                 if _wanted(n, want) or n == LOG_TIME_COLUMN}
         t = self._get(topic)
         self._check_json(topic, t)
-        columns = self._table_batched(topic, t, want) if batched else None
+        columns = None
+        if batched:
+            columns = self._tables_native({topic: want}).get(topic)
+            if columns is None:
+                columns = self._table_batched(topic, t, want)
         if columns is None:
             columns = self._table_whole(topic, t)
             if want is not None:
                 columns = {n: c for n, c in columns.items() if _wanted(n, want) or n == LOG_TIME_COLUMN}
         self._tables[key] = columns
         return columns
+
+    def tables(self, wanted: Mapping[str, Iterable[str] | None]) -> dict[str, dict[str, np.ndarray]]:
+        """table(topic, fields) of each topic of ``wanted`` (topic -> fields, None for all), the same
+        columns, reading each chunk the topics share once (the C decoder's topics)."""
+        for topic in wanted:
+            self._check_json(topic, self._get(topic))
+        wants = {topic: None if fields is None else tuple(dict.fromkeys(fields)) for topic, fields in wanted.items()}
+        todo = {topic: want for topic, want in wants.items()
+                if self._tables.get((topic, want)) is None and self._tables.get((topic, None)) is None}
+        for topic, columns in self._tables_native(todo).items():
+            self._tables[(topic, todo[topic])] = columns
+        return {topic: self.table(topic, wanted[topic]) for topic in wanted}
+
+    def _tables_native(self, wants: Mapping[str, tuple | None]) -> dict[str, dict[str, np.ndarray]]:
+        """The batched path's columns of the topics logs._read_native can decode (protobuf rows of
+        logs.protorow's layout, in chunks), read in one pass over their chunks; the others left out.
+        A row the C decoder does not take whole is decoded by RowCodec.decode, as that path does."""
+        native = native_module()
+        if native is None or self._source is None:
+            return {}
+        plans = {}
+        for topic, want in wants.items():
+            t = self._topics[topic]
+            if t.codec is None or not all(type(seg) is int for seg in t.segments):
+                continue
+            declared = _declared_types(t.schema)
+            kept = [n for n in declared if _wanted(n, want)]
+            slot = {n: i for i, n in enumerate(kept)}
+            segments = t.codec._segments
+            wire = [(name, tag) for name, tag in zip(segments[0][1], segments[0][2])]
+            wire += [(name, tag) for _, name, tag in segments[1:]]
+            spec = tuple((read_native.KIND_CODE[t.codec.kinds[name]], tag, slot.get(name, -1)) for name, tag in wire)
+            plans[topic] = (t, kept, spec, [[] for _ in kept], [], {}, set(t.segments))
+        chunks = sorted(set().union(*(plan[-1] for plan in plans.values()))) if plans else []
+        for index in chunks:
+            data = self._source.chunk_bytes(index)
+            for topic in [p for p in plans if index in plans[p][-1]]:
+                t, kept, spec, parts, others, interned, _ = plans[topic]
+                got = native.decode_rows(data, t.channel.id, spec, len(kept), interned)
+                if got is None:  # not what load_run indexed (cannot happen with an unchanged file)
+                    del plans[topic]
+                    continue
+                rows, columns, not_taken = got
+                for part, col in zip(parts, columns):
+                    part.append(col)
+                others.append((rows, not_taken))
+        return {topic: self._native_columns(topic, *plan[:6]) for topic, plan in plans.items()}
+
+    def _native_columns(self, topic: str, t: _Topic, kept: list[str], spec, parts, others, interned
+                        ) -> dict[str, np.ndarray]:
+        """A topic's columns from decode_rows' parts: its rows not taken decoded here."""
+        kinds = [t.codec.kinds[name] for name in kept]
+        total = sum(rows for rows, _ in others)
+        columns: dict[str, np.ndarray] = {}
+        for name, kind, part in zip(kept, kinds, parts):
+            if total == 0:
+                columns[name] = _column([], JSON_TYPE[kind])
+            elif kind is str:
+                col = np.empty(total, dtype=object)
+                col[:] = [v for p in part for v in p]
+                columns[name] = col
+            else:
+                raw = np.concatenate([np.frombuffer(p, dtype=np.uint8) for p in part])
+                columns[name] = raw.view({float: np.float64, int: np.int64, bool: np.bool_}[kind])
+        missing: dict[str, list[int]] = {}
+        start = 0
+        for rows, not_taken in others:
+            if not_taken:
+                decoded = self._decode(topic, t, [data for _, data in not_taken])
+                for (r, _), row in zip(not_taken, decoded):
+                    for name, kind in zip(kept, kinds):
+                        v = row.get(name)
+                        if v is None:
+                            missing.setdefault(name, []).append(start + r)
+                        else:
+                            columns[name][start + r] = interned.setdefault(v, v) if kind is str else v
+            start += rows
+        for name, at in missing.items():
+            col = columns[name]
+            if col.dtype == object:
+                continue  # None already
+            if col.dtype != np.float64:  # an integer or boolean field some row lacks: float64 with NaN
+                col = columns[name] = col.astype(np.float64)
+            col[at] = np.nan
+        return self._finish(t, columns)
 
     def _table_batched(self, topic: str, t: _Topic, want: tuple | None) -> dict[str, np.ndarray] | None:
         """table() one batch at a time; None when the batches cannot be merged into exactly the whole
