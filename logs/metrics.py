@@ -41,7 +41,7 @@ from .topics import (BUS_DROPS, CAN_PREFIX, CAN_RAW, CONTROLLER_STATE, DRIVE_STA
                      MAVLINK_PREFIX, PLANT_STATE, REFERENCE, RUN_SUMMARY)
 
 __all__ = ["METRIC_DOCS", "USED_FIELDS", "compute_metrics", "position_error", "reference_jumps", "steady_mask",
-           "used_table", "write_metrics_json"]
+           "read_used_tables", "used_table", "write_metrics_json"]
 
 METRICS_FORMAT = "ddmr-hil-metrics/1"
 # A reference jump: one step of the reference point longer than both of these.
@@ -146,6 +146,16 @@ USED_FIELDS: dict[str, tuple[str, ...]] = {
 def used_table(run: Run, topic: str) -> dict[str, np.ndarray]:
     """run.table(topic) with only the USED_FIELDS of the topic (all fields for other topics)."""
     return run.table(topic, USED_FIELDS.get(topic))
+
+
+def read_used_tables(run: Run) -> None:
+    """Every used_table of the run's USED_FIELDS topics (and /bus/drops) read at once, into the run's
+    cache: Run.tables reads each chunk once for all of them, where a table each reads every chunk again."""
+    wanted = {topic: USED_FIELDS.get(topic) for topic in (*USED_FIELDS, BUS_DROPS) if run.has(topic)}
+    try:
+        run.tables(wanted)
+    except LogError:
+        pass  # the figure that reads the topic raises it again, where it always did
 
 
 def _num(x: Any) -> float | None:
@@ -431,6 +441,7 @@ def compute_metrics(run: Run, *, transient_s: float = 10.0, recovery_band_m: flo
         raise ValueError(f"transient_s must be a finite number >= 0 (s), got {transient_s!r}")
     if not (isinstance(recovery_band_m, (int, float)) and math.isfinite(recovery_band_m) and recovery_band_m > 0):
         raise ValueError(f"recovery_band_m must be a finite number > 0 (m), got {recovery_band_m!r}")
+    read_used_tables(run)
     t, e, x_ref, y_ref = _error_and_reference(run)
     plant = used_table(run, PLANT_STATE)
     ctrl = used_table(run, CONTROLLER_STATE) if run.has(CONTROLLER_STATE) else None
