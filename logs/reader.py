@@ -394,7 +394,7 @@ class Run:
                         if v is None:
                             missing.setdefault(name, []).append(start + r)
                         else:
-                            columns[name][start + r] = interned.setdefault(v, v) if kind is str else v
+                            columns[name][start + r] = interned.setdefault(v, v) if isinstance(v, str) else v
             start += rows
         for name, at in missing.items():
             col = columns[name]
