@@ -17,7 +17,20 @@ batches of BATCH_ROWS messages straight into numpy columns, keeping only the
 fields asked for. So a report's memory is its columns, not the run's JSON.
 (``table(..., batched=False)``, the plain path, decodes a topic whole, as
 before: the same columns, bit for bit; a topic whose rows are irregular in
-a way batches cannot merge exactly falls back to it.)
+a way batches cannot merge exactly falls back to it.) ``Run.tables({topic:
+fields})`` reads several topics' tables in one pass over their chunks, each
+chunk decompressed once (compute_metrics reads its topics so).
+
+The hot paths are compiled (logs/read_native.c, ``logs._read_native``, chosen
+by DDMR_HIL_NATIVE like the project's other C paths): load_run indexes a
+chunk of plain Message records with a C scan (per channel its log times; a
+chunk holding schemas or channels, or damaged, goes through mcap's parser,
+which raises mcap's errors), and table() decodes rows of logs.protorow's own
+layout straight into column buffers (a row not of the exact full layout -
+a field left out, a NaN, invalid UTF-8 - is decoded by RowCodec.decode, as
+on the Python path). Without the module, or with DDMR_HIL_NATIVE=off, the
+Python path reads the same files into the same columns, bit for bit
+(tests/test_logs_read_native.py).
 
 Two message encodings are read into the same dicts: protobuf (the
 Recorder's, one flat message of scalars per record, logs.protorow; other
@@ -365,9 +378,10 @@ class Run:
                 for part, col in zip(parts, columns):
                     part.append(col)
                 others.append((rows, not_taken))
-        return {topic: self._native_columns(topic, *plan[:6]) for topic, plan in plans.items()}
+        return {topic: self._native_columns(topic, t, kept, parts, others, interned)
+                for topic, (t, kept, _, parts, others, interned, _) in plans.items()}
 
-    def _native_columns(self, topic: str, t: _Topic, kept: list[str], spec, parts, others, interned
+    def _native_columns(self, topic: str, t: _Topic, kept: list[str], parts, others, interned
                         ) -> dict[str, np.ndarray]:
         """A topic's columns from decode_rows' parts: its rows not taken decoded here."""
         kinds = [t.codec.kinds[name] for name in kept]
