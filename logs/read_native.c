@@ -203,30 +203,40 @@ fail:
     return -1;
 }
 
-/* decode_rows(data, channel_id, fields, nslots, interned) -> (rows, columns, others) or None (a
+/* decode_rows(data, channel_id, fields, columns, start, interned) -> (rows, others) or None (a
  * chunk with a torn record, or trailing bytes).
- * fields: ((kind, tag bytes, slot), ...) in wire order; columns: nslots entries, bytes for a fixed
- * field, a list of str for a string; others: ((row, data), ...) of the rows not decoded here,
- * whose places in the columns hold 0 (None in a string list). */
+ * fields: ((kind, tag bytes, slot), ...) in wire order; columns: the topic's output columns by
+ * slot, a writable buffer of 8-byte (float, int) or 1-byte (bool) items for a fixed field, a list
+ * for a string (appended to); the chunk's rows go to rows start, start + 1, ...; others:
+ * ((row, data), ...) of the rows not decoded here (row counted from start), whose places hold 0
+ * (None in a string list). */
 static PyObject *decode_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
-    if (nargs != 5 || !PyTuple_Check(args[2]) || !PyLong_Check(args[1]) || !PyDict_Check(args[4])) {
-        PyErr_SetString(PyExc_TypeError, "decode_rows(data, channel_id, fields: tuple, nslots, interned: dict)");
+    if (nargs != 6 || !PyLong_Check(args[1]) || !PyTuple_Check(args[2]) || !PyList_Check(args[3]) ||
+        !PyDict_Check(args[5])) {
+        PyErr_SetString(PyExc_TypeError,
+                        "decode_rows(data, channel_id, fields: tuple, columns: list, start, interned: dict)");
         return NULL;
     }
     long cid = PyLong_AsLong(args[1]);
-    Py_ssize_t nslots = PyLong_AsSsize_t(args[3]);
-    if ((cid == -1 || nslots == -1) && PyErr_Occurred()) return NULL;
-    PyObject *spec = args[2], *interned = args[4];
-    Py_ssize_t nf = PyTuple_GET_SIZE(spec);
+    Py_ssize_t start = PyLong_AsSsize_t(args[4]);
+    if ((cid == -1 || start == -1) && PyErr_Occurred()) return NULL;
+    if (start < 0) {
+        PyErr_SetString(PyExc_ValueError, "start must be >= 0");
+        return NULL;
+    }
+    PyObject *spec = args[2], *outputs = args[3], *interned = args[5];
+    Py_ssize_t nf = PyTuple_GET_SIZE(spec), nslots = PyList_GET_SIZE(outputs);
     Py_buffer view;
     if (PyObject_GetBuffer(args[0], &view, PyBUF_SIMPLE) < 0) return NULL;
     const unsigned char *buf = view.buf;
     Py_ssize_t size = view.len;
-    PyObject *result = NULL, *others = NULL, *columns = NULL;
+    PyObject *result = NULL, *others = NULL;
     Field *fields = PyMem_Calloc(nf ? nf : 1, sizeof(Field));
+    Py_buffer *outs = PyMem_Calloc(nf ? nf : 1, sizeof(Py_buffer));
+    char *held = PyMem_Calloc(nf ? nf : 1, 1); /* which outs are held */
     PyObject **strs = PyMem_Calloc(nf ? nf : 1, sizeof(PyObject *));
-    if (!fields || !strs) { PyErr_NoMemory(); goto done; }
+    if (!fields || !outs || !held || !strs) { PyErr_NoMemory(); goto done; }
     for (Py_ssize_t i = 0; i < nf; i++) {
         PyObject *item = PyTuple_GET_ITEM(spec, i);
         char *tag;
@@ -244,7 +254,7 @@ static PyObject *decode_rows(PyObject *self, PyObject *const *args, Py_ssize_t n
             goto done;
         }
     }
-    /* count the channel's messages first: the fixed columns are allocated once */
+    /* count the channel's messages first: the columns must hold them */
     Py_ssize_t rows = 0, pos = 0;
     while (pos < size) {
         uint64_t len;
@@ -256,26 +266,29 @@ static PyObject *decode_rows(PyObject *self, PyObject *const *args, Py_ssize_t n
         rows += buf[pos] == OP_MESSAGE && rd16(buf + pos + PREFIX) == cid;
         pos += PREFIX + (Py_ssize_t)len;
     }
-    columns = PyList_New(nslots);
-    others = PyList_New(0);
-    if (!columns || !others) goto done;
-    for (Py_ssize_t i = 0; i < nslots; i++) PyList_SET_ITEM(columns, i, Py_NewRef(Py_None));
     for (Py_ssize_t i = 0; i < nf; i++) {
         Field *f = &fields[i];
         if (f->slot < 0) continue;
-        PyObject *col;
+        PyObject *col = PyList_GET_ITEM(outputs, f->slot);
         if (f->kind == K_STR) {
-            col = f->strings = PyList_New(0);
-        } else {
-            col = PyBytes_FromStringAndSize(NULL, rows * (f->kind == K_BOOL ? 1 : 8));
-            if (col) {
-                f->fixed = PyBytes_AS_STRING(col);
-                memset(f->fixed, 0, PyBytes_GET_SIZE(col));
+            if (!PyList_Check(col)) {
+                PyErr_SetString(PyExc_TypeError, "a string field's column is a list");
+                goto done;
             }
+            f->strings = col;
+            continue;
         }
-        if (!col) goto done;
-        PyList_SetItem(columns, f->slot, col); /* steals; f->fixed/f->strings stay valid */
+        if (PyObject_GetBuffer(col, &outs[i], PyBUF_WRITABLE) < 0) goto done;
+        held[i] = 1;
+        Py_ssize_t width = f->kind == K_BOOL ? 1 : 8;
+        if (outs[i].len < (start + rows) * width) {
+            PyErr_SetString(PyExc_ValueError, "a column is shorter than its rows");
+            goto done;
+        }
+        f->fixed = (char *)outs[i].buf + start * width;
     }
+    others = PyList_New(0);
+    if (!others) goto done;
     Py_ssize_t r = 0;
     for (pos = 0; pos < size;) {
         uint64_t len = rd64(buf + pos + 1);
@@ -297,17 +310,20 @@ static PyObject *decode_rows(PyObject *self, PyObject *const *args, Py_ssize_t n
                     memset(f->fixed + (f->kind == K_BOOL ? 1 : 8) * r, 0, f->kind == K_BOOL ? 1 : 8);
                 }
             }
-            PyObject *item = Py_BuildValue("(ny#)", r, (const char *)data, dlen);
+            PyObject *item = Py_BuildValue("(ny#)", start + r, (const char *)data, dlen);
             if (!item || PyList_Append(others, item) < 0) { Py_XDECREF(item); goto done; }
             Py_DECREF(item);
         }
         r++;
     }
-    result = Py_BuildValue("(nOO)", rows, columns, others);
+    result = Py_BuildValue("(nO)", rows, others);
 done:
-    Py_XDECREF(columns);
     Py_XDECREF(others);
+    if (outs && held)
+        for (Py_ssize_t i = 0; i < nf; i++) if (held[i]) PyBuffer_Release(&outs[i]);
     PyMem_Free(fields);
+    PyMem_Free(outs);
+    PyMem_Free(held);
     PyMem_Free(strs);
     PyBuffer_Release(&view);
     return result;
@@ -317,7 +333,7 @@ static PyMethodDef methods[] = {
     {"index_chunk", index_chunk, METH_O,
      "index_chunk(data) -> {channel id: int64 log times as bytes} of a chunk of Message records, or None"},
     {"decode_rows", (PyCFunction)(void (*)(void))decode_rows, METH_FASTCALL,
-     "decode_rows(data, channel_id, fields, nslots, interned) -> (rows, columns, others) or None"},
+     "decode_rows(data, channel_id, fields, columns, start, interned) -> (rows, others) or None"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -138,6 +138,31 @@ class _Topic:
         return len(self.log_ns)
 
 
+class _NativePlan:
+    """One topic's table in the making by logs._read_native: the layout of its rows as decode_rows
+    reads them (fields in wire order, the kept ones with their column), and its columns, allocated
+    whole (the topic's message count is known from load_run) and filled chunk by chunk."""
+
+    def __init__(self, t: _Topic, want: tuple | None):
+        self.t = t
+        codec = t.codec
+        self.kept = [n for n in _declared_types(t.schema) if _wanted(n, want)]
+        self.kinds = [codec.kinds[n] for n in self.kept]
+        slot = {n: i for i, n in enumerate(self.kept)}
+        (_, fixed_names, fixed_tags), strings = codec._segments[0], codec._segments[1:]
+        wire = [*zip(fixed_names, fixed_tags), *((name, tag) for _, name, tag in strings)]
+        self.spec = tuple((read_native.KIND_CODE[codec.kinds[n]], tag, slot.get(n, -1)) for n, tag in wire)
+        n = len(t)
+        self.outputs: list = [[] if k is str else np.empty(n, dtype=_NATIVE_DTYPE[k]) for k in self.kinds]
+        self.rows = 0
+        self.others: list[tuple[int, bytes]] = []
+        self.interned: dict[str, str] = {}
+        self.chunks = set(t.segments)
+
+
+_NATIVE_DTYPE = {float: np.float64, int: np.int64, bool: np.bool_}
+
+
 class _Source:
     """The file a Run was read from, kept open: chunks are read again from it on demand."""
 
@@ -347,69 +372,53 @@ class Run:
 
     def _tables_native(self, wants: Mapping[str, tuple | None]) -> dict[str, dict[str, np.ndarray]]:
         """The batched path's columns of the topics logs._read_native can decode (protobuf rows of
-        logs.protorow's layout, in chunks), read in one pass over their chunks; the others left out.
-        A row the C decoder does not take whole is decoded by RowCodec.decode, as that path does."""
+        logs.protorow's layout, in chunks), read in one pass over their chunks, each row written
+        straight into its place in the columns; the other topics left out. A row the C decoder does
+        not take whole is decoded by RowCodec.decode, as on that path."""
         native = native_module()
         if native is None or self._source is None:
             return {}
-        plans = {}
+        plans: dict[str, _NativePlan] = {}
         for topic, want in wants.items():
             t = self._topics[topic]
-            if t.codec is None or not all(type(seg) is int for seg in t.segments):
-                continue
-            declared = _declared_types(t.schema)
-            kept = [n for n in declared if _wanted(n, want)]
-            slot = {n: i for i, n in enumerate(kept)}
-            segments = t.codec._segments
-            wire = [(name, tag) for name, tag in zip(segments[0][1], segments[0][2])]
-            wire += [(name, tag) for _, name, tag in segments[1:]]
-            spec = tuple((read_native.KIND_CODE[t.codec.kinds[name]], tag, slot.get(name, -1)) for name, tag in wire)
-            plans[topic] = (t, kept, spec, [[] for _ in kept], [], {}, set(t.segments))
-        chunks = sorted(set().union(*(plan[-1] for plan in plans.values()))) if plans else []
-        for index in chunks:
+            if t.codec is not None and all(type(seg) is int for seg in t.segments):
+                plans[topic] = _NativePlan(t, want)
+        for index in sorted(set().union(*(plan.chunks for plan in plans.values()))):
             data = self._source.chunk_bytes(index)
-            for topic in [p for p in plans if index in plans[p][-1]]:
-                t, kept, spec, parts, others, interned, _ = plans[topic]
-                got = native.decode_rows(data, t.channel.id, spec, len(kept), interned)
-                if got is None:  # not what load_run indexed (cannot happen with an unchanged file)
-                    del plans[topic]
+            for topic in [topic for topic, plan in plans.items() if index in plan.chunks]:
+                plan = plans[topic]
+                try:
+                    got = native.decode_rows(data, plan.t.channel.id, plan.spec, plan.outputs, plan.rows,
+                                             plan.interned)
+                except ValueError:  # more rows than its columns hold
+                    got = None
+                if got is None or plan.rows + got[0] > len(plan.t):  # not what load_run indexed
+                    del plans[topic]  # (cannot happen with an unchanged file): the Python path reads it
                     continue
-                rows, columns, not_taken = got
-                for part, col in zip(parts, columns):
-                    part.append(col)
-                others.append((rows, not_taken))
-        return {topic: self._native_columns(topic, t, kept, parts, others, interned)
-                for topic, (t, kept, _, parts, others, interned, _) in plans.items()}
+                plan.rows += got[0]
+                plan.others += got[1]
+        return {topic: self._native_columns(topic, plans.pop(topic)) for topic in list(plans)
+                if plans[topic].rows == len(plans[topic].t)}
 
-    def _native_columns(self, topic: str, t: _Topic, kept: list[str], parts, others, interned
-                        ) -> dict[str, np.ndarray]:
-        """A topic's columns from decode_rows' parts: its rows not taken decoded here."""
-        kinds = [t.codec.kinds[name] for name in kept]
-        total = sum(rows for rows, _ in others)
+    def _native_columns(self, topic: str, plan: _NativePlan) -> dict[str, np.ndarray]:
+        """A topic's columns from decode_rows' output: the rows it did not take decoded here."""
+        t = plan.t
         columns: dict[str, np.ndarray] = {}
-        for name, kind, part in zip(kept, kinds, parts):
-            if total == 0:
-                columns[name] = _column([], JSON_TYPE[kind])
-            elif kind is str:
-                col = np.empty(total, dtype=object)
-                col[:] = [v for p in part for v in p]
-                columns[name] = col
-            else:
-                raw = np.concatenate([np.frombuffer(p, dtype=np.uint8) for p in part])
-                columns[name] = raw.view({float: np.float64, int: np.int64, bool: np.bool_}[kind])
+        for name, kind, col in zip(plan.kept, plan.kinds, plan.outputs):
+            if kind is str:
+                strings, col = col, np.empty(len(col), dtype=object)
+                col[:] = strings
+            columns[name] = col
         missing: dict[str, list[int]] = {}
-        start = 0
-        for rows, not_taken in others:
-            if not_taken:
-                decoded = self._decode(topic, t, [data for _, data in not_taken])
-                for (r, _), row in zip(not_taken, decoded):
-                    for name, kind in zip(kept, kinds):
-                        v = row.get(name)
-                        if v is None:
-                            missing.setdefault(name, []).append(start + r)
-                        else:
-                            columns[name][start + r] = interned.setdefault(v, v) if isinstance(v, str) else v
-            start += rows
+        if plan.others:
+            decoded = self._decode(topic, t, [data for _, data in plan.others])
+            for (r, _), row in zip(plan.others, decoded):
+                for name in plan.kept:
+                    v = row.get(name)
+                    if v is None:
+                        missing.setdefault(name, []).append(r)
+                    else:
+                        columns[name][r] = plan.interned.setdefault(v, v) if isinstance(v, str) else v
         for name, at in missing.items():
             col = columns[name]
             if col.dtype == object:

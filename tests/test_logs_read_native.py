@@ -264,4 +264,4 @@ def test_native_off_on_and_the_build_line():
         assert mod is not None and "C extension" in read_native.build()
         assert mod.index_chunk(b"") == {}
         assert mod.index_chunk(b"\x05" + struct.pack("<Q", 21) + bytes(21)) is None  # a message too short
-        assert mod.decode_rows(b"", 1, (), 0, {}) == (0, [], [])
+        assert mod.decode_rows(b"", 1, (), [], 0, {}) == (0, [])
