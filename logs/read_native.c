@@ -16,6 +16,10 @@
 #include <stdint.h>
 #include <string.h>
 
+#if defined(__BYTE_ORDER__) && __BYTE_ORDER__ != __ORDER_LITTLE_ENDIAN__
+#error "MCAP and protobuf fixed-width values are little-endian; this decoder copies them as the host's"
+#endif
+
 #define OP_MESSAGE 0x05
 #define PREFIX 9       /* opcode (1) + record length (8) */
 #define MSG_HEAD 22    /* channel id (2), sequence (4), log time (8), publish time (8) */

@@ -359,8 +359,9 @@ class Run:
         return columns
 
     def tables(self, wanted: Mapping[str, Iterable[str] | None]) -> dict[str, dict[str, np.ndarray]]:
-        """table(topic, fields) of each topic of ``wanted`` (topic -> fields, None for all), the same
-        columns, reading each chunk the topics share once (the C decoder's topics)."""
+        """table(topic, fields) of each topic of ``wanted`` (topic -> fields, None for all): the same
+        columns (and LogErrors), each chunk the topics share read once (for the C decoder's topics;
+        the others are read by table())."""
         for topic in wanted:
             self._check_json(topic, self._get(topic))
         wants = {topic: None if fields is None else tuple(dict.fromkeys(fields)) for topic, fields in wanted.items()}
