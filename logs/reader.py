@@ -17,7 +17,20 @@ batches of BATCH_ROWS messages straight into numpy columns, keeping only the
 fields asked for. So a report's memory is its columns, not the run's JSON.
 (``table(..., batched=False)``, the plain path, decodes a topic whole, as
 before: the same columns, bit for bit; a topic whose rows are irregular in
-a way batches cannot merge exactly falls back to it.)
+a way batches cannot merge exactly falls back to it.) ``Run.tables({topic:
+fields})`` reads several topics' tables in one pass over their chunks, each
+chunk decompressed once (compute_metrics reads its topics so).
+
+The hot paths are compiled (logs/read_native.c, ``logs._read_native``, chosen
+by DDMR_HIL_NATIVE like the project's other C paths): load_run indexes a
+chunk of plain Message records with a C scan (per channel its log times; a
+chunk holding schemas or channels, or damaged, goes through mcap's parser,
+which raises mcap's errors), and table() decodes rows of logs.protorow's own
+layout straight into column buffers (a row not of the exact full layout -
+a field left out, a NaN, invalid UTF-8 - is decoded by RowCodec.decode, as
+on the Python path). Without the module, or with DDMR_HIL_NATIVE=off, the
+Python path reads the same files into the same columns, bit for bit
+(tests/test_logs_read_native.py).
 
 Two message encodings are read into the same dicts: protobuf (the
 Recorder's, one flat message of scalars per record, logs.protorow; other
@@ -30,8 +43,9 @@ import json
 import os
 import struct
 import heapq
+import zlib
 from array import array
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from io import BytesIO
 from operator import itemgetter
 from pathlib import Path
@@ -45,10 +59,11 @@ from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_strea
 
 from ddmr_errors import UserError
 
-from .protorow import RowCodec, runtime_class
+from . import read_native
+from .protorow import JSON_TYPE, RowCodec, runtime_class
 from .topics import LOG_TIME_COLUMN, META_RUN, SCHEMA_VERSION
 
-__all__ = ["LogError", "Run", "load_run"]
+__all__ = ["LogError", "Run", "load_run", "native_module"]
 
 _MAGIC = b"\x89MCAP0\r\n"
 _RECORD_PREFIX = 9  # opcode (1) + length (8)
@@ -62,14 +77,21 @@ class LogError(UserError, ValueError):
 BATCH_ROWS = 4096  # messages decoded at once by table(): bounds its transient Python objects
 
 
+def native_module():
+    """logs._read_native as DDMR_HIL_NATIVE selects it (None: the pure-Python path)."""
+    return read_native.module()
+
+
 class _Schema:
     """A schema record as the reader uses it: a jsonschema dict (for protobuf rows, the
-    one their fields make) and, for protobuf, the decoder of one message's bytes."""
-    __slots__ = ("json", "decode")
+    one their fields make), for protobuf the decoder of one message's bytes, and for rows
+    of logs.protorow's own layout their RowCodec (what the C decoder reads)."""
+    __slots__ = ("json", "decode", "codec")
 
-    def __init__(self, json_schema: dict | None, decode=None):
+    def __init__(self, json_schema: dict | None, decode=None, codec: RowCodec | None = None):
         self.json = json_schema
         self.decode = decode
+        self.codec = codec
 
 
 def _read_schema(record: Schema) -> _Schema:
@@ -81,7 +103,7 @@ def _read_schema(record: Schema) -> _Schema:
     if record.encoding == "protobuf":
         try:
             codec = RowCodec.from_schema(record.name, record.data)
-            return _Schema(codec.json_schema(), codec.decode)
+            return _Schema(codec.json_schema(), codec.decode, codec if codec._segments is not None else None)
         except ValueError:  # not one flat message of scalars (e.g. a Foxglove schema): nested dicts
             pass
         except Exception:  # a schema the protobuf runtime does not accept
@@ -100,12 +122,13 @@ def _read_schema(record: Schema) -> _Schema:
 
 
 class _Topic:
-    __slots__ = ("channel", "schema", "decode", "log_ns", "segments")
+    __slots__ = ("channel", "schema", "decode", "codec", "log_ns", "segments")
 
     def __init__(self, channel: Channel, schema: _Schema | None):
         self.channel = channel
         self.schema = schema.json if schema is not None else None
         self.decode = schema.decode if schema is not None else None  # protobuf: bytes -> dict
+        self.codec = schema.codec if schema is not None else None
         self.log_ns = array("q")  # one int64 per message, in file order
         # where its messages are, in file order: a chunk's index in Run._chunks, or a message's
         # own data (a message outside any chunk)
@@ -113,6 +136,31 @@ class _Topic:
 
     def __len__(self) -> int:
         return len(self.log_ns)
+
+
+class _NativePlan:
+    """One topic's table in the making by logs._read_native: the layout of its rows as decode_rows
+    reads them (fields in wire order, the kept ones with their column), and its columns, allocated
+    whole (the topic's message count is known from load_run) and filled chunk by chunk."""
+
+    def __init__(self, t: _Topic, want: tuple | None):
+        self.t = t
+        codec = t.codec
+        self.kept = [n for n in _declared_types(t.schema) if _wanted(n, want)]
+        self.kinds = [codec.kinds[n] for n in self.kept]
+        slot = {n: i for i, n in enumerate(self.kept)}
+        (_, fixed_names, fixed_tags), strings = codec._segments[0], codec._segments[1:]
+        wire = [*zip(fixed_names, fixed_tags), *((name, tag) for _, name, tag in strings)]
+        self.spec = tuple((read_native.KIND_CODE[codec.kinds[n]], tag, slot.get(n, -1)) for n, tag in wire)
+        n = len(t)
+        self.outputs: list = [[] if k is str else np.empty(n, dtype=_NATIVE_DTYPE[k]) for k in self.kinds]
+        self.rows = 0
+        self.others: list[tuple[int, bytes]] = []
+        self.interned: dict[str, str] = {}
+        self.chunks = set(t.segments)
+
+
+_NATIVE_DTYPE = {float: np.float64, int: np.int64, bool: np.bool_}
 
 
 class _Source:
@@ -128,12 +176,20 @@ class _Source:
             except OSError:
                 pass
 
-    def chunk_data(self, index: int, channel_id: int) -> Iterator[bytes]:
-        """The data of the chunk's messages on one channel, in order (the other records skipped unparsed)."""
+    def chunk_bytes(self, index: int) -> bytes:
+        """The chunk's records, decompressed (its CRC was checked by load_run)."""
         offset, length = self.chunks[index]
         chunk = _parse_record(os.pread(self.fd, length, offset))
-        stream, size = get_chunk_data_stream(chunk, validate_crc=False)  # its CRC was checked by load_run
-        buf = stream.read(size)
+        data = _chunk_records(chunk, check_crc=False)
+        if data is None:
+            stream, size = get_chunk_data_stream(chunk, validate_crc=False)  # raises mcap's error
+            data = stream.read(size)
+        return data
+
+    def chunk_data(self, index: int, channel_id: int) -> Iterator[bytes]:
+        """The data of the chunk's messages on one channel, in order (the other records skipped unparsed)."""
+        buf = self.chunk_bytes(index)
+        size = len(buf)
         pos = 0
         while pos + _RECORD_PREFIX <= size:
             opcode = buf[pos]
@@ -290,13 +346,88 @@ class Run:
                                                 if _wanted(n, want) or n == LOG_TIME_COLUMN}
         t = self._get(topic)
         self._check_json(topic, t)
-        columns = self._table_batched(topic, t, want) if batched else None
+        columns = None
+        if batched:
+            columns = self._tables_native({topic: want}).get(topic)
+            if columns is None:
+                columns = self._table_batched(topic, t, want)
         if columns is None:
             columns = self._table_whole(topic, t)
             if want is not None:
                 columns = {n: c for n, c in columns.items() if _wanted(n, want) or n == LOG_TIME_COLUMN}
         self._tables[key] = columns
         return columns
+
+    def tables(self, wanted: Mapping[str, Iterable[str] | None]) -> dict[str, dict[str, np.ndarray]]:
+        """table(topic, fields) of each topic of ``wanted`` (topic -> fields, None for all): the same
+        columns (and LogErrors), each chunk the topics share read once (for the C decoder's topics;
+        the others are read by table())."""
+        for topic in wanted:
+            self._check_json(topic, self._get(topic))
+        wants = {topic: None if fields is None else tuple(dict.fromkeys(fields)) for topic, fields in wanted.items()}
+        todo = {topic: want for topic, want in wants.items()
+                if self._tables.get((topic, want)) is None and self._tables.get((topic, None)) is None}
+        for topic, columns in self._tables_native(todo).items():
+            self._tables[(topic, todo[topic])] = columns
+        return {topic: self.table(topic, wanted[topic]) for topic in wanted}
+
+    def _tables_native(self, wants: Mapping[str, tuple | None]) -> dict[str, dict[str, np.ndarray]]:
+        """The batched path's columns of the topics logs._read_native can decode (protobuf rows of
+        logs.protorow's layout, in chunks), read in one pass over their chunks, each row written
+        straight into its place in the columns; the other topics left out. A row the C decoder does
+        not take whole is decoded by RowCodec.decode, as on that path."""
+        native = native_module()
+        if native is None or self._source is None:
+            return {}
+        plans: dict[str, _NativePlan] = {}
+        for topic, want in wants.items():
+            t = self._topics[topic]
+            if t.codec is not None and all(type(seg) is int for seg in t.segments):
+                plans[topic] = _NativePlan(t, want)
+        for index in sorted(set().union(*(plan.chunks for plan in plans.values()))):
+            data = self._source.chunk_bytes(index)
+            for topic in [topic for topic, plan in plans.items() if index in plan.chunks]:
+                plan = plans[topic]
+                try:
+                    got = native.decode_rows(data, plan.t.channel.id, plan.spec, plan.outputs, plan.rows,
+                                             plan.interned)
+                except ValueError:  # more rows than its columns hold
+                    got = None
+                if got is None or plan.rows + got[0] > len(plan.t):  # not what load_run indexed
+                    del plans[topic]  # (cannot happen with an unchanged file): the Python path reads it
+                    continue
+                plan.rows += got[0]
+                plan.others += got[1]
+        return {topic: self._native_columns(topic, plans.pop(topic)) for topic in list(plans)
+                if plans[topic].rows == len(plans[topic].t)}
+
+    def _native_columns(self, topic: str, plan: _NativePlan) -> dict[str, np.ndarray]:
+        """A topic's columns from decode_rows' output: the rows it did not take decoded here."""
+        t = plan.t
+        columns: dict[str, np.ndarray] = {}
+        for name, kind, col in zip(plan.kept, plan.kinds, plan.outputs):
+            if kind is str:
+                strings, col = col, np.empty(len(col), dtype=object)
+                col[:] = strings
+            columns[name] = col
+        missing: dict[str, list[int]] = {}
+        if plan.others:
+            decoded = self._decode(topic, t, [data for _, data in plan.others])
+            for (r, _), row in zip(plan.others, decoded):
+                for name in plan.kept:
+                    v = row.get(name)
+                    if v is None:
+                        missing.setdefault(name, []).append(r)
+                    else:
+                        columns[name][r] = plan.interned.setdefault(v, v) if isinstance(v, str) else v
+        for name, at in missing.items():
+            col = columns[name]
+            if col.dtype == object:
+                continue  # None already
+            if col.dtype != np.float64:  # an integer or boolean field some row lacks: float64 with NaN
+                col = columns[name] = col.astype(np.float64)
+            col[at] = np.nan
+        return self._finish(t, columns)
 
     def _table_batched(self, topic: str, t: _Topic, want: tuple | None) -> dict[str, np.ndarray] | None:
         """table() one batch at a time; None when the batches cannot be merged into exactly the whole
@@ -455,6 +586,27 @@ def _scan_records(fd: int, size: int) -> tuple[list[tuple[int, int, int]], bool]
     return records, False
 
 
+def _chunk_records(chunk: Chunk, check_crc: bool = True) -> bytes | None:
+    """The chunk's records decompressed as mcap's get_chunk_data_stream does, its CRC checked;
+    None where that raises (the caller then lets mcap raise its own error)."""
+    try:
+        if chunk.compression == "zstd":
+            import zstandard
+
+            data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+        elif chunk.compression == "lz4":
+            import lz4.frame
+
+            data = lz4.frame.decompress(chunk.data)
+        else:
+            data = chunk.data
+    except Exception:
+        return None
+    if check_crc and chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        return None
+    return data
+
+
 def _parse_record(raw: bytes):
     """One MCAP record from its bytes (opcode, length, body), with mcap's own parser."""
     return next(iter(StreamReader(BytesIO(raw), skip_magic=True, emit_chunks=True).records))
@@ -572,6 +724,25 @@ def _parse(path: Path, source: _Source, records: list[tuple[int, int, int]], com
         elif not entry.segments or entry.segments[-1] != segment:
             entry.segments.append(segment)
 
+    native = native_module()
+
+    def index_natively(record: Chunk, offset: int, length: int) -> bool:
+        """The chunk indexed by the C scan (True), or not (False): one that holds other records
+        than messages (schemas, channels), is corrupt or torn, goes through mcap's parser."""
+        data = _chunk_records(record)
+        index = native.index_chunk(data) if data is not None else None
+        if index is None:
+            return False
+        segment = len(source.chunks)
+        source.chunks.append((offset, length))
+        for channel_id, times in index.items():
+            entry = channels.get(channel_id)
+            if entry is None:
+                raise LogError(f"{path}: a message on channel {channel_id} comes before that channel's record")
+            entry.log_ns.frombytes(times)
+            entry.segments.append(segment)
+        return True
+
     def records_of_file():
         for opcode, offset, length in records:
             if opcode in _READ_OPCODES:
@@ -580,6 +751,8 @@ def _parse(path: Path, source: _Source, records: list[tuple[int, int, int]], com
     try:
         for offset, length, record in records_of_file():
             if isinstance(record, Chunk):
+                if native is not None and index_natively(record, offset, length):
+                    continue
                 try:
                     inner = breakup_chunk(record, validate_crc=True)
                 except Exception as exc:  # CRC mismatch, zstd error, short record
