@@ -377,3 +377,41 @@ def test_pymavlink_path_is_selectable(monkeypatch, link):
     monkeypatch.setenv("DDMR_HIL_MAVLINK_CODEC", "cython")
     with pytest.raises(ValueError, match="DDMR_HIL_MAVLINK_CODEC"):
         PoseCodec()
+
+
+def test_pose_datagrams_are_the_bytes_pymavlinks_write_sends():
+    # the struct path sends each frame with one plain sendto; a raw UDP socket receives
+    # exactly the datagrams pymavlink's own pack + mavudp.write send for the same poses
+    import socket
+
+    from hil.mavlink.pose_link import pose_message
+    from hil.mavlink.transport import mavlink2
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2.0)
+    port = rx.getsockname()[1]
+    poses = [(k * 0.01, math.cos(k) * 3, math.sin(k) * 2, 0.7 * k, 0.2 - 0.01 * k, 0.05 * k) for k in range(300)]
+    fast = PoseSender(f"udpout:127.0.0.1:{port}", sysid=7, compid=42)
+    slow = PoseSender(f"udpout:127.0.0.1:{port}", sysid=7, compid=42)
+    try:
+        assert fast._ep._sendto is not None  # the plain sendto is the path under test
+        got_fast, got_slow = [], []
+        for pose in poses:
+            buf = fast.send(*pose)
+            got_fast.append(rx.recv(512))
+            assert got_fast[-1] == buf
+        # pymavlink: its packer and its udpout write, with its own sequence numbers
+        ep = slow._ep
+        mav = mavlink2.MAVLink(ep._conn, srcSystem=7, srcComponent=42)
+        for pose in poses:
+            buf = pose_message(mav, *pose).pack(mav)
+            mav.seq = (mav.seq + 1) % 256
+            ep._conn.write(buf)
+            got_slow.append(rx.recv(512))
+        assert got_fast == got_slow
+        assert fast.endpoint.messages_sent["ODOMETRY"] == len(poses)
+    finally:
+        fast.close()
+        slow.close()
+        rx.close()

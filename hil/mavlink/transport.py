@@ -18,6 +18,7 @@ import ipaddress
 import math
 import os
 import select
+import socket
 import threading
 import time
 from collections import Counter
@@ -159,6 +160,16 @@ class MavlinkEndpoint:
         self._conn.first_byte = False  # no protocol auto-switch on the first byte
         self._conn.WIRE_PROTOCOL_VERSION = "2.0"
         self.signing_enabled = False
+        # udpout: the struct path's frames go out with one plain sendto to the resolved
+        # address (what pymavlink's mavudp.write does for an unconnected udpout link, less its
+        # per-call bookkeeping); None: through pymavlink's write
+        self._sendto: tuple[Callable[..., Any], tuple[str, int]] | None = None
+        if self.scheme == "udpout" and isinstance(self._conn, mavutil.mavudp) and not self._conn.broadcast:
+            host, port = self._conn.destination_addr
+            try:
+                self._sendto = (self._conn.port.sendto, (socket.gethostbyname(host), port))
+            except OSError:  # a name that does not resolve now: pymavlink's write tries each time
+                pass
         if signing_key is not None:
             self._setup_signing(signing_key, frozenset(allowed_unsigned))
 
@@ -221,8 +232,16 @@ class MavlinkEndpoint:
         callers take this path only when there are none."""
         with self._lock:
             self._check_open()
-            self._conn.mav.seq = (self._conn.mav.seq + 1) % 256
-            self._conn.write(buf)
+            conn = self._conn
+            conn.mav.seq = (conn.mav.seq + 1) % 256
+            if self._sendto is not None:
+                sendto, addr = self._sendto
+                try:
+                    sendto(buf, addr)
+                except OSError:  # as mavudp.write: a datagram that cannot go now is lost, not an error
+                    pass
+            else:
+                conn.write(buf)
             self.messages_sent[name] += 1
 
     def _read_datagrams(self) -> list[bytes]:
