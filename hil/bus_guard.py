@@ -37,6 +37,7 @@ from hil.frames import TORQUE_ID, FrameCodec, answered_step
 FOREIGN_SENDER, CONFLICTING_COMMAND, FOREIGN_SYNC = "foreign_sender", "conflicting_command", "foreign_sync"
 COUNT_NAMES = {FOREIGN_SENDER: "foreign_frames", CONFLICTING_COMMAND: "conflicting_commands",
                FOREIGN_SYNC: "foreign_syncs"}
+_COUNT_KINDS = tuple(COUNT_NAMES)
 _KEEP_STEPS = 64  # answered steps remembered for the second-command check
 
 
@@ -65,7 +66,8 @@ class BusGuard:
         self.controller_node: int | None = None
         self._answers: dict[int, bytes] = {}
         self._answers_ascending = True  # every step went into _answers after a smaller one (see check)
-        self._sent: set[tuple[int, bytes]] = set()
+        self._sent_frames: list[can.Message] = []
+        self._sent: set[tuple[int, bytes]] | None = set()  # of _sent_frames; None: not made yet
         self.counts: Counter[str] = Counter()
 
     def controller_started(self, pid: int | None) -> None:
@@ -78,7 +80,13 @@ class BusGuard:
     def sent(self, frames: list[can.Message]) -> None:
         """The frames the sim side just put on the bus: a bus that echoes them unmarked
         (udp_multicast) must not make them look foreign."""
-        self._sent = {(m.arbitration_id, bytes(m.data)) for m in frames}
+        # the set is made when a received frame needs it (one with the sim side's ids), not each step
+        self._sent_frames, self._sent = frames, None
+
+    def _sent_set(self) -> set[tuple[int, bytes]]:
+        if self._sent is None:
+            self._sent = {(m.arbitration_id, bytes(m.data)) for m in self._sent_frames}
+        return self._sent
 
     def is_controller(self, sender) -> bool:
         """Whether a known sender is the controller (True when the bus cannot tell)."""
@@ -92,7 +100,7 @@ class BusGuard:
         """The sender name for the log: ``default`` for the expected node, ``foreign`` else."""
         sender = sender_of(msg)
         if msg.arbitration_id in self.sim_ids and not msg.is_extended_id:
-            return default if (msg.arbitration_id, bytes(msg.data)) in self._sent else "foreign"
+            return default if (msg.arbitration_id, bytes(msg.data)) in self._sent_set() else "foreign"
         return default if self.is_controller(sender) else "foreign"
 
     def check(self, msg: can.Message, newest_step: int) -> BusFault | None:
@@ -102,7 +110,7 @@ class BusGuard:
         fid = msg.arbitration_id
         sender = sender_of(msg)
         if fid in self.sim_ids:
-            if (fid, bytes(msg.data)) in self._sent:
+            if (fid, bytes(msg.data)) in self._sent_set():
                 return None  # our own frame, echoed by the bus
             dec = self.decode(msg)
             name = dec.name if dec is not None else f"0x{fid:03X}"
@@ -158,5 +166,4 @@ class BusGuard:
 
     def count_values(self) -> tuple[int, ...]:
         """count_record()'s values, for a row writer."""
-        counts = self.counts
-        return tuple(counts[kind] for kind in COUNT_NAMES)
+        return tuple(map(self.counts.__getitem__, _COUNT_KINDS))  # a Counter's missing kind: 0

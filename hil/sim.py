@@ -90,6 +90,8 @@ class SimSide:
         self._scales = {k: float(params.get(k, PARAMETERS[k].default)) for k in ("scale_mass", "scale_inertia", "scale_friction")}
         traj = scenario.trajectory
         self.trajectory = make_trajectory(traj["kind"], {k: v for k, v in traj.items() if k != "kind"})
+        self._sample_xy = self.trajectory.sample_xy
+        self._sigma_v, self._sigma_w = scenario.noise["sigma_v"], scenario.noise["sigma_w"]
         self._out = self.plant.outputs()
         self._out_fresh = True  # _out is the plant's outputs now (as step() returned them)
         self._xi = 0.0
@@ -133,7 +135,7 @@ class SimSide:
             self._out = self.plant.outputs()
             self._out_fresh = True
         o = self._out
-        sv, sw = self.sc.noise["sigma_v"], self.sc.noise["sigma_w"]
+        sv, sw = self._sigma_v, self._sigma_w
         v_m = o.v + (self.rng.normal(0.0, sv) if sv > 0 else 0.0)
         w_m = o.w + (self.rng.normal(0.0, sw) if sw > 0 else 0.0)
         # the wheel encoders see the noisy body velocities through the true geometry
@@ -168,7 +170,7 @@ class SimSide:
                         min(max(tau_L, -tau_max), tau_max), min(max(tau_R, -tau_max), tau_max),
                         o.tau_L_applied, o.tau_R_applied, xi, xi,
                         scales["scale_mass"], scales["scale_inertia"], scales["scale_friction"])
-        p, _, _ = self.trajectory.sample(t)
-        self._reference_row(t, t, float(p[0]), float(p[1]))
+        (x_ref, y_ref), _, _ = self._sample_xy(t)  # Python floats: sample()'s values, with no arrays
+        self._reference_row(t, t, x_ref, y_ref)
         self._drive_row(t, *self.drives.status.values(t), *self.guard.count_values())
         self._out = self.plant.step(self.dt, tau_L, tau_R, xi_L=xi, xi_R=xi)
