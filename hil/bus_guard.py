@@ -38,6 +38,7 @@ FOREIGN_SENDER, CONFLICTING_COMMAND, FOREIGN_SYNC = "foreign_sender", "conflicti
 COUNT_NAMES = {FOREIGN_SENDER: "foreign_frames", CONFLICTING_COMMAND: "conflicting_commands",
                FOREIGN_SYNC: "foreign_syncs"}
 _COUNT_KINDS = tuple(COUNT_NAMES)
+_ZEROS = (0,) * len(_COUNT_KINDS)
 _KEEP_STEPS = 64  # answered steps remembered for the second-command check
 
 
@@ -166,4 +167,4 @@ class BusGuard:
 
     def count_values(self) -> tuple[int, ...]:
         """count_record()'s values, for a row writer."""
-        return tuple(map(self.counts.__getitem__, _COUNT_KINDS))  # a Counter's missing kind: 0
+        return tuple(map(self.counts.get, _COUNT_KINDS, _ZEROS))  # get, not []: no __missing__ call

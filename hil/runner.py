@@ -277,14 +277,16 @@ class _Decodes:
 
     def __init__(self, codec: FrameCodec):
         self._decode = codec.decode
-        self._memo: dict[int, tuple[can.Message, Decoded | None]] = {}
+        # (frame, decoded) of this step: a handful, found by identity in a scan (no id() and
+        # dict lookup for each of a step's ~7 asks)
+        self._memo: list[tuple[can.Message, Decoded | None]] = []
 
     def __call__(self, msg: can.Message) -> Decoded | None:
-        hit = self._memo.get(id(msg))
-        if hit is not None and hit[0] is msg:
-            return hit[1]
+        for m, dec in self._memo:
+            if m is msg:
+                return dec
         dec = self._decode(msg)
-        self._memo[id(msg)] = (msg, dec)
+        self._memo.append((msg, dec))
         return dec
 
     def next_step(self) -> None:
@@ -328,18 +330,23 @@ class _FrameLog:
             self.received += len(frames)
         if self.record is None:
             return
-        guard = self.guard if direction == "rx" else None
-        raw, decoded, now = self._raw, self._decoded, time.time
+        label = self.guard.label if direction == "rx" and self.guard is not None else None
+        raw, decoded, decode = self._raw, self._decoded, self.decode
+        wall = time.time()  # the frames of one call are logged at one wall instant
         for msg in frames:
             node = getattr(msg, "sender", None)  # the bus's word on who sent it, where it knows
-            raw(t, t, now(), msg.arbitration_id, bool(msg.is_extended_id), bool(msg.is_fd), msg.dlc,
-                bytes(msg.data).hex(), guard.label(msg, sender) if guard else sender,
+            data = msg.data
+            raw(t, t, wall, msg.arbitration_id, bool(msg.is_extended_id), bool(msg.is_fd), msg.dlc,
+                data.hex() if data.__class__ is bytearray else bytes(data).hex(),
+                label(msg, sender) if label is not None else sender,
                 node.pid if node is not None else 0, node.node_id if node is not None else 0, direction)
-            dec = self.decode(msg)
+            dec = decode(msg)
             if dec is not None:
                 signals = dec.signals
                 entry = decoded.get(dec.name)
-                if entry is None or entry[0] != tuple(signals):
+                # every decoder gives a frame's signals in the DBC's order: a writer is made anew
+                # only for a frame name first seen (or one whose signal count differs)
+                if entry is None or len(entry[0]) != len(signals):
                     entry = self._decoded_writer(dec)
                 entry[1](t, t, *map(float, signals.values()), int(dec.crc_ok), direction)
 
@@ -546,31 +553,35 @@ class _BusTransport:
         expected, self._newest_sent = _expected_answers(self.decode, frames, self._newest_sent, self.step_modulo)
         got: list[can.Message] = []
         wait, resend_every = self._answer_wait()
-        deadline = time.monotonic() + wait
-        resend_at = time.monotonic() + resend_every
+        now = time.monotonic()
+        deadline, resend_at = now + wait, now + resend_every
+        guard, decode, recv = self.guard, self.decode, self.bus.recv
         while expected:
-            now = time.monotonic()
             if now >= resend_at:
                 self.record(EVENTS, so.t, {"t": so.t, "kind": "resend",
                                            "detail": f"step {so.step} sent again: no controller has answered yet"})
                 self._send(so, frames, send_pose)
                 while_waiting()  # the copies are logged as sent, like the first
                 resend_at = now + resend_every
-            msg = self.bus.recv(timeout=min(0.5, max(0.0, min(deadline, resend_at) - now)))
+            left = (deadline if deadline < resend_at else resend_at) - now
+            msg = recv(timeout=0.5 if left > 0.5 else left if left > 0.0 else 0.0)
             if msg is not None:
                 got.append(msg)
-                fault = self.guard.check(msg, so.step) if self.guard is not None else None
+                fault = guard.check(msg, so.step) if guard is not None else None
                 if fault is not None:
                     raise RunError(f"{fault.kind.replace('_', ' ')}: {fault.detail}", sim_time=so.t,
                                    reason=fault.kind, frames=got)
-                if msg.arbitration_id == TORQUE_ID and (dec := self.decode(msg)) is not None \
+                if msg.arbitration_id == TORQUE_ID and (dec := decode(msg)) is not None \
                         and dec.signals["step"] == expected[0]:
                     expected.pop(0)
                     self._answered = True
                     self._drain_telemetry(so.t, states=1)
+                if expected:
+                    now = time.monotonic()
                 continue
             self._check_alive(so.t)
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if now > deadline:
                 raise RunError(f"{self.who} stopped answering: no TorqueCommand "
                                f"for step {so.step} within {wait:g} s", sim_time=so.t,
                                reason="controller_hung")

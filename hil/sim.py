@@ -128,7 +128,7 @@ class SimSide:
             self.record(EVENTS, t, {"t": t, "kind": kind, "detail": ev.describe()})
 
     def outgoing(self, k: int) -> StepOut:
-        t = self.time(k)
+        t = k * self._period_us / 1e6  # self.time(k)
         if self._events:
             self._apply_events(t)
         if not self._out_fresh:
@@ -148,7 +148,7 @@ class SimSide:
     def incoming(self, k: int, frames: list[can.Message],
                  decode: Callable[[can.Message], Decoded | None] | None = None) -> None:
         """Hand the step's TorqueCommands to the drives; decode: the caller's (decoded once)."""
-        t = self.time(k)
+        t = k * self._period_us / 1e6  # self.time(k)
         decode = decode or self.codec.decode
         for msg in frames:
             if msg.arbitration_id == TORQUE_ID:
@@ -157,17 +157,19 @@ class SimSide:
                     self.drives.on_command(dec, t, k)
 
     def advance(self, k: int) -> None:
-        t = self.time(k)
+        t = k * self._period_us / 1e6  # self.time(k), inline: three calls a step
         tau_L, tau_R = self.drives.torques(t)
-        xi = self._xi = self.xi(t)
+        xi = self._xi = self.xi(t) if self.disturbance_on else 0.0
         o = self._out
         tau_max = self.tau_max
         scales = self._scales
         # in PLANT_STATE_FIELDS order. tau_*: what the drives put into the actuators over
         # [t_k, t_k+1), after the actuator's saturation; tau_*_actuator: the FMU's acting
-        # torque at t_k (lag)
-        self._plant_row(t, t, o.x, o.y, o.psi, o.v, o.w, o.omega_L, o.omega_R,
-                        min(max(tau_L, -tau_max), tau_max), min(max(tau_R, -tau_max), tau_max),
+        # torque at t_k (lag). The saturation as min(max(tau, -tau_max), tau_max) gives, NaN too,
+        # written as comparisons (no builtin calls)
+        sat_L = tau_max if tau_L > tau_max else -tau_max if tau_L < -tau_max else tau_L
+        sat_R = tau_max if tau_R > tau_max else -tau_max if tau_R < -tau_max else tau_R
+        self._plant_row(t, t, o.x, o.y, o.psi, o.v, o.w, o.omega_L, o.omega_R, sat_L, sat_R,
                         o.tau_L_applied, o.tau_R_applied, xi, xi,
                         scales["scale_mass"], scales["scale_inertia"], scales["scale_friction"])
         (x_ref, y_ref), _, _ = self._sample_xy(t)  # Python floats: sample()'s values, with no arrays

@@ -142,7 +142,9 @@ class FoxgloveTopics:
         self._ref_path: list[tuple[float, float]] = []
         self._last_ref: tuple[float, float] | None = None
         self._ref_psi = 0.0
-        self._encoded: dict[str, Callable[[float, bytes], None]] = {}  # the recorder's, per topic
+        self._encoded: dict[str, Callable[[float, bytes], None]] = {}  # _writer's, per topic
+        self._plant_writers: tuple[Callable[[float, bytes], None], ...] | None = None  # /tf, /pose/robot
+        self._reference_writer: Callable[[float, bytes], None] | None = None  # /pose/reference
 
     def row_writer(self, topic: str, field_names, kinds) -> Callable[..., None]:
         """The recorder's row writer of ``topic`` (logs.recorder.Recorder.row_writer); for
@@ -178,12 +180,23 @@ class FoxgloveTopics:
     def _emit(self, topic: str, t: float, data: bytes) -> None:
         write = self._encoded.get(topic)
         if write is None:
-            name, encoding, schema = self._schemas[topic]
-            write = self._encoded[topic] = self.recorder.encoded_writer(topic, schema_name=name, schema_data=schema,
-                                                                        schema_encoding=encoding)
+            write = self._writer(topic)
         write(t, data)
-        for sink in self.also:
-            sink(topic, t, data, self._schemas[topic])
+
+    def _writer(self, topic: str) -> Callable[[float, bytes], None]:
+        """writer(t, data) of one Foxglove topic: the recorder's encoded writer (opening its
+        channel), and the `also` sinks after it."""
+        name, encoding, schema = self._schemas[topic]
+        write = self.recorder.encoded_writer(topic, schema_name=name, schema_data=schema, schema_encoding=encoding)
+        if self.also:
+            record, sinks, schema_of_topic = write, list(self.also), self._schemas[topic]
+
+            def write(t: float, data: bytes) -> None:
+                record(t, data)
+                for sink in sinks:
+                    sink(topic, t, data, schema_of_topic)
+        self._encoded[topic] = write
+        return write
 
     def _stamp(self, t: float):
         ns = round(t * 1e9)
@@ -201,9 +214,16 @@ class FoxgloveTopics:
         self._plant_xy(t, x, y, psi)
 
     def _plant_xy(self, t: float, x: float, y: float, psi: float) -> None:
-        if self.packer is not None:
-            self._emit(FOXGLOVE_TF, t, self.packer.frame_transform(t, x, y, psi))
-            self._emit(FOXGLOVE_ROBOT_POSE, t, self.packer.pose_in_frame(t, x, y, psi))
+        packer = self.packer
+        if packer is not None:
+            writers = self._plant_writers  # each step: the two writers, no lookups
+            if writers is not None:
+                writers[0](t, packer.frame_transform(t, x, y, psi))
+                writers[1](t, packer.pose_in_frame(t, x, y, psi))
+            else:  # the first: each channel opens with its first message, as _emit opens it
+                self._emit(FOXGLOVE_TF, t, packer.frame_transform(t, x, y, psi))
+                self._emit(FOXGLOVE_ROBOT_POSE, t, packer.pose_in_frame(t, x, y, psi))
+                self._plant_writers = (self._encoded[FOXGLOVE_TF], self._encoded[FOXGLOVE_ROBOT_POSE])
         else:
             self._plant_sdk(t, x, y, psi)
         self._robot_path.append((x, y))
@@ -233,11 +253,15 @@ class FoxgloveTopics:
             self._ref_psi = math.atan2(y - self._last_ref[1], x - self._last_ref[0])
         self._last_ref = (x, y)
         if self.packer is not None:
-            data = self.packer.pose_in_frame(t, x, y, self._ref_psi)
+            write = self._reference_writer
+            if write is not None:
+                write(t, self.packer.pose_in_frame(t, x, y, self._ref_psi))
+            else:
+                self._emit(FOXGLOVE_REFERENCE_POSE, t, self.packer.pose_in_frame(t, x, y, self._ref_psi))
+                self._reference_writer = self._encoded[FOXGLOVE_REFERENCE_POSE]
         else:
-            data = self.fm.PoseInFrame(timestamp=self._stamp(t), frame_id=WORLD_FRAME,
-                                       pose=self._pose(x, y, self._ref_psi)).encode()
-        self._emit(FOXGLOVE_REFERENCE_POSE, t, data)
+            self._emit(FOXGLOVE_REFERENCE_POSE, t, self.fm.PoseInFrame(
+                timestamp=self._stamp(t), frame_id=WORLD_FRAME, pose=self._pose(x, y, self._ref_psi)).encode())
         self._ref_path.append((x, y))
 
     def _scene(self, t: float) -> None:
