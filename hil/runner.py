@@ -49,8 +49,8 @@ from hil.outdir import lock_out_dir
 from hil.pacing import Lateness
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import Rows, SimSide, StepOut, dict_rows
-from logs.topics import (BUS_DROPS, CAN_RAW, CONTROLLER_STATE, EVENTS, MAVLINK_ODOMETRY, READY, RUN_SUMMARY,
-                         SCHEMA_VERSION, can_topic)
+from logs.topics import (BUS_DROPS, CAN_PREFIX, CAN_RAW, CONTROLLER_STATE, DRIVE_STATUS, EVENTS, MAVLINK_ODOMETRY,
+                         PLANT_STATE, READY, REFERENCE, RUN_SUMMARY, SCHEMA_VERSION, can_topic)
 
 Record = Callable[[str, float, dict], None]
 SAFE_STOP_S = 1.0  # s of sim time recorded after a controller failure
@@ -311,7 +311,7 @@ class _FrameLog:
         self.sent = 0
         self.received = 0
         self._rows = rows or (dict_rows(record) if record is not None else None)
-        self._raw = self._rows(CAN_RAW, CAN_RAW_FIELDS, CAN_RAW_KINDS) if self._rows is not None else None
+        self._raw: Callable[..., None] | None = None  # made with the first frame (after _Deferred.direct is set)
         self._decoded: dict[str, tuple[tuple[str, ...], Callable[..., None]]] = {}  # frame name -> (signals, writer)
 
     def _decoded_writer(self, dec: Decoded) -> tuple[tuple[str, ...], Callable[..., None]]:
@@ -332,6 +332,8 @@ class _FrameLog:
             return
         label = self.guard.label if direction == "rx" and self.guard is not None else None
         raw, decoded, decode = self._raw, self._decoded, self.decode
+        if raw is None:
+            raw = self._raw = self._rows(CAN_RAW, CAN_RAW_FIELDS, CAN_RAW_KINDS)
         wall = time.time()  # the frames of one call are logged at one wall instant
         for msg in frames:
             node = getattr(msg, "sender", None)  # the bus's word on who sent it, where it knows
@@ -947,6 +949,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     try:
         if spawned and mode != "realtime":
             pinned = _Pinned(choose_cpu(cpu))
+        # lockstep on one CPU, or in this process: no wait for the held rows to overlap
+        deferred.direct = pinned.cpu is not None or in_process
         if spawned:
             # the controller process starts while this one loads the FMU
             if out is not None:
@@ -1233,6 +1237,11 @@ class _Deferred:
         self._held: list[tuple[str, float, Any, Any]] = []
         self._last: dict[str, float] = {}
         self.dropped_late = 0
+        #: the sim side's own per-step rows (DIRECT_TOPICS) go to the recorder at once instead of
+        #: being held: set when nothing overlaps the wait (one CPU for all processes, or the
+        #: controller in this process), where holding them only costs a call and a tuple a row.
+        #: Row writers made after it is set follow it; per topic the records are the same.
+        self.direct = False
 
     def record(self, topic: str, t: float, msg: dict) -> None:
         if self._write is not None:
@@ -1249,6 +1258,8 @@ class _Deferred:
         if self._write is None:
             return _ignore_row
         writer = self._write.row_writer(topic, fields, kinds)
+        if self.direct and (topic in DIRECT_TOPICS or topic.startswith(CAN_PREFIX)):
+            return writer
         append = self._held.append
 
         def hold(t: float, *values) -> None:
@@ -1289,6 +1300,11 @@ class _Deferred:
                 else:
                     how(t, *msg)
                 last[topic] = t
+
+
+# The sim side's per-step topics (and every /can/ topic: the frame log's), which the controller's
+# telemetry never writes, so that no late record of its needs their last time (_Deferred.direct)
+DIRECT_TOPICS = frozenset((PLANT_STATE, REFERENCE, DRIVE_STATUS))
 
 
 class _Late:
