@@ -99,9 +99,11 @@ class BusGuard:
 
     def label(self, msg: can.Message, default: str) -> str:
         """The sender name for the log: ``default`` for the expected node, ``foreign`` else."""
-        sender = sender_of(msg)
         if msg.arbitration_id in self.sim_ids and not msg.is_extended_id:
             return default if (msg.arbitration_id, bytes(msg.data)) in self._sent_set() else "foreign"
+        sender = getattr(msg, "sender", None)  # sender_of(msg), inline: once a received frame
+        if sender is not None and self.controller_pid is not None:  # is_controller, inline for a pid
+            return default if sender.pid in self._started_pids else "foreign"
         return default if self.is_controller(sender) else "foreign"
 
     def check(self, msg: can.Message, newest_step: int) -> BusFault | None:
@@ -109,7 +111,7 @@ class BusGuard:
         if msg.is_extended_id or not msg.is_rx:
             return None
         fid = msg.arbitration_id
-        sender = sender_of(msg)
+        sender = getattr(msg, "sender", None)  # sender_of(msg), inline: once a received frame
         if fid in self.sim_ids:
             if (fid, bytes(msg.data)) in self._sent_set():
                 return None  # our own frame, echoed by the bus
@@ -119,7 +121,8 @@ class BusGuard:
                                              "(or a replay) is on this channel")
         if fid not in self.controller_ids:
             return None
-        if sender is not None and not self.is_controller(sender):
+        if sender is not None and not (sender.pid in self._started_pids if self.controller_pid is not None
+                                       else self.is_controller(sender)):  # is_controller, inline for a pid
             who = (f"the controller process (pid {self.controller_pid})" if self.controller_pid is not None
                    else f"the controller (node {self.controller_node})")
             return self._fault(FOREIGN_SENDER, f"TorqueCommand from {sender}, not from {who}")

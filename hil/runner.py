@@ -523,7 +523,9 @@ class _BusTransport:
 
             # the sim role is exclusive on a channel: a second plant is refused here (ChannelBusyError)
             self.bus = open_bus(self.bus_spec, node_name="sim", claim=True)
-            self._drops = DropWatch(self.bus, "sim")  # frames a SocketCAN receive queue dropped
+            # frames a SocketCAN receive queue dropped; a bus that cannot count them (the lossless
+            # socket: bus) has no watch, so no per-step check that can only say None
+            self._drops = DropWatch(self.bus, "sim") if hasattr(self.bus, "refresh_dropped") else None
 
     def _answer_wait(self) -> tuple[float, float]:
         """(s to wait for the answers to the step just sent, s after which to send it again)."""
@@ -1009,12 +1011,13 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                 stop.check()  # a signal during the last step ends the run here, between steps
                 decode.next_step()
                 so = sim.outgoing(k)
-                for action in process_actions(faults, t_prev, so.t):
+                for action in process_actions(faults, t_prev, so.t) if faults.process else ():
                     rec(EVENTS, so.t, {"t": so.t, "kind": "injected", "detail": f"controller {action}"})
                     if action == "restart":
                         rec(EVENTS, so.t, {"t": so.t, "kind": "controller_restart", "detail": "by fault injection"})
                     transport.fault(action, so.t)
-                for change in link_changes(faults, t_prev, so.t):  # the gcs link is cut in the controller process
+                # the gcs link is cut in the controller process
+                for change in link_changes(faults, t_prev, so.t) if faults.links else ():
                     rec(EVENTS, so.t, {"t": so.t, "kind": "injected", "detail": f"link {change}"})
                 t_prev = so.t
                 out_frames = to_controller(k, so.t, [so.feedback, so.sync])
@@ -1025,7 +1028,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                         frame_log(frames, t, "sim", "tx")
                         deferred.flush()
 
-                send_pose = not faults.link_down("pose", so.t)
+                send_pose = not (faults.links and faults.link_down("pose", so.t))
                 with stop.interruptible():  # only the wait for the answer: a signal ends it at once
                     if realtime:
                         until = wall0 + (k + 1) * scenario.control_period / scenario.speed
