@@ -50,8 +50,8 @@ from hil.outdir import lock_out_dir
 from hil.pacing import Lateness, Pacer
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import Rows, SimSide, StepOut, dict_rows
-from logs.topics import (BUS_DROPS, CAN_RAW, CONTROLLER_STATE, EVENTS, MAVLINK_ODOMETRY, READY, RUN_SUMMARY,
-                         SCHEMA_VERSION, can_topic)
+from logs.topics import (BUS_DROPS, CAN_PREFIX, CAN_RAW, CONTROLLER_STATE, DRIVE_STATUS, EVENTS, MAVLINK_ODOMETRY,
+                         PLANT_STATE, READY, REFERENCE, RUN_SUMMARY, SCHEMA_VERSION, can_topic)
 
 Record = Callable[[str, float, dict], None]
 SAFE_STOP_S = 1.0  # s of sim time recorded after a controller failure
@@ -278,14 +278,16 @@ class _Decodes:
 
     def __init__(self, codec: FrameCodec):
         self._decode = codec.decode
-        self._memo: dict[int, tuple[can.Message, Decoded | None]] = {}
+        # (frame, decoded) of this step: a handful, found by identity in a scan (no id() and
+        # dict lookup for each of a step's ~7 asks)
+        self._memo: list[tuple[can.Message, Decoded | None]] = []
 
     def __call__(self, msg: can.Message) -> Decoded | None:
-        hit = self._memo.get(id(msg))
-        if hit is not None and hit[0] is msg:
-            return hit[1]
+        for m, dec in self._memo:
+            if m is msg:
+                return dec
         dec = self._decode(msg)
-        self._memo[id(msg)] = (msg, dec)
+        self._memo.append((msg, dec))
         return dec
 
     def next_step(self) -> None:
@@ -310,7 +312,7 @@ class _FrameLog:
         self.sent = 0
         self.received = 0
         self._rows = rows or (dict_rows(record) if record is not None else None)
-        self._raw = self._rows(CAN_RAW, CAN_RAW_FIELDS, CAN_RAW_KINDS) if self._rows is not None else None
+        self._raw: Callable[..., None] | None = None  # made with the first frame (after _Deferred.direct is set)
         self._decoded: dict[str, tuple[tuple[str, ...], Callable[..., None]]] = {}  # frame name -> (signals, writer)
 
     def _decoded_writer(self, dec: Decoded) -> tuple[tuple[str, ...], Callable[..., None]]:
@@ -329,18 +331,25 @@ class _FrameLog:
             self.received += len(frames)
         if self.record is None:
             return
-        guard = self.guard if direction == "rx" else None
-        raw, decoded, now = self._raw, self._decoded, time.time
+        label = self.guard.label if direction == "rx" and self.guard is not None else None
+        raw, decoded, decode = self._raw, self._decoded, self.decode
+        if raw is None:
+            raw = self._raw = self._rows(CAN_RAW, CAN_RAW_FIELDS, CAN_RAW_KINDS)
+        wall = time.time()  # the frames of one call are logged at one wall instant
         for msg in frames:
             node = getattr(msg, "sender", None)  # the bus's word on who sent it, where it knows
-            raw(t, t, now(), msg.arbitration_id, bool(msg.is_extended_id), bool(msg.is_fd), msg.dlc,
-                bytes(msg.data).hex(), guard.label(msg, sender) if guard else sender,
+            data = msg.data
+            raw(t, t, wall, msg.arbitration_id, bool(msg.is_extended_id), bool(msg.is_fd), msg.dlc,
+                data.hex() if data.__class__ is bytearray else bytes(data).hex(),
+                label(msg, sender) if label is not None else sender,
                 node.pid if node is not None else 0, node.node_id if node is not None else 0, direction)
-            dec = self.decode(msg)
+            dec = decode(msg)
             if dec is not None:
                 signals = dec.signals
                 entry = decoded.get(dec.name)
-                if entry is None or entry[0] != tuple(signals):
+                # every decoder gives a frame's signals in the DBC's order: a writer is made anew
+                # only for a frame name first seen (or one whose signal count differs)
+                if entry is None or len(entry[0]) != len(signals):
                     entry = self._decoded_writer(dec)
                 entry[1](t, t, *map(float, signals.values()), int(dec.crc_ok), direction)
 
@@ -515,7 +524,9 @@ class _BusTransport:
 
             # the sim role is exclusive on a channel: a second plant is refused here (ChannelBusyError)
             self.bus = open_bus(self.bus_spec, node_name="sim", claim=True)
-            self._drops = DropWatch(self.bus, "sim")  # frames a SocketCAN receive queue dropped
+            # frames a SocketCAN receive queue dropped; a bus that cannot count them (the lossless
+            # socket: bus) has no watch, so no per-step check that can only say None
+            self._drops = DropWatch(self.bus, "sim") if hasattr(self.bus, "refresh_dropped") else None
 
     def _answer_wait(self) -> tuple[float, float]:
         """(s to wait for the answers to the step just sent, s after which to send it again)."""
@@ -547,31 +558,35 @@ class _BusTransport:
         expected, self._newest_sent = _expected_answers(self.decode, frames, self._newest_sent, self.step_modulo)
         got: list[can.Message] = []
         wait, resend_every = self._answer_wait()
-        deadline = time.monotonic() + wait
-        resend_at = time.monotonic() + resend_every
+        now = time.monotonic()
+        deadline, resend_at = now + wait, now + resend_every
+        guard, decode, recv = self.guard, self.decode, self.bus.recv
         while expected:
-            now = time.monotonic()
             if now >= resend_at:
                 self.record(EVENTS, so.t, {"t": so.t, "kind": "resend",
                                            "detail": f"step {so.step} sent again: no controller has answered yet"})
                 self._send(so, frames, send_pose)
                 while_waiting()  # the copies are logged as sent, like the first
                 resend_at = now + resend_every
-            msg = self.bus.recv(timeout=min(0.5, max(0.0, min(deadline, resend_at) - now)))
+            left = (deadline if deadline < resend_at else resend_at) - now
+            msg = recv(timeout=0.5 if left > 0.5 else left if left > 0.0 else 0.0)
             if msg is not None:
                 got.append(msg)
-                fault = self.guard.check(msg, so.step) if self.guard is not None else None
+                fault = guard.check(msg, so.step) if guard is not None else None
                 if fault is not None:
                     raise RunError(f"{fault.kind.replace('_', ' ')}: {fault.detail}", sim_time=so.t,
                                    reason=fault.kind, frames=got)
-                if msg.arbitration_id == TORQUE_ID and (dec := self.decode(msg)) is not None \
+                if msg.arbitration_id == TORQUE_ID and (dec := decode(msg)) is not None \
                         and dec.signals["step"] == expected[0]:
                     expected.pop(0)
                     self._answered = True
                     self._drain_telemetry(so.t, states=1)
+                if expected:
+                    now = time.monotonic()
                 continue
             self._check_alive(so.t)
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if now > deadline:
                 raise RunError(f"{self.who} stopped answering: no TorqueCommand "
                                f"for step {so.step} within {wait:g} s", sim_time=so.t,
                                reason="controller_hung")
@@ -940,6 +955,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     try:
         if spawned and mode != "realtime":
             pinned = _Pinned(choose_cpu(cpu))
+        # lockstep on one CPU, or in this process: no wait for the held rows to overlap
+        deferred.direct = pinned.cpu is not None or in_process
         if spawned:
             # the controller process starts while this one loads the FMU
             if out is not None:
@@ -1011,12 +1028,13 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                 stop.check()  # a signal during the last step ends the run here, between steps
                 decode.next_step()
                 so = sim.outgoing(k)
-                for action in process_actions(faults, t_prev, so.t):
+                for action in process_actions(faults, t_prev, so.t) if faults.process else ():
                     rec(EVENTS, so.t, {"t": so.t, "kind": "injected", "detail": f"controller {action}"})
                     if action == "restart":
                         rec(EVENTS, so.t, {"t": so.t, "kind": "controller_restart", "detail": "by fault injection"})
                     transport.fault(action, so.t)
-                for change in link_changes(faults, t_prev, so.t):  # the gcs link is cut in the controller process
+                # the gcs link is cut in the controller process
+                for change in link_changes(faults, t_prev, so.t) if faults.links else ():
                     rec(EVENTS, so.t, {"t": so.t, "kind": "injected", "detail": f"link {change}"})
                 t_prev = so.t
                 out_frames = to_controller(k, so.t, [so.feedback, so.sync])
@@ -1027,7 +1045,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                         frame_log(frames, t, "sim", "tx")
                         deferred.flush()
 
-                send_pose = not faults.link_down("pose", so.t)
+                send_pose = not (faults.links and faults.link_down("pose", so.t))
                 with stop.interruptible():  # only the wait for the answer: a signal ends it at once
                     if realtime:  # out when due; the window closes early enough for the advance
                         lateness.mark(k, pacer.wait_due(k))
@@ -1247,6 +1265,11 @@ class _Deferred:
         self._held: list[tuple[str, float, Any, Any]] = []
         self._last: dict[str, float] = {}
         self.dropped_late = 0
+        #: the sim side's own per-step rows (DIRECT_TOPICS) go to the recorder at once instead of
+        #: being held: set when nothing overlaps the wait (one CPU for all processes, or the
+        #: controller in this process), where holding them only costs a call and a tuple a row.
+        #: Row writers made after it is set follow it; per topic the records are the same.
+        self.direct = False
 
     def record(self, topic: str, t: float, msg: dict) -> None:
         if self._write is not None:
@@ -1263,6 +1286,8 @@ class _Deferred:
         if self._write is None:
             return _ignore_row
         writer = self._write.row_writer(topic, fields, kinds)
+        if self.direct and (topic in DIRECT_TOPICS or topic.startswith(CAN_PREFIX)):
+            return writer
         append = self._held.append
 
         def hold(t: float, *values) -> None:
@@ -1303,6 +1328,11 @@ class _Deferred:
                 else:
                     how(t, *msg)
                 last[topic] = t
+
+
+# The sim side's per-step topics (and every /can/ topic: the frame log's), which the controller's
+# telemetry never writes, so that no late record of its needs their last time (_Deferred.direct)
+DIRECT_TOPICS = frozenset((PLANT_STATE, REFERENCE, DRIVE_STATUS))
 
 
 class _Late:

@@ -90,6 +90,8 @@ class SimSide:
         self._scales = {k: float(params.get(k, PARAMETERS[k].default)) for k in ("scale_mass", "scale_inertia", "scale_friction")}
         traj = scenario.trajectory
         self.trajectory = make_trajectory(traj["kind"], {k: v for k, v in traj.items() if k != "kind"})
+        self._sample_xy = self.trajectory.sample_xy
+        self._sigma_v, self._sigma_w = scenario.noise["sigma_v"], scenario.noise["sigma_w"]
         self._out = self.plant.outputs()
         self._out_fresh = True  # _out is the plant's outputs now (as step() returned them)
         self._xi = 0.0
@@ -126,14 +128,14 @@ class SimSide:
             self.record(EVENTS, t, {"t": t, "kind": kind, "detail": ev.describe()})
 
     def outgoing(self, k: int) -> StepOut:
-        t = self.time(k)
+        t = k * self._period_us / 1e6  # self.time(k)
         if self._events:
             self._apply_events(t)
         if not self._out_fresh:
             self._out = self.plant.outputs()
             self._out_fresh = True
         o = self._out
-        sv, sw = self.sc.noise["sigma_v"], self.sc.noise["sigma_w"]
+        sv, sw = self._sigma_v, self._sigma_w
         v_m = o.v + (self.rng.normal(0.0, sv) if sv > 0 else 0.0)
         w_m = o.w + (self.rng.normal(0.0, sw) if sw > 0 else 0.0)
         # the wheel encoders see the noisy body velocities through the true geometry
@@ -146,7 +148,7 @@ class SimSide:
     def incoming(self, k: int, frames: list[can.Message],
                  decode: Callable[[can.Message], Decoded | None] | None = None) -> None:
         """Hand the step's TorqueCommands to the drives; decode: the caller's (decoded once)."""
-        t = self.time(k)
+        t = k * self._period_us / 1e6  # self.time(k)
         decode = decode or self.codec.decode
         for msg in frames:
             if msg.arbitration_id == TORQUE_ID:
@@ -155,20 +157,22 @@ class SimSide:
                     self.drives.on_command(dec, t, k)
 
     def advance(self, k: int) -> None:
-        t = self.time(k)
+        t = k * self._period_us / 1e6  # self.time(k), inline: three calls a step
         tau_L, tau_R = self.drives.torques(t)
-        xi = self._xi = self.xi(t)
+        xi = self._xi = self.xi(t) if self.disturbance_on else 0.0
         o = self._out
         tau_max = self.tau_max
         scales = self._scales
         # in PLANT_STATE_FIELDS order. tau_*: what the drives put into the actuators over
         # [t_k, t_k+1), after the actuator's saturation; tau_*_actuator: the FMU's acting
-        # torque at t_k (lag)
-        self._plant_row(t, t, o.x, o.y, o.psi, o.v, o.w, o.omega_L, o.omega_R,
-                        min(max(tau_L, -tau_max), tau_max), min(max(tau_R, -tau_max), tau_max),
+        # torque at t_k (lag). The saturation as min(max(tau, -tau_max), tau_max) gives, NaN too,
+        # written as comparisons (no builtin calls)
+        sat_L = tau_max if tau_L > tau_max else -tau_max if tau_L < -tau_max else tau_L
+        sat_R = tau_max if tau_R > tau_max else -tau_max if tau_R < -tau_max else tau_R
+        self._plant_row(t, t, o.x, o.y, o.psi, o.v, o.w, o.omega_L, o.omega_R, sat_L, sat_R,
                         o.tau_L_applied, o.tau_R_applied, xi, xi,
                         scales["scale_mass"], scales["scale_inertia"], scales["scale_friction"])
-        p, _, _ = self.trajectory.sample(t)
-        self._reference_row(t, t, float(p[0]), float(p[1]))
+        (x_ref, y_ref), _, _ = self._sample_xy(t)  # Python floats: sample()'s values, with no arrays
+        self._reference_row(t, t, x_ref, y_ref)
         self._drive_row(t, *self.drives.status.values(t), *self.guard.count_values())
         self._out = self.plant.step(self.dt, tau_L, tau_R, xi_L=xi, xi_R=xi)
