@@ -62,6 +62,16 @@ class Telemetry:
                 self._state_fields = fields
                 self.emit(CONTROLLER_STATE, t, msg)
 
+    def emit_state_values(self, t: float, fields: tuple[str, ...], values: list) -> None:
+        """emit_state of the record dict(zip(fields, values)), the same bytes, without the dict
+        when the fields are the last object line's (ControllerNode.state_values)."""
+        if self._f is not None:
+            if fields == self._state_fields:
+                self._f.write(orjson.dumps([t, *values], option=orjson.OPT_APPEND_NEWLINE))
+            else:
+                self._state_fields = fields
+                self.emit(CONTROLLER_STATE, t, dict(zip(fields, values)))
+
     def flush(self) -> None:
         if self._f is not None:
             self._f.flush()
@@ -213,7 +223,7 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
                 continue
             t = node.t
             check_drops()
-            telemetry.emit_state(t, node.state_record())
+            telemetry.emit_state_values(t, *node.state_values())
             telemetry.flush()
             frames_sent += 1  # before the send: the runner may end this process as soon as the frame is out
             bus.send(cmd)

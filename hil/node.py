@@ -72,6 +72,10 @@ class ControllerNode:
         self._last_step: int | None = None
         self._period_us = round(float(controller.dt) * 1e6)
         self._last_answer: tuple[int, int, can.Message] | None = None  # (step, us, command)
+        # state_values' field order, for the controller's state keys it was made from
+        self._line_keys: tuple[str, ...] | None = None
+        self._line_fields: tuple[str, ...] = ()
+        self._line_at = (0, 0, 0)  # indices of t, armed, stale in _line_fields
 
     @property
     def last_pose(self) -> Pose | None:
@@ -200,3 +204,23 @@ class ControllerNode:
         rec["armed"] = int(self.armed)
         rec["stale"] = int(self.health.stale)
         return rec
+
+    def state_values(self) -> tuple[tuple[str, ...], list]:
+        """state_record() as (its field names, its values in their order), without the dict:
+        the controller process writes a step's state as a line of values only."""
+        state = self._state if self._state is not None else self.controller.state()
+        keys = tuple(state)
+        if keys != self._line_keys:  # where t, armed and stale go among the fields (as state_record puts them)
+            fields = list(keys)
+            for name in ("t", "armed", "stale"):
+                if name not in fields:
+                    fields.append(name)
+            self._line_keys, self._line_fields = keys, tuple(fields)
+            self._line_at = tuple(fields.index(name) for name in ("t", "armed", "stale"))
+        values = list(map(float, state.values()))
+        values.extend((None,) * (len(self._line_fields) - len(values)))
+        i_t, i_armed, i_stale = self._line_at
+        values[i_t] = self.t
+        values[i_armed] = int(self.armed)
+        values[i_stale] = int(self.health.stale)
+        return self._line_fields, values

@@ -62,3 +62,45 @@ def test_compact_state_lines_record_what_the_object_lines_stand_for():
         want = {k: math.nan if isinstance(v, float) and math.isinf(v) else v for k, v in want.items()}
         assert list(msg) == list(want)
         assert all(_same(msg[k], want[k]) for k in want), (msg, want)
+
+
+def test_state_values_write_the_bytes_state_record_writes():
+    """The controller process writes ControllerNode.state_values() (no dict a step): the same
+    lines, byte for byte, as emit_state of state_record(), through steps with and without inputs."""
+    from hil.frames import FrameCodec
+    from hil.node import ControllerNode, Pose, build_controller
+
+    sc = load_scenario(REPO / "scenarios" / "circle.toml")
+    codec = FrameCodec()
+
+    def node():
+        ctrl = build_controller(sc.controller_name, sc.controller_settings, sc.trajectory, sc.control_period)
+        return ControllerNode(ctrl, armed=True, stale_after=sc.drive_timeout)
+
+    a, b = node(), node()
+    pipes = [os.pipe(), os.pipe()]
+    ta, tb = Telemetry(pipes[0][1]), Telemetry(pipes[1][1])
+    for k in range(12):
+        t = 0.01 * k
+        fb = codec.decode(codec.wheel_feedback(1.0 + 0.1 * k, 1.2, counter=k))
+        sync = codec.decode(codec.sync(k, t))
+        pose = None if k in (0, 5) else Pose(t, 0.1 * k, -0.05 * k, 0.3, 0.2, 0.01)
+        for n in (a, b):
+            if k != 3:  # a step without feedback
+                n.on_frame(fb, lambda _t: pose)
+            n.on_frame(sync, lambda _t: pose)
+        if k == 7:
+            a.armed = b.armed = False
+        fields, values = b.state_values()
+        assert dict(zip(fields, values)) == a.state_record()
+        ta.emit_state(t, a.state_record())
+        tb.emit_state_values(t, fields, values)
+    ta.flush()
+    tb.flush()
+    got = [os.read(r, 1 << 16) for r, _ in pipes]
+    ta.close()
+    tb.close()
+    for r, _ in pipes:
+        os.close(r)
+    lines = got[0].split(b"\n")[:-1]
+    assert got[0] == got[1] and [ln[:1] for ln in lines] == [b"{"] + [b"["] * 11
