@@ -19,6 +19,10 @@
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
+#include <errno.h>
+#include <sys/socket.h>
+#include <netinet/in.h>
+#include <arpa/inet.h>
 
 static uint8_t crc8_table[256];
 static PyObject *struct_error; /* struct.error */
@@ -828,6 +832,74 @@ static PyObject *py_pose_unpack(PyObject *mod, PyObject *const *args, Py_ssize_t
     return Py_BuildValue("((iii)N)", ids[0], ids[1], ids[2], pose);
 }
 
+/* ------------------------------------------------------------------ datagrams */
+
+/* recv_datagrams(fd): every datagram queued on a non-blocking read of an AF_INET UDP socket,
+ * as [(data, (host, port))], in arrival order; [] if none. What hil/mavlink/transport.py's
+ * twin returns (poll, recvfrom(65535) while one is queued), in one recvmmsg system call for
+ * up to DGRAM_VLEN datagrams instead of a poll and a recvfrom each. */
+#define DGRAM_VLEN 4
+#define DGRAM_MAX 65535 /* pymavlink's UDP_MAX_PACKET_LEN, what its recvfrom reads */
+static uint8_t *dgram_buf; /* DGRAM_VLEN buffers of DGRAM_MAX, allocated on first use */
+
+static PyObject *py_recv_datagrams(PyObject *mod, PyObject *arg)
+{
+    int fd = (int)PyLong_AsLong(arg);
+    if (fd == -1 && PyErr_Occurred())
+        return NULL;
+    if (!dgram_buf && !(dgram_buf = PyMem_RawMalloc((size_t)DGRAM_VLEN * DGRAM_MAX)))
+        return PyErr_NoMemory();
+    PyObject *out = PyList_New(0);
+    if (!out)
+        return NULL;
+    struct mmsghdr msgs[DGRAM_VLEN];
+    struct iovec iov[DGRAM_VLEN];
+    struct sockaddr_in addrs[DGRAM_VLEN];
+    for (;;) {
+        memset(msgs, 0, sizeof msgs);
+        for (int i = 0; i < DGRAM_VLEN; i++) {
+            iov[i].iov_base = dgram_buf + (size_t)i * DGRAM_MAX;
+            iov[i].iov_len = DGRAM_MAX;
+            msgs[i].msg_hdr.msg_name = &addrs[i];
+            msgs[i].msg_hdr.msg_namelen = sizeof addrs[i];
+            msgs[i].msg_hdr.msg_iov = &iov[i];
+            msgs[i].msg_hdr.msg_iovlen = 1;
+        }
+        int n = recvmmsg(fd, msgs, DGRAM_VLEN, MSG_DONTWAIT, NULL);
+        if (n < 0) {
+            if (errno == EINTR) { /* as Python's recvfrom: run the signal handlers, then again */
+                if (PyErr_CheckSignals() < 0)
+                    goto fail;
+                continue;
+            }
+            if (errno == EAGAIN || errno == EWOULDBLOCK || errno == ECONNREFUSED)
+                break;
+            PyErr_SetFromErrno(PyExc_OSError);
+            goto fail;
+        }
+        for (int i = 0; i < n; i++) {
+            char host[INET_ADDRSTRLEN];
+            if (addrs[i].sin_family != AF_INET || !inet_ntop(AF_INET, &addrs[i].sin_addr, host, sizeof host)) {
+                PyErr_SetString(PyExc_OSError, "recv_datagrams: not an AF_INET datagram");
+                goto fail;
+            }
+            PyObject *item = Py_BuildValue("(y#(si))", (const char *)iov[i].iov_base, (Py_ssize_t)msgs[i].msg_len,
+                                           host, (int)ntohs(addrs[i].sin_port));
+            if (!item || PyList_Append(out, item) < 0) {
+                Py_XDECREF(item);
+                goto fail;
+            }
+            Py_DECREF(item);
+        }
+        if (n < DGRAM_VLEN)
+            break;
+    }
+    return out;
+fail:
+    Py_DECREF(out);
+    return NULL;
+}
+
 /* ------------------------------------------------------------------ module */
 
 static PyMethodDef module_methods[] = {
@@ -835,6 +907,8 @@ static PyMethodDef module_methods[] = {
      "pose_pack(wire, seq, sysid, compid, t, x, y, psi, v, w, frame_id, child_frame_id, estimator_type, quality)"},
     {"pose_unpack", (PyCFunction)(void (*)(void))py_pose_unpack, METH_FASTCALL,
      "pose_unpack(wire, buf, frame_id, child_frame_id, make) -> ((seq, sysid, compid), pose) | None | False"},
+    {"recv_datagrams", py_recv_datagrams, METH_O,
+     "recv_datagrams(fd) -> [(data, (host, port))]: the datagrams queued on an AF_INET UDP socket, not waiting"},
     {"crc8", py_crc8, METH_VARARGS, "crc8(frame_id, data): CRC-8/SAE-J1850 over the id (2 bytes LE) and data[:7]"},
     {NULL, NULL, 0, NULL}
 };

@@ -363,6 +363,55 @@ def test_the_pose_link_uses_the_compiled_path_end_to_end(wire):
                                                                                0.25, 0.125)
 
 
+def test_the_compiled_datagram_read_is_the_pythons(native):
+    """recv_datagrams (one recvmmsg) and its Python twin (recvfrom until EAGAIN) return the
+    same datagrams and senders, in order: none, one, more than one recvmmsg batch, empty and
+    64 KiB ones, from two senders; and the pose receiver reads its poses either way."""
+    import socket
+
+    from hil.mavlink.pose_link import PoseReceiver, PoseSender
+    from hil.mavlink.transport import datagram_reader, recv_datagrams
+
+    rx = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+    tx = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+    for s in rx:
+        s.bind(("127.0.0.1", 0))
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+    for s in tx:
+        s.bind(("127.0.0.1", 0))
+    fast, slow = datagram_reader(rx[0], native=True), datagram_reader(rx[1], native=False)
+    assert fast() == slow() == []
+    for n in (1, 3, 4, 5, 11):
+        sent = [(bytes([(k * 7 + n) % 256]) * ((k * 997) % 1500), tx[k % 2].getsockname()) for k in range(n)]
+        sent[n // 2] = (b"", sent[n // 2][1])
+        if n == 11:
+            sent[-1] = (os.urandom(65507), sent[-1][1])  # the largest IPv4 UDP payload
+        for data, src in sent:
+            for r in rx:
+                tx[0 if src == tx[0].getsockname() else 1].sendto(data, r.getsockname())
+        got = fast()
+        assert got == slow() == sent
+        assert fast() == slow() == []
+    assert native.recv_datagrams(rx[0].fileno()) == recv_datagrams(rx[1]) == []
+    for s in rx + tx:
+        s.close()
+    with pytest.raises(OSError):
+        native.recv_datagrams(rx[0].fileno())  # a closed descriptor: the OSError recvfrom raises
+    for mode in ("on", "off"):
+        mp = pytest.MonkeyPatch()
+        mp.setenv("DDMR_HIL_NATIVE", mode)
+        try:
+            with PoseReceiver("udpin:127.0.0.1:0") as prx, \
+                    PoseSender(f"udpout:127.0.0.1:{prx.local_address[1]}") as ptx:
+                for k in range(6):
+                    ptx.send(k * 0.01, 1.0 + k, -2.0, 0.5, 0.25, 0.125)
+                got = [prx.recv(timeout=5.0, at_time=k * 0.01) for k in range(2, 6)]
+                assert [p.x for p in got] == [3.0, 4.0, 5.0, 6.0] and prx.lost == 0
+                assert prx.endpoint._conn.clients == {("127.0.0.1", ptx.endpoint.local_address[1])}
+        finally:
+            mp.undo()
+
+
 # ---- a whole run, each way ----------------------------------------------------------------
 
 def test_a_lockstep_run_is_bit_identical_native_and_python(native, tmp_path, monkeypatch):

@@ -18,6 +18,7 @@ import ipaddress
 import math
 import os
 import select
+import socket
 import threading
 import time
 from collections import Counter
@@ -141,7 +142,7 @@ class MavlinkEndpoint:
         self._hooks: list[Callable[[MessageEvent], None]] = []
         self._lock = threading.RLock()
         self._closed = False
-        self._poller: Any = None
+        self._recv_datagrams: Callable[[], list[tuple[bytes, Any]]] | None = None  # see _read_datagrams
         self._conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
         if self.scheme == "udpout" and _is_loopback(self.host):
             # pymavlink leaves a udpout socket unbound, so its first send binds it to
@@ -226,22 +227,21 @@ class MavlinkEndpoint:
             self.messages_sent[name] += 1
 
     def _read_datagrams(self) -> list[bytes]:
-        """Every datagram queued on a UDP endpoint now, not decoded: a poll says whether one
-        is there, so an empty socket costs no EAGAIN exception (pymavlink's recv raises and
-        catches one per empty read). The sender bookkeeping is mavudp.recv's."""
-        out: list[bytes] = []
+        """Every datagram queued on a UDP endpoint now, not decoded, in one compiled recvmmsg
+        call (hil/wire_native.c's recv_datagrams, as DDMR_HIL_NATIVE selects) or its Python
+        twin recv_datagrams: no poll first, and no EAGAIN exception per empty read (pymavlink's
+        recv raises and catches one). The sender bookkeeping is mavudp.recv's."""
         with self._lock:
             self._check_open()
             conn = self._conn
-            if self._poller is None:
-                self._poller = select.poll()
-                self._poller.register(conn.port.fileno(), select.POLLIN)
-            poll, recvfrom = self._poller.poll, conn.port.recvfrom
-            while poll(0):
-                try:
-                    data, addr = recvfrom(mavutil.UDP_MAX_PACKET_LEN)
-                except (BlockingIOError, InterruptedError, ConnectionRefusedError):
-                    break
+            recv = self._recv_datagrams
+            if recv is None:
+                recv = self._recv_datagrams = datagram_reader(conn.port)
+            got = recv()
+            if not got:
+                return []
+            out: list[bytes] = []
+            for data, addr in got:
                 if conn.udp_server:
                     conn.clients.add(addr)
                     conn.clients_last_alive[addr] = time.time()
@@ -347,3 +347,40 @@ def check_finite(name: str, value: float) -> float:
     if not math.isfinite(f):
         raise ValueError(f"{name} must be finite, got {value!r}")
     return f
+
+
+
+def recv_datagrams(sock, poll: Callable[[int], list] | None = None) -> list[tuple[bytes, Any]]:
+    """Every datagram queued on a UDP socket, as [(data, address)], without waiting: the
+    Python twin of hil/wire_native.c's recv_datagrams (the same list). A poll says whether
+    one is there (poll: a select.poll's, the socket registered for POLLIN), so an empty
+    socket costs no EAGAIN exception (slower than the poll, cold as a step finds it)."""
+    if poll is None:
+        poller = select.poll()
+        poller.register(sock.fileno(), select.POLLIN)
+        poll = poller.poll
+    out = []
+    recvfrom = sock.recvfrom
+    while poll(0):
+        try:
+            out.append(recvfrom(mavutil.UDP_MAX_PACKET_LEN))
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            break
+    return out
+
+
+def datagram_reader(sock, native: bool | None = None) -> Callable[[], list[tuple[bytes, Any]]]:
+    """recv_datagrams of sock, compiled when DDMR_HIL_NATIVE selects it (native=True: compiled
+    if needed, False: Python) and the socket is IPv4 (the compiled one reads AF_INET only)."""
+    from hil import wire_native
+
+    mod = None
+    if native is not False and sock.family == socket.AF_INET:
+        mod = wire_native.required() if native else wire_native.module()
+    if mod is None or not hasattr(mod, "recv_datagrams"):
+        poller = select.poll()
+        poller.register(sock.fileno(), select.POLLIN)
+        poll = poller.poll
+        return lambda: recv_datagrams(sock, poll)
+    fd, recv = sock.fileno(), mod.recv_datagrams
+    return lambda: recv(fd)
