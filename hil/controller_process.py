@@ -123,7 +123,11 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
     bus = open_bus(bus_spec, node_name="controller")  # the name other nodes see (the pid is the kernel's)
     drops = DropWatch(bus, "controller")  # frames a SocketCAN receive queue dropped: logged as events
 
+    counts_drops = getattr(bus, "refresh_dropped", None) is not None  # else DropWatch.check is always None
+
     def check_drops() -> None:
+        if not counts_drops:
+            return
         drop = drops.check(t_now)
         if drop is not None:
             telemetry.emit(EVENTS, t_now, drop[0])
@@ -160,10 +164,12 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
         backlog: collections.deque = collections.deque()
         last_heartbeat_wall = -HEARTBEAT_PERIOD
 
+        pose_faults = any(f.link == "pose" for f in scenario.faults.links)  # else no step asks link_down
+
         def pose_for(t: float) -> Pose | None:
             nonlocal t_now
             t_now = t  # the step's sim time, for the records this step makes
-            if scenario.faults.link_down("pose", t):  # the sim side sends none (fault injection)
+            if pose_faults and scenario.faults.link_down("pose", t):  # the sim side sends none (fault injection)
                 return _pose_for(pose_rx, t, 0.0)
             return _pose_for(pose_rx, t, wait_for_pose)
 
@@ -274,12 +280,12 @@ def _queued_frames(bus, codec: FrameCodec) -> list:
 
 
 def _pose_for(rx, t: float, wait: float) -> Pose | None:
-    """The pose stamped t: normally already queued, since it is sent before the Sync."""
+    """The pose stamped t: normally already queued, since it is sent before the Sync. The
+    receiver's PoseSample as it is: it has Pose's fields (t, x, y, psi, v, w), all the node reads."""
     try:
-        p = rx.recv(wait, at_time=t)
+        return rx.recv(wait, at_time=t)
     except TimeoutError:
         return None
-    return Pose(p.t, p.x, p.y, p.psi, p.v, p.w)
 
 
 def _scalars(fields: dict[str, Any]) -> dict[str, Any]:
