@@ -205,6 +205,20 @@ def test_filters_select_frames(chan_dir):
         assert rx.recv(0.1) is None
 
 
+def test_the_frames_of_one_record_come_out_in_order_and_filtered(chan_dir):
+    # recv hands out the rest of a multi-frame record (send_many) from the node's queue without
+    # BusABC.recv's layers, but only while no filter is set: a filter still drops what it must
+    path = str(chan_dir / "c")
+    with UnixSocketBus(path) as tx, UnixSocketBus(path) as rx, \
+            UnixSocketBus(path, can_filters=[{"can_id": 0x120, "can_mask": 0x7FF}]) as picky:
+        frames = [msg(0x120, bytes([k])) for k in range(3)] + [msg(0x080, b"\x09"), msg(0x120, b"\x07")]
+        tx.send_many(frames)
+        got = [(m.arbitration_id, bytes(m.data)) for m in iter(lambda: rx.recv(0.5), None)]
+        assert got == [(m.arbitration_id, bytes(m.data)) for m in frames]
+        got = [(m.arbitration_id, bytes(m.data)) for m in iter(lambda: picky.recv(0.5), None)]
+        assert got == [(0x120, b"\x00"), (0x120, b"\x01"), (0x120, b"\x02"), (0x120, b"\x07")]
+
+
 @pytest.mark.parametrize("frame", [
     dict(arbitration_id=0x1ABCDEF0, is_extended_id=True, is_fd=True, bitrate_switch=True,
          error_state_indicator=True, data=bytes(range(64))),

@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import collections
 import fcntl
+import logging
 import os
 import select
 import socket
@@ -108,6 +109,7 @@ _RCVTIMEO_MIN_S = 0.1  # shorter receive timeouts wait in select (SO_RCVTIMEO ro
 LEAVE_TIMEOUT_S = 2.0  # how long shutdown() waits for the broker to take what this node sent
 _NOSIGNAL = socket.MSG_NOSIGNAL
 _ZERO64 = bytes(64)
+_CAN_LOG = logging.getLogger("can.bus")  # python-can's BusABC logs received frames here
 
 # Message.__init__ bypass for the receive path, only while Message has exactly the slots we set.
 _new_message = object.__new__
@@ -609,6 +611,17 @@ class UnixSocketBus(can.BusABC):
             usec = max(1 if sec == 0 else 0, int((timeout - sec) * 1e6))
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("ll", sec, usec))
         self._rcvtimeo = timeout
+
+    def recv(self, timeout: Optional[float] = None) -> Optional[Message]:
+        """BusABC.recv; a frame the last record brought (the sim side sends a step's frames as one)
+        is handed out here, without BusABC.recv's timing and filtering layers when no filter is set."""
+        queue = self._rx_queue
+        if queue and self._filters is None:
+            msg = queue.popleft()
+            if _CAN_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):  # as BusABC.recv logs each frame
+                _CAN_LOG.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+            return msg
+        return super().recv(timeout)
 
     def _recv_internal(self, timeout: Optional[float]) -> tuple[Optional[Message], bool]:
         if self.send_only:
