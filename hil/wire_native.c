@@ -900,6 +900,119 @@ fail:
     return NULL;
 }
 
+/* ------------------------------------------------------------------ socket bus records */
+
+/* can_frames(record, cls, channel, own_id, peers): the frames of one ddmr_socket broker record
+ * (k fixed-size FRAME structs, hil/canbus/broker.py: "<dHBBI64s", 80 bytes) as cls instances
+ * (hil/canbus/unix_socket.py's Frame, a can.Message), with the same slots set to the same
+ * values as UnixSocketBus._decode, its Python twin: what Message.__init__(check=False) sets,
+ * and sender = peers.get(origin). The caller checks len(record) % 80 == 0. */
+#define REC_FRAME 80
+enum { RF_EXTENDED = 0x01, RF_REMOTE = 0x02, RF_ERROR = 0x04, RF_FD = 0x08, RF_BRS = 0x10, RF_ESI = 0x20 };
+static PyObject *s_sender, *s_timestamp, *s_arbitration_id, *s_is_extended_id, *s_is_remote_frame,
+    *s_is_error_frame, *s_channel, *s_dlc, *s_data, *s_is_fd, *s_is_rx, *s_bitrate_switch,
+    *s_error_state_indicator;
+
+static int intern_frame_names(void)
+{
+#define INTERN(v) if (!(s_##v = PyUnicode_InternFromString(#v))) return -1
+    INTERN(sender); INTERN(timestamp); INTERN(arbitration_id); INTERN(is_extended_id);
+    INTERN(is_remote_frame); INTERN(is_error_frame); INTERN(channel); INTERN(dlc); INTERN(data);
+    INTERN(is_fd); INTERN(is_rx); INTERN(bitrate_switch); INTERN(error_state_indicator);
+#undef INTERN
+    return 0;
+}
+
+static int set_steal(PyObject *obj, PyObject *name, PyObject *value)
+{
+    if (!value)
+        return -1;
+    int rc = PyObject_SetAttr(obj, name, value);
+    Py_DECREF(value);
+    return rc;
+}
+
+static PyObject *one_frame(PyTypeObject *cls, const uint8_t *f, PyObject *channel, long own_id, PyObject *peers)
+{
+    double ts;
+    uint64_t ts_bits = get_le(f, 8); /* the struct's "<", whatever the host's byte order */
+    memcpy(&ts, &ts_bits, 8);
+    unsigned origin = (unsigned)get_le(f + 8, 2), arb = (unsigned)get_le(f + 12, 4);
+    uint8_t flags = f[10], length = f[11];
+    PyObject *obj = cls->tp_alloc(cls, 0);
+    if (!obj)
+        return NULL;
+    PyObject *key = PyLong_FromLong(origin);
+    if (!key)
+        goto fail;
+    PyObject *sender = PyDict_GetItemWithError(peers, key); /* borrowed */
+    Py_DECREF(key);
+    if (!sender) {
+        if (PyErr_Occurred())
+            goto fail;
+        sender = Py_None;
+    }
+    int remote = flags & RF_REMOTE;
+    Py_ssize_t n = length < 64 ? length : 64;
+    if (PyObject_SetAttr(obj, s_sender, sender) < 0
+        || set_steal(obj, s_timestamp, PyFloat_FromDouble(ts)) < 0
+        || set_steal(obj, s_arbitration_id, PyLong_FromUnsignedLong(arb)) < 0
+        || PyObject_SetAttr(obj, s_is_extended_id, (flags & RF_EXTENDED) ? Py_True : Py_False) < 0
+        || PyObject_SetAttr(obj, s_is_remote_frame, remote ? Py_True : Py_False) < 0
+        || PyObject_SetAttr(obj, s_is_error_frame, (flags & RF_ERROR) ? Py_True : Py_False) < 0
+        || PyObject_SetAttr(obj, s_channel, channel) < 0
+        || set_steal(obj, s_dlc, PyLong_FromLong(length)) < 0
+        || set_steal(obj, s_data, PyByteArray_FromStringAndSize(remote ? "" : (const char *)f + 16, remote ? 0 : n)) < 0
+        || PyObject_SetAttr(obj, s_is_fd, (flags & RF_FD) ? Py_True : Py_False) < 0
+        || PyObject_SetAttr(obj, s_is_rx, (long)origin != own_id ? Py_True : Py_False) < 0
+        || PyObject_SetAttr(obj, s_bitrate_switch, (flags & RF_BRS) ? Py_True : Py_False) < 0
+        || PyObject_SetAttr(obj, s_error_state_indicator, (flags & RF_ESI) ? Py_True : Py_False) < 0)
+        goto fail;
+    return obj;
+fail:
+    Py_DECREF(obj);
+    return NULL;
+}
+
+static PyObject *py_can_frames(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "can_frames(record, cls, channel, own_id, peers)");
+        return NULL;
+    }
+    Py_buffer buf;
+    if (!PyType_Check(args[1]) || !PyDict_Check(args[4])) {
+        PyErr_SetString(PyExc_TypeError, "can_frames: cls must be a type and peers a dict");
+        return NULL;
+    }
+    long own_id = PyLong_AsLong(args[3]);
+    if (own_id == -1 && PyErr_Occurred())
+        return NULL;
+    if (PyObject_GetBuffer(args[0], &buf, PyBUF_SIMPLE) < 0)
+        return NULL;
+    PyObject *out = NULL;
+    if (buf.len % REC_FRAME) {
+        PyErr_Format(PyExc_ValueError, "can_frames: a %zd-byte record is not whole %d-byte frames", buf.len, REC_FRAME);
+        goto done;
+    }
+    Py_ssize_t k = buf.len / REC_FRAME;
+    out = PyList_New(k);
+    if (!out)
+        goto done;
+    for (Py_ssize_t i = 0; i < k; i++) {
+        PyObject *fr = one_frame((PyTypeObject *)args[1], (const uint8_t *)buf.buf + i * REC_FRAME, args[2], own_id,
+                                 args[4]);
+        if (!fr) {
+            Py_CLEAR(out);
+            goto done;
+        }
+        PyList_SET_ITEM(out, i, fr);
+    }
+done:
+    PyBuffer_Release(&buf);
+    return out;
+}
+
 /* ------------------------------------------------------------------ module */
 
 static PyMethodDef module_methods[] = {
@@ -907,6 +1020,8 @@ static PyMethodDef module_methods[] = {
      "pose_pack(wire, seq, sysid, compid, t, x, y, psi, v, w, frame_id, child_frame_id, estimator_type, quality)"},
     {"pose_unpack", (PyCFunction)(void (*)(void))py_pose_unpack, METH_FASTCALL,
      "pose_unpack(wire, buf, frame_id, child_frame_id, make) -> ((seq, sysid, compid), pose) | None | False"},
+    {"can_frames", (PyCFunction)(void (*)(void))py_can_frames, METH_FASTCALL,
+     "can_frames(record, cls, channel, own_id, peers) -> [cls]: the frames of one ddmr_socket broker record"},
     {"recv_datagrams", py_recv_datagrams, METH_O,
      "recv_datagrams(fd) -> [(data, (host, port))]: the datagrams queued on an AF_INET UDP socket, not waiting"},
     {"crc8", py_crc8, METH_VARARGS, "crc8(frame_id, data): CRC-8/SAE-J1850 over the id (2 bytes LE) and data[:7]"},
@@ -921,6 +1036,8 @@ static struct PyModuleDef module_def = {
 PyMODINIT_FUNC PyInit__wire_native(void)
 {
     crc8_init();
+    if (intern_frame_names() < 0)
+        return NULL;
     if (PyType_Ready(&FrameLayoutType) < 0 || PyType_Ready(&MessageWireType) < 0)
         return NULL;
     PyObject *structmod = PyImport_ImportModule("struct");

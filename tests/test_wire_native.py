@@ -412,6 +412,59 @@ def test_the_compiled_datagram_read_is_the_pythons(native):
             mp.undo()
 
 
+_FRAME_SLOTS = ("sender", "timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame",
+                "channel", "dlc", "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.floats(allow_nan=True, allow_infinity=True), st.integers(0, 0xFFFF), st.integers(0, 0xFF),
+                          st.integers(0, 0xFF), st.integers(0, 0xFFFFFFFF), st.binary(min_size=64, max_size=64)),
+                min_size=1, max_size=8),
+       st.integers(1, 5))
+def test_the_compiled_bus_record_decode_is_the_pythons(native, frames, own_id):
+    """A socket bus record's frames built by hil/wire_native.c's can_frames are the ones
+    UnixSocketBus._decode builds: every slot, type and value (NaN bits, each flag bit, lengths
+    beyond 64, remote frames, a known and an unknown sender)."""
+    from hil.canbus import unix_socket as us
+
+    record = b"".join(us.FRAME.pack(*f) for f in frames)
+    bus = object.__new__(us.UnixSocketBus)  # the state _decode reads, without a broker
+    bus.channel, bus._node_id = "/tmp/ddmr/can0", own_id
+    bus.peers = {2: us.NodeInfo(2, 1234, "sim"), own_id: us.NodeInfo(own_id, 99, "me")}
+    got = native.can_frames(record, us.Frame, bus.channel, own_id, bus.peers)
+    want = [bus._decode(record, off) for off in range(0, len(record), us.FRAME_SIZE)]
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        assert type(g) is type(w) is us.Frame
+        for name in _FRAME_SLOTS:
+            a, b = getattr(g, name), getattr(w, name)
+            assert type(a) is type(b) and (a == b or (a != a and b != b)), name
+            if isinstance(a, float):
+                assert a.hex() == b.hex() or a != a
+        assert g.equals(w, timestamp_delta=None)  # python-can's own comparison (timestamps compared above)
+    with pytest.raises(ValueError, match=f"a {len(record) + 1}-byte record is not whole 80-byte frames"):
+        native.can_frames(record + b"x", us.Frame, bus.channel, own_id, bus.peers)
+
+
+def test_the_socket_bus_decodes_in_c_as_ddmr_hil_native_selects(native, monkeypatch, tmp_path):
+    from hil.canbus.unix_socket import UnixSocketBus
+
+    monkeypatch.setenv("DDMR_CANBUS_DIR", str(tmp_path))
+    os.chmod(tmp_path, 0o700)
+    got = {}
+    for mode in ("on", "off"):
+        monkeypatch.setenv("DDMR_HIL_NATIVE", mode)
+        with UnixSocketBus("n", node_name="a") as a, UnixSocketBus("n", node_name="b") as b:
+            assert (b._can_frames is not None) == (mode == "on")
+            frames = [can.Message(arbitration_id=0x120 + k, data=bytes([k] * k), is_extended_id=False)
+                      for k in range(4)]
+            a.send_many(frames)
+            a.send(can.Message(arbitration_id=0x1ABCDE, data=b"\x01", is_extended_id=True))
+            got[mode] = [(m.arbitration_id, bytes(m.data), m.is_extended_id, m.dlc, m.is_rx, m.sender.name)
+                         for m in iter(lambda: b.recv(0.5), None)]
+    assert got["on"] == got["off"] and len(got["on"]) == 5 and got["on"][0][-1] == "a"
+
+
 # ---- a whole run, each way ----------------------------------------------------------------
 
 def test_a_lockstep_run_is_bit_identical_native_and_python(native, tmp_path, monkeypatch):

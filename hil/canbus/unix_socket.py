@@ -119,6 +119,18 @@ _FAST_MESSAGE = set(getattr(Message, "__slots__", ())) - {"__weakref__"} == {
 }
 
 
+def _native_can_frames():
+    """hil/wire_native.c's can_frames (a broker record's frames built in C, the slots _decode
+    sets, the same values) when DDMR_HIL_NATIVE selects the compiled codecs and Message has
+    the slots it sets (_FAST_MESSAGE); else None: _decode, its Python twin."""
+    if not _FAST_MESSAGE:
+        return None
+    from hil import wire_native
+
+    mod = wire_native.module()
+    return getattr(mod, "can_frames", None) if mod is not None else None
+
+
 class ChannelPathError(UserError, can.CanInitializationError):
     """The channel path or its directory cannot be used (missing, unsafe, too long, not a socket)."""
 
@@ -388,6 +400,7 @@ class UnixSocketBus(can.BusABC):
             raise
         self._poll = select.poll()
         self._poll.register(self._sock.fileno(), select.POLLIN)
+        self._can_frames = _native_can_frames()  # a record's frames decoded in C, or None: _decode
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
 
     def _handshake(self, timeout: float) -> tuple[int, int]:
@@ -597,6 +610,8 @@ class UnixSocketBus(can.BusABC):
             return []
         if n % FRAME_SIZE:
             self._broker_lost(f"the broker sent a {n}-byte record, not whole frames")
+        if self._can_frames is not None:
+            return self._can_frames(record, Frame, self.channel, self._node_id, self.peers)
         return [self._decode(record, off) for off in range(0, n, FRAME_SIZE)]
 
     def _set_rcvtimeo(self, timeout: Optional[float]) -> None:
@@ -657,7 +672,7 @@ class UnixSocketBus(can.BusABC):
                     self._broker_lost(f"receive failed: {e.strerror}")
                 if not record:
                     self._broker_lost("the broker closed the connection")
-                if len(record) == FRAME_SIZE:
+                if len(record) == FRAME_SIZE and self._can_frames is None:
                     return self._decode(record), False
                 msgs = self._decode_record(record)
                 if msgs:
