@@ -348,13 +348,27 @@ class PoseReceiver:
 
     def _pump_struct(self) -> None:
         ep = self._ep
-        for data in ep._read_datagrams():
-            if self._wire is not ODOMETRY_WIRE:  # compiled: the pose decoded in C
-                got = self._pose_unpack(self._wire, data, _FRAME_LOCAL_NED, _FRAME_BODY_FRD, PoseSample)
+        datagrams = ep._read_datagrams()
+        if not datagrams:
+            return
+        pose_unpack = self._pose_unpack
+        for data in datagrams:
+            if pose_unpack is not None:  # compiled: the pose decoded in C
+                got = pose_unpack(self._wire, data, _FRAME_LOCAL_NED, _FRAME_BODY_FRD, PoseSample)
                 if got:
                     (seq, sysid, compid), pose = got
                     ep.messages_received["ODOMETRY"] += 1
-                    self._take(None, (sysid, compid), seq, None, data, pose)
+                    src = (sysid, compid)
+                    if self._from_sysid is None and src in self._last_seq:  # _take's common case, inline
+                        gap = (seq - self._last_seq[src] - 1) % 256
+                        if gap < 128:
+                            self.lost += gap
+                        self._last_seq[src] = seq
+                        self.poses_received += 1
+                        self._last_message, self._last_raw = None, data
+                        self._queue.append(pose)
+                    else:
+                        self._take(None, src, seq, None, data, pose)
                     continue
             got = self._wire.unpack(data)
             if got is None:  # not an unsigned ODOMETRY: pymavlink decodes, counts and says what
