@@ -628,15 +628,26 @@ class UnixSocketBus(can.BusABC):
         self._rcvtimeo = timeout
 
     def recv(self, timeout: Optional[float] = None) -> Optional[Message]:
-        """BusABC.recv; a frame the last record brought (the sim side sends a step's frames as one)
-        is handed out here, without BusABC.recv's timing and filtering layers when no filter is set."""
+        """BusABC.recv (the same frames, waits and errors) without its timing and filter layers
+        while no filter is set: a frame the last record brought (the sim side sends a step's
+        frames as one) is handed out at once, and a wait for a record is one _recv_internal
+        call; BusABC.recv takes over only when that returned nothing (a timeout, a PEER record)."""
+        if self._filters is not None:
+            return super().recv(timeout)
         queue = self._rx_queue
-        if queue and self._filters is None:
+        if queue:
             msg = queue.popleft()
-            if _CAN_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):  # as BusABC.recv logs each frame
-                _CAN_LOG.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
-            return msg
-        return super().recv(timeout)
+        else:
+            start = time.monotonic()
+            msg, _ = self._recv_internal(timeout)
+            if msg is None:
+                if timeout is None:
+                    return super().recv(None)
+                left = timeout - (time.monotonic() - start)
+                return super().recv(left) if left > 0 else None
+        if _CAN_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):  # as BusABC.recv logs each frame
+            _CAN_LOG.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+        return msg
 
     def _recv_internal(self, timeout: Optional[float]) -> tuple[Optional[Message], bool]:
         if self.send_only:
