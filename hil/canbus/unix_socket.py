@@ -683,7 +683,13 @@ class UnixSocketBus(can.BusABC):
                     self._broker_lost(f"receive failed: {e.strerror}")
                 if not record:
                     self._broker_lost("the broker closed the connection")
-                if len(record) == FRAME_SIZE and self._can_frames is None:
+                n = len(record)
+                if self._can_frames is not None and n % FRAME_SIZE == 0 and n:  # _decode_record's, inline
+                    msgs = self._can_frames(record, Frame, self.channel, self._node_id, self.peers)
+                    if n > FRAME_SIZE:
+                        self._rx_queue.extend(msgs[1:])
+                    return msgs[0], False
+                if n == FRAME_SIZE:
                     return self._decode(record), False
                 msgs = self._decode_record(record)
                 if msgs:

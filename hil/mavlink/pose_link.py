@@ -323,10 +323,14 @@ class PoseReceiver:
         """
         timeout = check_finite("timeout", timeout)
         deadline = time.monotonic() + timeout
+        queue = self._queue
         while True:
-            self._pump()
-            while self._queue:
-                p = self._queue.pop(0)
+            if self._fast and not self._ep._hooks:  # _pump's choice, one call fewer
+                self._pump_struct()
+            else:
+                self._pump()
+            while queue:
+                p = queue.pop(0)
                 if at_time is None or p.t >= at_time - 0.5e-6:
                     return p
             remaining = deadline - time.monotonic()

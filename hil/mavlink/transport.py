@@ -14,6 +14,7 @@ from ``local_address``), ``tcp:HOST:PORT`` (client), ``tcpin:HOST:PORT``
 """
 from __future__ import annotations
 
+import functools
 import ipaddress
 import math
 import os
@@ -142,7 +143,7 @@ class MavlinkEndpoint:
         self._hooks: list[Callable[[MessageEvent], None]] = []
         self._lock = threading.RLock()
         self._closed = False
-        self._recv_datagrams: Callable[[], list[tuple[bytes, Any]]] | None = None  # see _read_datagrams
+        self._recv_datagrams: tuple[Callable[[Any], list], Any] | None = None  # (fn, arg): see _read_datagrams
         self._conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
         if self.scheme == "udpout" and _is_loopback(self.host):
             # pymavlink leaves a udpout socket unbound, so its first send binds it to
@@ -236,8 +237,8 @@ class MavlinkEndpoint:
             conn = self._conn
             recv = self._recv_datagrams
             if recv is None:
-                recv = self._recv_datagrams = datagram_reader(conn.port)
-            got = recv()
+                recv = self._recv_datagrams = datagram_reader(conn.port, arg=True)
+            got = recv[0](recv[1])
             if not got:
                 return []
             out: list[bytes] = []
@@ -369,9 +370,10 @@ def recv_datagrams(sock, poll: Callable[[int], list] | None = None) -> list[tupl
     return out
 
 
-def datagram_reader(sock, native: bool | None = None) -> Callable[[], list[tuple[bytes, Any]]]:
+def datagram_reader(sock, native: bool | None = None, *, arg: bool = False):
     """recv_datagrams of sock, compiled when DDMR_HIL_NATIVE selects it (native=True: compiled
-    if needed, False: Python) and the socket is IPv4 (the compiled one reads AF_INET only)."""
+    if needed, False: Python) and the socket is IPv4 (the compiled one reads AF_INET only):
+    a function of no argument, or with arg=True (fn, x) to call as fn(x), one call fewer."""
     from hil import wire_native
 
     mod = None
@@ -380,7 +382,7 @@ def datagram_reader(sock, native: bool | None = None) -> Callable[[], list[tuple
     if mod is None or not hasattr(mod, "recv_datagrams"):
         poller = select.poll()
         poller.register(sock.fileno(), select.POLLIN)
-        poll = poller.poll
-        return lambda: recv_datagrams(sock, poll)
-    fd, recv = sock.fileno(), mod.recv_datagrams
-    return lambda: recv(fd)
+        fn, x = functools.partial(recv_datagrams, poll=poller.poll), sock
+    else:
+        fn, x = mod.recv_datagrams, sock.fileno()
+    return (fn, x) if arg else functools.partial(fn, x)
