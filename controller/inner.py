@@ -133,8 +133,11 @@ class AdaptiveSliding(Controller):
             self._frac = self._frac.rebuilt(new.alpha)
 
     def _project(self, M: Mat2, box) -> Mat2:
-        return tuple(tuple(min(max(M[i][j], box[i][j][0]), box[i][j][1]) for j in range(2))
-                     for i in range(2))  # type: ignore[return-value]
+        # unrolled (no generators: a third of the law's time went to them); the same min/max per entry
+        (m00, m01), (m10, m11) = M
+        ((l00, h00), (l01, h01)), ((l10, h10), (l11, h11)) = box
+        return ((min(max(m00, l00), h00), min(max(m01, l01), h01)),
+                (min(max(m10, l10), h10), min(max(m11, l11), h11)))
 
     def lyapunov(self, s0: float, s1: float) -> float:
         """V of eq. 5.1 at the current state (nu and estimates before this step's update)."""
