@@ -200,16 +200,16 @@ class AdaptiveSliding(Controller):
                 KB_hat = self._project(KB_hat, self._box[1])
             self.K_A_hat, self.K_B_hat = KA_hat, KB_hat
 
+        # item by item, in the order the keyword updates had (no kwargs dicts, no key strings built a step)
         out = self._state
-        out.update(s_v=s0, s_w=s1, tau_L=tau_L, tau_R=tau_R, saturated=float(saturated), fault=0.0,
-                   lyapunov=V)
+        out["s_v"], out["s_w"], out["tau_L"], out["tau_R"] = s0, s1, tau_L, tau_R
+        out["saturated"], out["fault"], out["lyapunov"] = float(saturated), 0.0, V
         if self.super_twisting:
-            out.update(nu_v=self.nu[0], nu_w=self.nu[1])
+            out["nu_v"], out["nu_w"] = self.nu
         if self._frac is not None:
-            out.update(De_v=De0, De_w=De1)
-        for key, M in (("KA_hat", self.K_A_hat), ("KB_hat", self.K_B_hat)):
-            out[key + "_00"], out[key + "_01"] = M[0]
-            out[key + "_10"], out[key + "_11"] = M[1]
+            out["De_v"], out["De_w"] = De0, De1
+        (out["KA_hat_00"], out["KA_hat_01"]), (out["KA_hat_10"], out["KA_hat_11"]) = self.K_A_hat
+        (out["KB_hat_00"], out["KB_hat_01"]), (out["KB_hat_10"], out["KB_hat_11"]) = self.K_B_hat
         return (tau_L, tau_R)
 
 
