@@ -79,9 +79,10 @@ class Controller(ABC):
             dv_ref = inverse_kinematics_rate(psi, v, w, dp, ddp, x_err, s.k_x, s.k_y, s.a0)
         else:
             dv_ref = self._rate.update(v_ref)
-        st = self._state
-        st.update(t=t, x_ref=p0, y_ref=p1, ex=x_err[0], ey=x_err[1], v_ref=v_ref[0], w_ref=v_ref[1],
-                  dv_ref=dv_ref[0], dw_ref=dv_ref[1], e_v=v - v_ref[0], e_w=w - v_ref[1])
+        st = self._state  # item by item, in the order of a keyword update (no kwargs dict a step)
+        st["t"], st["x_ref"], st["y_ref"], st["ex"], st["ey"] = t, p0, p1, x_err[0], x_err[1]
+        st["v_ref"], st["w_ref"], st["dv_ref"], st["dw_ref"] = v_ref[0], v_ref[1], dv_ref[0], dv_ref[1]
+        st["e_v"], st["e_w"] = v - v_ref[0], w - v_ref[1]
         tau = self._inner(v, w, v_ref, dv_ref)
         if tau is None or not (isfinite(tau[0]) and isfinite(tau[1])):
             st.update(tau_L=0.0, tau_R=0.0, saturated=0.0, fault=1.0)
