@@ -377,8 +377,9 @@ _CONTROLLER_PARTS = {  # part of the controller process's step -> [(file suffix,
     "node": [("hil/node.py", "on_frame")],  # less the law, the TorqueCommand encode and the pose wait in it
     "can_codec": [("hil/frames.py", "decode"), ("hil/frames.py", "torque_command")],
     "pose_recv": [("hil/controller_process.py", "_pose_for")],
-    "telemetry": [("hil/controller_process.py", "emit"), ("hil/controller_process.py", "flush"),
-                  ("hil/node.py", "state_record")],
+    "telemetry": [("hil/controller_process.py", "emit"), ("hil/controller_process.py", "emit_state_values"),
+                  ("hil/controller_process.py", "flush"), ("hil/node.py", "state_record"),
+                  ("hil/node.py", "state_values")],
     "bus_send": [("hil/canbus/unix_socket.py", "send")],
 }
 

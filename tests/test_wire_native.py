@@ -489,3 +489,25 @@ def test_a_lockstep_run_is_bit_identical_native_and_python(native, tmp_path, mon
     assert list(a.table("/can/raw")["data"]) == list(b.table("/can/raw")["data"])
     st_a = a.table("/plant/state")
     assert len(st_a["t"]) == 300 and np.abs(st_a["tau_L"]).max() > 0  # torques were commanded
+
+
+def test_a_full_stack_run_is_bit_identical_native_and_python(native, tmp_path, monkeypatch):
+    """The controller as its own process on the socket bus, DDMR_HIL_NATIVE=on and =off: the
+    compiled bus record decode and datagram read (and codecs) against their Python twins,
+    through real processes, give the same states, torques and frames."""
+    from test_hil_stack import assert_tables_equal, circle
+
+    from hil.runner import run_scenario
+    from logs.reader import load_run
+
+    runs = {}
+    for mode in ("on", "off"):
+        monkeypatch.setenv("DDMR_HIL_NATIVE", mode)
+        r = run_scenario(circle(2.0), out_dir=tmp_path / mode)
+        assert r.ok, r.error
+        runs[mode] = load_run(r.mcap_path)
+    a, b = runs["on"], runs["off"]
+    for topic in ("/plant/state", "/controller/state", "/drive/status", "/can/TorqueCommand"):
+        assert_tables_equal(a, b, topic)
+    assert list(a.table("/can/raw")["data"]) == list(b.table("/can/raw")["data"])
+    assert len(a.table("/controller/state")["t"]) == 200
