@@ -6,7 +6,10 @@
 extension module ``hil._wire_native``. It holds no layout of its own: hil/frames.py
 hands it each DBC message's layout (the one its generated codec is written from) and
 hil/mavlink/wire.py pymavlink's struct format of ODOMETRY, at load time, so the DBC and
-the MAVLink dialect stay the one source.
+the MAVLink dialect stay the one source. Two receive helpers of the controller process's
+step sit beside them, each with its Python twin: ``can_frames`` builds a socket bus
+record's frames (twin: ``UnixSocketBus._decode``), ``recv_datagrams`` reads every queued
+UDP datagram in one recvmmsg call (twin: ``hil.mavlink.transport.recv_datagrams``).
 
 ``DDMR_HIL_NATIVE`` selects (read by ddmr_build): ``auto`` (default) the compiled codecs
 if built, else the pure-Python ones; ``on`` compiles them if needed and fails without a
