@@ -19,6 +19,10 @@
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
+#include <errno.h>
+#include <sys/socket.h>
+#include <netinet/in.h>
+#include <arpa/inet.h>
 
 static uint8_t crc8_table[256];
 static PyObject *struct_error; /* struct.error */
@@ -828,6 +832,187 @@ static PyObject *py_pose_unpack(PyObject *mod, PyObject *const *args, Py_ssize_t
     return Py_BuildValue("((iii)N)", ids[0], ids[1], ids[2], pose);
 }
 
+/* ------------------------------------------------------------------ datagrams */
+
+/* recv_datagrams(fd): every datagram queued on a non-blocking read of an AF_INET UDP socket,
+ * as [(data, (host, port))], in arrival order; [] if none. What hil/mavlink/transport.py's
+ * twin returns (poll, recvfrom(65535) while one is queued), in one recvmmsg system call for
+ * up to DGRAM_VLEN datagrams instead of a poll and a recvfrom each. */
+#define DGRAM_VLEN 4
+#define DGRAM_MAX 65535 /* pymavlink's UDP_MAX_PACKET_LEN, what its recvfrom reads */
+static uint8_t *dgram_buf; /* DGRAM_VLEN buffers of DGRAM_MAX, allocated on first use */
+
+static PyObject *py_recv_datagrams(PyObject *mod, PyObject *arg)
+{
+    int fd = (int)PyLong_AsLong(arg);
+    if (fd == -1 && PyErr_Occurred())
+        return NULL;
+    if (!dgram_buf && !(dgram_buf = PyMem_RawMalloc((size_t)DGRAM_VLEN * DGRAM_MAX)))
+        return PyErr_NoMemory();
+    PyObject *out = PyList_New(0);
+    if (!out)
+        return NULL;
+    struct mmsghdr msgs[DGRAM_VLEN];
+    struct iovec iov[DGRAM_VLEN];
+    struct sockaddr_in addrs[DGRAM_VLEN];
+    for (;;) {
+        memset(msgs, 0, sizeof msgs);
+        for (int i = 0; i < DGRAM_VLEN; i++) {
+            iov[i].iov_base = dgram_buf + (size_t)i * DGRAM_MAX;
+            iov[i].iov_len = DGRAM_MAX;
+            msgs[i].msg_hdr.msg_name = &addrs[i];
+            msgs[i].msg_hdr.msg_namelen = sizeof addrs[i];
+            msgs[i].msg_hdr.msg_iov = &iov[i];
+            msgs[i].msg_hdr.msg_iovlen = 1;
+        }
+        int n = recvmmsg(fd, msgs, DGRAM_VLEN, MSG_DONTWAIT, NULL);
+        if (n < 0) {
+            if (errno == EINTR) { /* as Python's recvfrom: run the signal handlers, then again */
+                if (PyErr_CheckSignals() < 0)
+                    goto fail;
+                continue;
+            }
+            if (errno == EAGAIN || errno == EWOULDBLOCK || errno == ECONNREFUSED)
+                break;
+            PyErr_SetFromErrno(PyExc_OSError);
+            goto fail;
+        }
+        for (int i = 0; i < n; i++) {
+            char host[INET_ADDRSTRLEN];
+            if (addrs[i].sin_family != AF_INET || !inet_ntop(AF_INET, &addrs[i].sin_addr, host, sizeof host)) {
+                PyErr_SetString(PyExc_OSError, "recv_datagrams: not an AF_INET datagram");
+                goto fail;
+            }
+            PyObject *item = Py_BuildValue("(y#(si))", (const char *)iov[i].iov_base, (Py_ssize_t)msgs[i].msg_len,
+                                           host, (int)ntohs(addrs[i].sin_port));
+            if (!item || PyList_Append(out, item) < 0) {
+                Py_XDECREF(item);
+                goto fail;
+            }
+            Py_DECREF(item);
+        }
+        if (n < DGRAM_VLEN)
+            break;
+    }
+    return out;
+fail:
+    Py_DECREF(out);
+    return NULL;
+}
+
+/* ------------------------------------------------------------------ socket bus records */
+
+/* can_frames(record, cls, channel, own_id, peers): the frames of one ddmr_socket broker record
+ * (k fixed-size FRAME structs, hil/canbus/broker.py: "<dHBBI64s", 80 bytes) as cls instances
+ * (hil/canbus/unix_socket.py's Frame, a can.Message), with the same slots set to the same
+ * values as UnixSocketBus._decode, its Python twin: what Message.__init__(check=False) sets,
+ * and sender = peers.get(origin). The caller checks len(record) % 80 == 0. */
+#define REC_FRAME 80
+enum { RF_EXTENDED = 0x01, RF_REMOTE = 0x02, RF_ERROR = 0x04, RF_FD = 0x08, RF_BRS = 0x10, RF_ESI = 0x20 };
+static PyObject *s_sender, *s_timestamp, *s_arbitration_id, *s_is_extended_id, *s_is_remote_frame,
+    *s_is_error_frame, *s_channel, *s_dlc, *s_data, *s_is_fd, *s_is_rx, *s_bitrate_switch,
+    *s_error_state_indicator;
+
+static int intern_frame_names(void)
+{
+#define INTERN(v) if (!(s_##v = PyUnicode_InternFromString(#v))) return -1
+    INTERN(sender); INTERN(timestamp); INTERN(arbitration_id); INTERN(is_extended_id);
+    INTERN(is_remote_frame); INTERN(is_error_frame); INTERN(channel); INTERN(dlc); INTERN(data);
+    INTERN(is_fd); INTERN(is_rx); INTERN(bitrate_switch); INTERN(error_state_indicator);
+#undef INTERN
+    return 0;
+}
+
+static int set_steal(PyObject *obj, PyObject *name, PyObject *value)
+{
+    if (!value)
+        return -1;
+    int rc = PyObject_SetAttr(obj, name, value);
+    Py_DECREF(value);
+    return rc;
+}
+
+static PyObject *one_frame(PyTypeObject *cls, const uint8_t *f, PyObject *channel, long own_id, PyObject *peers)
+{
+    double ts;
+    uint64_t ts_bits = get_le(f, 8); /* the struct's "<", whatever the host's byte order */
+    memcpy(&ts, &ts_bits, 8);
+    unsigned origin = (unsigned)get_le(f + 8, 2), arb = (unsigned)get_le(f + 12, 4);
+    uint8_t flags = f[10], length = f[11];
+    PyObject *obj = cls->tp_alloc(cls, 0);
+    if (!obj)
+        return NULL;
+    PyObject *key = PyLong_FromLong(origin);
+    if (!key)
+        goto fail;
+    PyObject *sender = PyDict_GetItemWithError(peers, key); /* borrowed */
+    Py_DECREF(key);
+    if (!sender) {
+        if (PyErr_Occurred())
+            goto fail;
+        sender = Py_None;
+    }
+    int remote = flags & RF_REMOTE;
+    Py_ssize_t n = length < 64 ? length : 64;
+    if (PyObject_SetAttr(obj, s_sender, sender) < 0
+        || set_steal(obj, s_timestamp, PyFloat_FromDouble(ts)) < 0
+        || set_steal(obj, s_arbitration_id, PyLong_FromUnsignedLong(arb)) < 0
+        || PyObject_SetAttr(obj, s_is_extended_id, (flags & RF_EXTENDED) ? Py_True : Py_False) < 0
+        || PyObject_SetAttr(obj, s_is_remote_frame, remote ? Py_True : Py_False) < 0
+        || PyObject_SetAttr(obj, s_is_error_frame, (flags & RF_ERROR) ? Py_True : Py_False) < 0
+        || PyObject_SetAttr(obj, s_channel, channel) < 0
+        || set_steal(obj, s_dlc, PyLong_FromLong(length)) < 0
+        || set_steal(obj, s_data, PyByteArray_FromStringAndSize(remote ? "" : (const char *)f + 16, remote ? 0 : n)) < 0
+        || PyObject_SetAttr(obj, s_is_fd, (flags & RF_FD) ? Py_True : Py_False) < 0
+        || PyObject_SetAttr(obj, s_is_rx, (long)origin != own_id ? Py_True : Py_False) < 0
+        || PyObject_SetAttr(obj, s_bitrate_switch, (flags & RF_BRS) ? Py_True : Py_False) < 0
+        || PyObject_SetAttr(obj, s_error_state_indicator, (flags & RF_ESI) ? Py_True : Py_False) < 0)
+        goto fail;
+    return obj;
+fail:
+    Py_DECREF(obj);
+    return NULL;
+}
+
+static PyObject *py_can_frames(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "can_frames(record, cls, channel, own_id, peers)");
+        return NULL;
+    }
+    Py_buffer buf;
+    if (!PyType_Check(args[1]) || !PyDict_Check(args[4])) {
+        PyErr_SetString(PyExc_TypeError, "can_frames: cls must be a type and peers a dict");
+        return NULL;
+    }
+    long own_id = PyLong_AsLong(args[3]);
+    if (own_id == -1 && PyErr_Occurred())
+        return NULL;
+    if (PyObject_GetBuffer(args[0], &buf, PyBUF_SIMPLE) < 0)
+        return NULL;
+    PyObject *out = NULL;
+    if (buf.len % REC_FRAME) {
+        PyErr_Format(PyExc_ValueError, "can_frames: a %zd-byte record is not whole %d-byte frames", buf.len, REC_FRAME);
+        goto done;
+    }
+    Py_ssize_t k = buf.len / REC_FRAME;
+    out = PyList_New(k);
+    if (!out)
+        goto done;
+    for (Py_ssize_t i = 0; i < k; i++) {
+        PyObject *fr = one_frame((PyTypeObject *)args[1], (const uint8_t *)buf.buf + i * REC_FRAME, args[2], own_id,
+                                 args[4]);
+        if (!fr) {
+            Py_CLEAR(out);
+            goto done;
+        }
+        PyList_SET_ITEM(out, i, fr);
+    }
+done:
+    PyBuffer_Release(&buf);
+    return out;
+}
+
 /* ------------------------------------------------------------------ module */
 
 static PyMethodDef module_methods[] = {
@@ -835,6 +1020,10 @@ static PyMethodDef module_methods[] = {
      "pose_pack(wire, seq, sysid, compid, t, x, y, psi, v, w, frame_id, child_frame_id, estimator_type, quality)"},
     {"pose_unpack", (PyCFunction)(void (*)(void))py_pose_unpack, METH_FASTCALL,
      "pose_unpack(wire, buf, frame_id, child_frame_id, make) -> ((seq, sysid, compid), pose) | None | False"},
+    {"can_frames", (PyCFunction)(void (*)(void))py_can_frames, METH_FASTCALL,
+     "can_frames(record, cls, channel, own_id, peers) -> [cls]: the frames of one ddmr_socket broker record"},
+    {"recv_datagrams", py_recv_datagrams, METH_O,
+     "recv_datagrams(fd) -> [(data, (host, port))]: the datagrams queued on an AF_INET UDP socket, not waiting"},
     {"crc8", py_crc8, METH_VARARGS, "crc8(frame_id, data): CRC-8/SAE-J1850 over the id (2 bytes LE) and data[:7]"},
     {NULL, NULL, 0, NULL}
 };
@@ -847,6 +1036,8 @@ static struct PyModuleDef module_def = {
 PyMODINIT_FUNC PyInit__wire_native(void)
 {
     crc8_init();
+    if (intern_frame_names() < 0)
+        return NULL;
     if (PyType_Ready(&FrameLayoutType) < 0 || PyType_Ready(&MessageWireType) < 0)
         return NULL;
     PyObject *structmod = PyImport_ImportModule("struct");

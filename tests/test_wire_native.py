@@ -363,6 +363,108 @@ def test_the_pose_link_uses_the_compiled_path_end_to_end(wire):
                                                                                0.25, 0.125)
 
 
+def test_the_compiled_datagram_read_is_the_pythons(native):
+    """recv_datagrams (one recvmmsg) and its Python twin (recvfrom until EAGAIN) return the
+    same datagrams and senders, in order: none, one, more than one recvmmsg batch, empty and
+    64 KiB ones, from two senders; and the pose receiver reads its poses either way."""
+    import socket
+
+    from hil.mavlink.pose_link import PoseReceiver, PoseSender
+    from hil.mavlink.transport import datagram_reader, recv_datagrams
+
+    rx = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+    tx = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+    for s in rx:
+        s.bind(("127.0.0.1", 0))
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+    for s in tx:
+        s.bind(("127.0.0.1", 0))
+    fast, slow = datagram_reader(rx[0], native=True), datagram_reader(rx[1], native=False)
+    assert fast() == slow() == []
+    for n in (1, 3, 4, 5, 11):
+        sent = [(bytes([(k * 7 + n) % 256]) * ((k * 997) % 1500), tx[k % 2].getsockname()) for k in range(n)]
+        sent[n // 2] = (b"", sent[n // 2][1])
+        if n == 11:
+            sent[-1] = (os.urandom(65507), sent[-1][1])  # the largest IPv4 UDP payload
+        for data, src in sent:
+            for r in rx:
+                tx[0 if src == tx[0].getsockname() else 1].sendto(data, r.getsockname())
+        got = fast()
+        assert got == slow() == sent
+        assert fast() == slow() == []
+    assert native.recv_datagrams(rx[0].fileno()) == recv_datagrams(rx[1]) == []
+    for s in rx + tx:
+        s.close()
+    with pytest.raises(OSError):
+        native.recv_datagrams(rx[0].fileno())  # a closed descriptor: the OSError recvfrom raises
+    for mode in ("on", "off"):
+        mp = pytest.MonkeyPatch()
+        mp.setenv("DDMR_HIL_NATIVE", mode)
+        try:
+            with PoseReceiver("udpin:127.0.0.1:0") as prx, \
+                    PoseSender(f"udpout:127.0.0.1:{prx.local_address[1]}") as ptx:
+                for k in range(6):
+                    ptx.send(k * 0.01, 1.0 + k, -2.0, 0.5, 0.25, 0.125)
+                got = [prx.recv(timeout=5.0, at_time=k * 0.01) for k in range(2, 6)]
+                assert [p.x for p in got] == [3.0, 4.0, 5.0, 6.0] and prx.lost == 0
+                assert prx.endpoint._conn.clients == {("127.0.0.1", ptx.endpoint.local_address[1])}
+        finally:
+            mp.undo()
+
+
+_FRAME_SLOTS = ("sender", "timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame",
+                "channel", "dlc", "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.floats(allow_nan=True, allow_infinity=True), st.integers(0, 0xFFFF), st.integers(0, 0xFF),
+                          st.integers(0, 0xFF), st.integers(0, 0xFFFFFFFF), st.binary(min_size=64, max_size=64)),
+                min_size=1, max_size=8),
+       st.integers(1, 5))
+def test_the_compiled_bus_record_decode_is_the_pythons(native, frames, own_id):
+    """A socket bus record's frames built by hil/wire_native.c's can_frames are the ones
+    UnixSocketBus._decode builds: every slot, type and value (NaN bits, each flag bit, lengths
+    beyond 64, remote frames, a known and an unknown sender)."""
+    from hil.canbus import unix_socket as us
+
+    record = b"".join(us.FRAME.pack(*f) for f in frames)
+    bus = object.__new__(us.UnixSocketBus)  # the state _decode reads, without a broker
+    bus.channel, bus._node_id = "/tmp/ddmr/can0", own_id
+    bus.peers = {2: us.NodeInfo(2, 1234, "sim"), own_id: us.NodeInfo(own_id, 99, "me")}
+    got = native.can_frames(record, us.Frame, bus.channel, own_id, bus.peers)
+    want = [bus._decode(record, off) for off in range(0, len(record), us.FRAME_SIZE)]
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        assert type(g) is type(w) is us.Frame
+        for name in _FRAME_SLOTS:
+            a, b = getattr(g, name), getattr(w, name)
+            assert type(a) is type(b) and (a == b or (a != a and b != b)), name
+            if isinstance(a, float):
+                assert a.hex() == b.hex() or a != a
+        assert g.equals(w, timestamp_delta=None)  # python-can's own comparison (timestamps compared above)
+    with pytest.raises(ValueError, match=f"a {len(record) + 1}-byte record is not whole 80-byte frames"):
+        native.can_frames(record + b"x", us.Frame, bus.channel, own_id, bus.peers)
+
+
+def test_the_socket_bus_decodes_in_c_as_ddmr_hil_native_selects(native, monkeypatch, tmp_path):
+    from hil.canbus.unix_socket import UnixSocketBus
+
+    monkeypatch.setenv("DDMR_CANBUS_DIR", str(tmp_path))
+    os.chmod(tmp_path, 0o700)
+    got = {}
+    for mode in ("on", "off"):
+        monkeypatch.setenv("DDMR_HIL_NATIVE", mode)
+        with UnixSocketBus("n", node_name="a") as a, UnixSocketBus("n", node_name="b") as b:
+            assert (b._can_frames is not None) == (mode == "on")
+            frames = [can.Message(arbitration_id=0x120 + k, data=bytes([k] * k), is_extended_id=False)
+                      for k in range(4)]
+            a.send_many(frames)
+            a.send(can.Message(arbitration_id=0x1ABCDE, data=b"\x01", is_extended_id=True))
+            got[mode] = [(m.arbitration_id, bytes(m.data), m.is_extended_id, m.dlc, m.is_rx, m.sender.name)
+                         for m in iter(lambda: b.recv(0.5), None)]
+    assert got["on"] == got["off"] and len(got["on"]) == 5 and got["on"][0][-1] == "a"
+
+
 # ---- a whole run, each way ----------------------------------------------------------------
 
 def test_a_lockstep_run_is_bit_identical_native_and_python(native, tmp_path, monkeypatch):
@@ -387,3 +489,25 @@ def test_a_lockstep_run_is_bit_identical_native_and_python(native, tmp_path, mon
     assert list(a.table("/can/raw")["data"]) == list(b.table("/can/raw")["data"])
     st_a = a.table("/plant/state")
     assert len(st_a["t"]) == 300 and np.abs(st_a["tau_L"]).max() > 0  # torques were commanded
+
+
+def test_a_full_stack_run_is_bit_identical_native_and_python(native, tmp_path, monkeypatch):
+    """The controller as its own process on the socket bus, DDMR_HIL_NATIVE=on and =off: the
+    compiled bus record decode and datagram read (and codecs) against their Python twins,
+    through real processes, give the same states, torques and frames."""
+    from test_hil_stack import assert_tables_equal, circle
+
+    from hil.runner import run_scenario
+    from logs.reader import load_run
+
+    runs = {}
+    for mode in ("on", "off"):
+        monkeypatch.setenv("DDMR_HIL_NATIVE", mode)
+        r = run_scenario(circle(2.0), out_dir=tmp_path / mode)
+        assert r.ok, r.error
+        runs[mode] = load_run(r.mcap_path)
+    a, b = runs["on"], runs["off"]
+    for topic in ("/plant/state", "/controller/state", "/drive/status", "/can/TorqueCommand"):
+        assert_tables_equal(a, b, topic)
+    assert list(a.table("/can/raw")["data"]) == list(b.table("/can/raw")["data"])
+    assert len(a.table("/controller/state")["t"]) == 200

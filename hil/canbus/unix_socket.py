@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import collections
 import fcntl
+import logging
 import os
 import select
 import socket
@@ -108,6 +109,7 @@ _RCVTIMEO_MIN_S = 0.1  # shorter receive timeouts wait in select (SO_RCVTIMEO ro
 LEAVE_TIMEOUT_S = 2.0  # how long shutdown() waits for the broker to take what this node sent
 _NOSIGNAL = socket.MSG_NOSIGNAL
 _ZERO64 = bytes(64)
+_CAN_LOG = logging.getLogger("can.bus")  # python-can's BusABC logs received frames here
 
 # Message.__init__ bypass for the receive path, only while Message has exactly the slots we set.
 _new_message = object.__new__
@@ -115,6 +117,18 @@ _FAST_MESSAGE = set(getattr(Message, "__slots__", ())) - {"__weakref__"} == {
     "arbitration_id", "bitrate_switch", "channel", "data", "dlc", "error_state_indicator",
     "is_error_frame", "is_extended_id", "is_fd", "is_remote_frame", "is_rx", "timestamp",
 }
+
+
+def _native_can_frames():
+    """hil/wire_native.c's can_frames (a broker record's frames built in C, the slots _decode
+    sets, the same values) when DDMR_HIL_NATIVE selects the compiled codecs and Message has
+    the slots it sets (_FAST_MESSAGE); else None: _decode, its Python twin."""
+    if not _FAST_MESSAGE:
+        return None
+    from hil import wire_native
+
+    mod = wire_native.module()
+    return getattr(mod, "can_frames", None) if mod is not None else None
 
 
 class ChannelPathError(UserError, can.CanInitializationError):
@@ -386,6 +400,7 @@ class UnixSocketBus(can.BusABC):
             raise
         self._poll = select.poll()
         self._poll.register(self._sock.fileno(), select.POLLIN)
+        self._can_frames = _native_can_frames()  # a record's frames decoded in C, or None: _decode
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
 
     def _handshake(self, timeout: float) -> tuple[int, int]:
@@ -595,6 +610,8 @@ class UnixSocketBus(can.BusABC):
             return []
         if n % FRAME_SIZE:
             self._broker_lost(f"the broker sent a {n}-byte record, not whole frames")
+        if self._can_frames is not None:
+            return self._can_frames(record, Frame, self.channel, self._node_id, self.peers)
         return [self._decode(record, off) for off in range(0, n, FRAME_SIZE)]
 
     def _set_rcvtimeo(self, timeout: Optional[float]) -> None:
@@ -609,6 +626,28 @@ class UnixSocketBus(can.BusABC):
             usec = max(1 if sec == 0 else 0, int((timeout - sec) * 1e6))
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("ll", sec, usec))
         self._rcvtimeo = timeout
+
+    def recv(self, timeout: Optional[float] = None) -> Optional[Message]:
+        """BusABC.recv (the same frames, waits and errors) without its timing and filter layers
+        while no filter is set: a frame the last record brought (the sim side sends a step's
+        frames as one) is handed out at once, and a wait for a record is one _recv_internal
+        call; BusABC.recv takes over only when that returned nothing (a timeout, a PEER record)."""
+        if self._filters is not None:
+            return super().recv(timeout)
+        queue = self._rx_queue
+        if queue:
+            msg = queue.popleft()
+        else:
+            start = time.monotonic()
+            msg, _ = self._recv_internal(timeout)
+            if msg is None:
+                if timeout is None:
+                    return super().recv(None)
+                left = timeout - (time.monotonic() - start)
+                return super().recv(left) if left > 0 else None
+        if _CAN_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):  # as BusABC.recv logs each frame
+            _CAN_LOG.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+        return msg
 
     def _recv_internal(self, timeout: Optional[float]) -> tuple[Optional[Message], bool]:
         if self.send_only:
@@ -644,7 +683,13 @@ class UnixSocketBus(can.BusABC):
                     self._broker_lost(f"receive failed: {e.strerror}")
                 if not record:
                     self._broker_lost("the broker closed the connection")
-                if len(record) == FRAME_SIZE:
+                n = len(record)
+                if self._can_frames is not None and n % FRAME_SIZE == 0 and n:  # _decode_record's, inline
+                    msgs = self._can_frames(record, Frame, self.channel, self._node_id, self.peers)
+                    if n > FRAME_SIZE:
+                        self._rx_queue.extend(msgs[1:])
+                    return msgs[0], False
+                if n == FRAME_SIZE:
                     return self._decode(record), False
                 msgs = self._decode_record(record)
                 if msgs:
