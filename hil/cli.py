@@ -349,7 +349,12 @@ FAST_EXIT_COMMANDS = ("run", "controller", "plant", "demo")
 def entry() -> None:
     """The ``ddmr-hil`` command (and ``python -m hil.cli``)."""
     argv = sys.argv[1:]
-    status = main(argv)
+    try:
+        status = main(argv)
+    except SystemExit as e:  # argparse's errors, a handler's sys.exit
+        status = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        if not isinstance(e.code, (int, type(None))):
+            print(e.code, file=sys.stderr)
     if _command_of(argv) in FAST_EXIT_COMMANDS:
         exit_now(status)
     sys.exit(status)

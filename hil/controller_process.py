@@ -311,4 +311,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from hil.cli import exit_now
+
+    # the bus, links and telemetry are closed by now: the interpreter's teardown (~80 ms) would
+    # only keep the runner waiting at the end of every run
+    try:
+        status = main()
+    except SystemExit as e:  # SIGTERM (the runner ending the run) leaves through sys.exit(0)
+        status = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    exit_now(status)

@@ -23,16 +23,11 @@ class ReportAhead:
     def __init__(self) -> None:
         self._proc: subprocess.Popen | None = None
 
-    def start(self, avoid_cpu: int | None) -> None:
-        """Spawn the worker, on the CPUs other than ``avoid_cpu`` (the run's) when there are any."""
-        cpus = None
-        if hasattr(os, "sched_getaffinity"):
-            allowed = os.sched_getaffinity(0)
-            if avoid_cpu is not None:
-                allowed = allowed - {avoid_cpu}
-            if not allowed:
-                return  # one CPU: the worker would only slow the run down
-            cpus = allowed
+    def start(self, cpus: set[int] | None) -> None:
+        """Spawn the worker on ``cpus`` (those a pinned run leaves free; None: where the scheduler
+        puts it). None is started when a pinned run leaves no CPU: it would only slow the run down."""
+        if cpus is not None and not cpus:
+            return
         try:
             self._proc = subprocess.Popen([sys.executable, "-m", "logs.report_worker"], stdin=subprocess.PIPE,
                                           stdout=subprocess.PIPE, start_new_session=True)

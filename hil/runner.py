@@ -140,6 +140,12 @@ class _Pinned:
     def describe(self) -> str:
         return "off" if self.cpu is None else str(self.cpu)
 
+    def others(self) -> set[int] | None:
+        """The CPUs this process could use before the pinning, but the run's one (None: not pinned)."""
+        if self.cpu is None or self._before is None:
+            return None
+        return self._before - {self.cpu}
+
     def restore(self) -> None:
         if self._before is not None:
             try:
@@ -1007,7 +1013,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
             from hil.report_ahead import ReportAhead
 
             ahead = ReportAhead()  # its imports run on another CPU while this run steps
-            ahead.start(pinned.cpu)
+            ahead.start(pinned.others())
         looping = True
         steps = scenario.steps
         bar = _progress(progress, steps, scenario.name)

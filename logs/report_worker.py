@@ -20,7 +20,7 @@ import json
 import os
 import sys
 
-MAX_JOBS = 3  # processes drawing the five figures: beyond three, the forks cost more than they share
+MAX_JOBS = 3  # processes drawing the five figures (three even on two CPUs: the figures differ in cost)
 
 
 def _warm_up() -> None:
@@ -52,7 +52,7 @@ def serve(stdin=sys.stdin, stdout=sys.stdout) -> int:
         if req.get("cpus") and hasattr(os, "sched_setaffinity"):
             # the run is over: the CPUs it kept busy are free for the figures
             os.sched_setaffinity(0, [int(c) for c in req["cpus"]])
-            jobs = min(len(req["cpus"]), MAX_JOBS)
+            jobs = MAX_JOBS if len(req["cpus"]) > 1 else 1
         write_report([str(p) for p in req["runs"]], str(req["out"]), jobs=jobs)
         reply = {"ok": True}
     except LogError as e:

@@ -78,3 +78,34 @@ def test_a_forked_drawer_that_fails_leaves_its_figures_to_the_parent(log, tmp_pa
     monkeypatch.setattr(report, "_plot_error", fails_in_a_child)  # the second figure: a child's share
     write_report([log], tmp_path / "two", jobs=2)
     assert (tmp_path / "two" / "report.html").read_bytes() == (tmp_path / "one" / "report.html").read_bytes()
+
+
+def test_a_pinned_lockstep_run_hands_its_report_to_the_worker_on_another_cpu(tmp_path, monkeypatch):
+    from hil import report_ahead
+    from hil.runner import run_scenario
+    from tests.test_hil_stack import circle
+
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("one CPU: no worker is started")
+    seen = {}
+    real = report_ahead.ReportAhead.write
+
+    def spy(self, runs, out):
+        proc = self._proc
+        seen["alive"] = proc is not None and proc.poll() is None
+        seen["cpus"] = os.sched_getaffinity(proc.pid) if seen["alive"] else None
+        return real(self, runs, out)
+
+    monkeypatch.setattr(report_ahead.ReportAhead, "write", spy)
+    r = run_scenario(circle(1.0), out_dir=tmp_path / "run", report=True, cpu="auto")
+    assert r.ok, r.error
+    assert seen["alive"]  # started ahead, still waiting for the log
+    assert (tmp_path / "run" / "report.html").is_file()
+    cpu = int(load_meta(r.mcap_path)["cpu_affinity"])
+    assert cpu not in seen["cpus"]  # not on the run's CPU
+
+
+def load_meta(path):
+    from logs.reader import load_run
+
+    return load_run(path).metadata["run"]
