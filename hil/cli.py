@@ -290,7 +290,6 @@ def _foxglove_live(spec: str | None):
 
 
 def _run(args) -> int:
-    from hil.runner import run_scenario
     from hil.scenario import load_scenario
 
     if getattr(args, "foxglove", None) is not None:  # a bad address is said before anything starts
@@ -316,11 +315,25 @@ def _run(args) -> int:
     print(f"running {sc.path}: {sc.controller_name} on "
           f"{'the controller called in-process' if in_process else sc.bus}, {sc.duration:g} s at "
           f"{1 / sc.control_period:g} Hz, {sc.mode}", file=sys.stderr)
-    live = _foxglove_live(getattr(args, "foxglove", None))
+    early = None
+    if not in_process:
+        from hil.controller_launch import EarlyController
+
+        # the controller process starts now: its start-up overlaps the runner's imports below
+        try:
+            early = EarlyController(sc, out, gcs)
+        except Exception:  # a bus that does not open, a locked folder: the run below says so, with its log
+            early = None
+    live = None
     try:
+        live = _foxglove_live(getattr(args, "foxglove", None))
+        from hil.runner import run_scenario
+
         res = run_scenario(sc, out_dir=out, in_process=in_process, gcs=gcs, progress=True, report=report,
-                           sinks=[live] if live is not None else [])
+                           sinks=[live] if live is not None else [], early=early)
     finally:
+        if early is not None:
+            early.close()  # what the run did not take over (it failed before): ended
         if live is not None:
             live.close()
     print(f"{res.steps} steps, {res.sim_time:.2f} s of sim time in {res.wall_time:.2f} s "

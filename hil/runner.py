@@ -31,7 +31,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -42,6 +41,7 @@ import orjson
 from ddmr_errors import RunFailedError
 from hil import package_version
 from hil.bus_guard import CONFLICTING_COMMAND, FOREIGN_SENDER, FOREIGN_SYNC, BusGuard
+from hil.controller_launch import TIMING_ENV, EarlyController, mark as _mark, open_sim_bus, resolve_bus, spawn_controller  # noqa: F401
 from hil.canbus.unix_socket import BrokerLostError
 from hil.faults import FrameInjector, link_changes, process_actions
 from hil.frames import SYNC_ID, TORQUE_ID, Decoded, FrameCodec, dbc_sha256
@@ -60,18 +60,6 @@ START_TIMEOUT_S = 60.0  # wall s a controller may take to come up (or, external,
 # step went out (CAN keeps no history for late joiners): step 0 is sent again this often
 # until it is answered, for up to the start timeout.
 FIRST_STEP_RESEND_S = 0.5
-
-
-TIMING_ENV = "DDMR_HIL_TIMING_FILE"  # if set: wall clock of the first and after the last step, appended
-
-
-def _mark(event: str) -> None:
-    """One line "event unix_time" to $DDMR_HIL_TIMING_FILE (the bench's start-up and exit
-    measure of the whole command); nothing when the variable is unset."""
-    path = os.environ.get(TIMING_ENV)
-    if path:
-        with open(path, "a") as f:
-            f.write(f"{event} {time.time():.6f}\n")
 
 
 CPU_ENV = "DDMR_HIL_CPU"  # lockstep CPU pinning: "auto" (default), "off", or a CPU number
@@ -483,11 +471,12 @@ class InProcessTransport:
         pass
 
 
-def resolve_bus(spec: str) -> str:
-    """The default bus gets a fresh channel per run, so parallel runs never meet."""
-    if spec == DEFAULT_BUS:
-        return f"socket:ddmr-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    return spec
+def _drop_watch(bus):
+    """Frames a SocketCAN receive queue dropped; a bus that cannot count them (the lossless
+    socket: bus) has no watch, so no per-step check that can only say None."""
+    from hil.canbus.socketcan_rx import DropWatch
+
+    return DropWatch(bus, "sim") if hasattr(bus, "refresh_dropped") else None
 
 
 class _BusTransport:
@@ -523,16 +512,9 @@ class _BusTransport:
 
     def launch(self) -> None:
         """Open the bus (once)."""
-        from hil.canbus.spec import open_bus
-
         if self.bus is None:
-            from hil.canbus.socketcan_rx import DropWatch
-
-            # the sim role is exclusive on a channel: a second plant is refused here (ChannelBusyError)
-            self.bus = open_bus(self.bus_spec, node_name="sim", claim=True)
-            # frames a SocketCAN receive queue dropped; a bus that cannot count them (the lossless
-            # socket: bus) has no watch, so no per-step check that can only say None
-            self._drops = DropWatch(self.bus, "sim") if hasattr(self.bus, "refresh_dropped") else None
+            self.bus = open_sim_bus(self.bus_spec)
+            self._drops = _drop_watch(self.bus)
 
     def _answer_wait(self) -> tuple[float, float]:
         """(s to wait for the answers to the step just sent, s after which to send it again)."""
@@ -658,16 +640,16 @@ class ProcessTransport(_BusTransport):
         super().launch()
         if self.proc is not None:
             return
-        r, w = os.pipe()
-        # DDMR_HIL_PROFILE_CONTROLLER=FILE runs the controller process under cProfile
-        profile = os.environ.get("DDMR_HIL_PROFILE_CONTROLLER")
-        cmd = [sys.executable, *(["-m", "cProfile", "-o", profile] if profile else []), "-m", "hil.controller_process",
-               "--scenario", str(self.scenario_path), "--bus", self.bus_spec, "--pose", "udpin:127.0.0.1:0",
-               "--gcs", self.gcs or "none", "--arm", "--telemetry-fd", str(w)]
-        self.proc = subprocess.Popen(cmd, pass_fds=(w,), stdin=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        os.close(w)
-        os.set_blocking(r, False)  # _read_line reads what is there, and waits in select only if nothing is
-        self._tele_fd, self._buf = r, b""
+        self.proc, self._tele_fd = spawn_controller(self.scenario_path, self.bus_spec, self.gcs)
+        _mark("controller_spawned")
+        self._buf = b""
+        self._launched = True
+
+    def adopt(self, early: EarlyController) -> None:
+        """Take over a controller process spawned before this runner was imported (ddmr-hil run)."""
+        self.bus, self.proc, self._tele_fd = early.take()
+        self._drops = _drop_watch(self.bus)
+        self._buf = b""
         self._launched = True
 
     def start(self) -> None:
@@ -678,9 +660,11 @@ class ProcessTransport(_BusTransport):
         self._launched = False  # a restart (fault) launches again
         if self.guard is not None:  # set after launch(): the runner's guard exists once the sim side does
             self.guard.controller_started(self.proc.pid)
+        _mark("waiting_for_controller")
         ready = self._read_record(self.start_timeout, waiting_for="start-up")
         if ready["topic"] != READY:
             raise RunError(f"controller process sent {ready['topic']} before {READY}")
+        _mark("controller_ready")
         if self.pose_tx is not None:
             self.pose_tx.close()
         self.pose_tx = PoseSender(ready["msg"]["pose_url"].replace("udpin:", "udpout:"))
@@ -880,7 +864,7 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
                  gcs: str | None = None, record: bool = True, progress: bool = False,
                  report: bool = False, mode: str | None = None, external_pose_url: str | None = None,
                  cpu: str | int | None = None, probe: RunProbe | None = None,
-                 sinks: Sequence[Any] = ()) -> RunResult:
+                 sinks: Sequence[Any] = (), early: EarlyController | None = None) -> RunResult:
     """Run one scenario; writes out_dir/run.mcap (and report.html with report=True).
 
     sinks: live copies of the log (logs.recorder.Recorder's sinks, e.g. hil.foxglove_live.FoxgloveLive).
@@ -893,15 +877,21 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
     probe: a profiler's hook (RunProbe): the parts of a step to time, the loop's start and end.
     out_dir is made, and locked while the run writes it: a second run given the same
     folder meanwhile is refused (OutDirError, exit 2) instead of writing over the first.
+    early: the controller process already spawned for this scenario and out_dir
+    (hil.controller_launch.EarlyController, with the folder's lock): taken over, not spawned again.
     """
-    lock = lock_out_dir(out_dir) if out_dir is not None else None
+    if early is not None and (in_process or external_pose_url is not None or out_dir is None
+                              or Path(out_dir) / "scenario.toml" != early.scenario_path
+                              or (mode or scenario.mode) != early.mode):
+        raise ValueError("run_scenario: early= is a controller process spawned for this run's scenario and out_dir")
+    lock = early.take_lock() if early is not None else lock_out_dir(out_dir) if out_dir is not None else None
     try:
         if probe is not None:
             _install(probe, probe_points(in_process))
         try:
             return _run_scenario(scenario, out_dir=out_dir, in_process=in_process, gcs=gcs, record=record,
                                  progress=progress, report=report, mode=mode, external_pose_url=external_pose_url,
-                                 cpu=cpu, probe=probe, sinks=sinks)
+                                 cpu=cpu, probe=probe, sinks=sinks, early=early)
         finally:
             if probe is not None:
                 probe.unwrap()
@@ -912,7 +902,8 @@ def run_scenario(scenario: Scenario, *, out_dir: str | Path | None = None, in_pr
 
 def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process: bool, gcs: str | None, record: bool,
                   progress: bool, report: bool, mode: str | None, external_pose_url: str | None,
-                  cpu: str | int | None, probe: RunProbe | None, sinks: Sequence[Any] = ()) -> RunResult:
+                  cpu: str | int | None, probe: RunProbe | None, sinks: Sequence[Any] = (),
+                  early: EarlyController | None = None) -> RunResult:
     from logs.recorder import Recorder
     from logs.scene import FoxgloveTopics
 
@@ -921,7 +912,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     recorder = None
     mcap_path = None
     spawned = not in_process and external_pose_url is None  # the controller is a process this run starts
-    bus = resolve_bus(scenario.bus) if external_pose_url is None else scenario.bus
+    bus = (early.bus_spec if early is not None else resolve_bus(scenario.bus) if external_pose_url is None
+           else scenario.bus)
     transport_name = ("in-process" if in_process else f"external controller on {bus}" if external_pose_url
                       else f"process on {bus}")
     if record and out is not None:
@@ -963,7 +955,11 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
             pinned = _Pinned(choose_cpu(cpu))
         # lockstep on one CPU, or in this process: no wait for the held rows to overlap
         deferred.direct = pinned.cpu is not None or in_process
-        if spawned:
+        if spawned and early is not None:  # spawned before this module was imported: its start-up is well on
+            transport = ProcessTransport(scenario, rec, bus=bus, gcs=early.gcs, scenario_path=early.scenario_path,
+                                         rows=rows)
+            transport.adopt(early)
+        elif spawned:
             # the controller process starts while this one loads the FMU
             if out is not None:
                 spath = out / "scenario.toml"
