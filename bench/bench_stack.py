@@ -461,7 +461,9 @@ def _command_runs(failures: list[str]) -> dict[str, dict]:
                 raise RuntimeError(proc.stderr.decode(errors="replace").strip()[-300:])
             ev = dict(line.split() for line in marks.read_text().splitlines())
             out[label] = {"to_first_step": float(ev["first_step"]) - t0, "to_exit": t1 - float(ev["last_step"]),
-                          "total": t1 - t0, "loop": float(ev["last_step"]) - float(ev["first_step"])}
+                          "total": t1 - t0, "loop": float(ev["last_step"]) - float(ev["first_step"]),
+                          **{f"{k}_at": float(ev[k]) - t0 for k in ("controller_spawned", "controller_ready")
+                             if k in ev}}
         except Exception as e:
             failures.append(f"ddmr-hil run ({label}): {e}")
         finally:
@@ -484,6 +486,11 @@ def _command_figures(commands: dict[str, dict]) -> list[dict]:
                                     "stopped, log closed" + (", report written)" if label == "report" else ")")})
         figs.append({"name": f"stack.command.{label}.total_s", "value": c["total"], "unit": "s",
                      "what": what + f"the whole command ({c['loop']:.2f} s of it stepping)"})
+        for k, text in (("controller_spawned", "the controller process spawned"),
+                        ("controller_ready", "the controller process ready (its /ready line read)")):
+            if f"{k}_at" in c:
+                figs.append({"name": f"stack.command.{label}.{k}_s", "value": c[f"{k}_at"], "unit": "s",
+                             "what": what + f"wall time from spawning the command to {text}"})
     return figs
 
 
