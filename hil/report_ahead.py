@@ -12,11 +12,14 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import subprocess
 import sys
 from pathlib import Path
 
 from logs.reader import LogError
+
+REPLY_TIMEOUT_S = 600.0  # a report of an hour at 1 kHz takes ~30 s: ten times that is a wedged worker
 
 
 class ReportAhead:
@@ -49,7 +52,11 @@ class ReportAhead:
                 proc.stdin.write((json.dumps({"runs": [str(p) for p in runs], "out": str(out), "cpus": cpus})
                                   + "\n").encode())
                 proc.stdin.close()
-                reply = json.loads(proc.stdout.readline() or b"null")
+                # a worker wedged for this long is ended and the report written here instead
+                ready, _, _ = select.select([proc.stdout], [], [], REPLY_TIMEOUT_S)
+                reply = json.loads(proc.stdout.readline() or b"null") if ready else None
+                if not ready:
+                    proc.kill()
             except (OSError, ValueError):
                 reply = None
             finally:

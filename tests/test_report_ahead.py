@@ -109,3 +109,17 @@ def load_meta(path):
     from logs.reader import load_run
 
     return load_run(path).metadata["run"]
+
+
+def test_a_wedged_worker_is_ended_and_the_report_written_here(log, tmp_path, monkeypatch):
+    from hil import report_ahead
+
+    monkeypatch.setattr(report_ahead, "REPLY_TIMEOUT_S", 1.0)
+    ahead = ReportAhead()
+    ahead.start(None)
+    proc = ahead._proc
+    os.kill(proc.pid, signal.SIGSTOP)  # alive, but never answers
+    ahead.write([log], tmp_path / "here")
+    assert proc.poll() is not None  # ended
+    write_report([log], tmp_path / "ref")
+    assert (tmp_path / "here" / "metrics.json").read_bytes() == (tmp_path / "ref" / "metrics.json").read_bytes()
