@@ -14,6 +14,7 @@ import importlib
 import importlib.util
 import sys
 from pathlib import Path
+from typing import Callable
 
 from ddmr_errors import EXIT_RUN_FAILED, UserError
 from hil import GCS_DEFAULT, STANDALONE_BUS
@@ -362,15 +363,22 @@ FAST_EXIT_COMMANDS = ("run", "controller", "plant", "demo")
 def entry() -> None:
     """The ``ddmr-hil`` command (and ``python -m hil.cli``)."""
     argv = sys.argv[1:]
-    try:
-        status = main(argv)
-    except SystemExit as e:  # argparse's errors, a handler's sys.exit
-        status = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-        if not isinstance(e.code, (int, type(None))):
-            print(e.code, file=sys.stderr)
+    status = exit_status(lambda: main(argv))
     if _command_of(argv) in FAST_EXIT_COMMANDS:
         exit_now(status)
     sys.exit(status)
+
+
+def exit_status(run: Callable[[], int]) -> int:
+    """``run()``'s exit status, also when it ends by sys.exit (argparse's errors, the SIGTERM handler
+    of the controller process), whose message is printed as the interpreter would."""
+    try:
+        return run()
+    except SystemExit as e:
+        if e.code is None or isinstance(e.code, int):
+            return e.code or 0
+        print(e.code, file=sys.stderr)
+        return 1
 
 
 def exit_now(status: int) -> None:

@@ -311,12 +311,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from hil.cli import exit_now
+    from hil.cli import exit_now, exit_status
 
     # the bus, links and telemetry are closed by now: the interpreter's teardown (~80 ms) would
-    # only keep the runner waiting at the end of every run
-    try:
-        status = main()
-    except SystemExit as e:  # SIGTERM (the runner ending the run) leaves through sys.exit(0)
-        status = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-    exit_now(status)
+    # only keep the runner waiting at the end of every run (SIGTERM ends it through sys.exit(0))
+    exit_now(exit_status(main))

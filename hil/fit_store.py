@@ -64,6 +64,7 @@ class DiskFitStore(fractional.FitStore):
 
     def save(self, key, r, c, err) -> None:
         text, path = self._name(key)
+        tmp = None
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=self.folder, suffix=".tmp")
@@ -71,10 +72,8 @@ class DiskFitStore(fractional.FitStore):
                 np.savez(f, key=np.array(text), r=r, c=c, err=np.array(err))
             os.replace(tmp, path)  # whole or not at all: another process may read it now
         except OSError:
-            try:
-                os.unlink(tmp)
-            except (OSError, UnboundLocalError):
-                pass
+            if tmp is not None:
+                Path(tmp).unlink(missing_ok=True)
 
 
 def install(root: Path | None = None) -> fractional.FitStore:

@@ -41,7 +41,7 @@ import orjson
 from ddmr_errors import RunFailedError
 from hil import package_version
 from hil.bus_guard import CONFLICTING_COMMAND, FOREIGN_SENDER, FOREIGN_SYNC, BusGuard
-from hil.controller_launch import TIMING_ENV, EarlyController, mark as _mark, open_sim_bus, resolve_bus, spawn_controller  # noqa: F401
+from hil.controller_launch import EarlyController, mark as _mark, open_sim_bus, resolve_bus, spawn_controller
 from hil.canbus.unix_socket import BrokerLostError
 from hil.faults import FrameInjector, link_changes, process_actions
 from hil.frames import SYNC_ID, TORQUE_ID, Decoded, FrameCodec, dbc_sha256
@@ -955,22 +955,23 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
             pinned = _Pinned(choose_cpu(cpu))
         # lockstep on one CPU, or in this process: no wait for the held rows to overlap
         deferred.direct = pinned.cpu is not None or in_process
-        if spawned and early is not None:  # spawned before this module was imported: its start-up is well on
-            transport = ProcessTransport(scenario, rec, bus=bus, gcs=early.gcs, scenario_path=early.scenario_path,
-                                         rows=rows)
-            transport.adopt(early)
-        elif spawned:
-            # the controller process starts while this one loads the FMU
-            if out is not None:
+        if spawned:
+            if early is not None:  # spawned before this module was imported: its start-up is well on
+                spath, gcs = early.scenario_path, early.gcs
+            elif out is not None:  # the controller process starts while this one loads the FMU
                 spath = out / "scenario.toml"
             else:  # a file the controller process reads; removed when the run ends
                 fd, name = tempfile.mkstemp(suffix=".toml")
                 os.close(fd)
                 spath = tmp_scenario = Path(name)
-            # the controller waits for each step's pose in lockstep only: it must know the mode run here
-            spath.write_text(scenario.text if mode == scenario.mode else scenario.with_overrides(mode=mode).text)
+            if early is None:
+                # the controller waits for each step's pose in lockstep only: it must know the mode run here
+                spath.write_text(scenario.text if mode == scenario.mode else scenario.with_overrides(mode=mode).text)
             transport = ProcessTransport(scenario, rec, bus=bus, gcs=gcs, scenario_path=spath, rows=rows)
-            transport.launch()
+            if early is not None:
+                transport.adopt(early)
+            else:
+                transport.launch()
         sim = SimSide(scenario, rec, codec=codec, rows=rows)
         if recorder is not None:
             recorder.add_metadata("scenario", {"path": str(scenario.path), "name": scenario.name, "toml": scenario.text})
