@@ -298,16 +298,28 @@ ODOMETRY_KINDS = (float, str, str, str, int, float, float, float, float, float)
 class _FrameLog:
     """Records each CAN frame raw and DBC-decoded, as its receiver got it.
 
-    rows: the row writers' factory (hil.sim.Rows; default: dicts to record)."""
+    rows: the row writers' factory (hil.sim.Rows; default: dicts to record). codec: the
+    FrameCodec behind decode; where its frames are the compiled ones (hil/wire_native.c),
+    the compiled frame_rows logs a call's frames with the same values to the same writers
+    (its twin: _rows_py, which also takes each frame it leaves, e.g. a frame id first seen)."""
 
     def __init__(self, record: Record | None, decode: Callable[[can.Message], Decoded | None],
-                 guard: BusGuard | None = None, rows: Rows | None = None):
+                 guard: BusGuard | None = None, rows: Rows | None = None, codec: FrameCodec | None = None):
         self.record, self.decode, self.guard = record, decode, guard
         self.sent = 0
         self.received = 0
         self._rows = rows or (dict_rows(record) if record is not None else None)
         self._raw: Callable[..., None] | None = None  # made with the first frame (after _Deferred.direct is set)
         self._decoded: dict[str, tuple[tuple[str, ...], Callable[..., None]]] = {}  # frame name -> (signals, writer)
+        self._codec = codec
+        self._native = None
+        if codec is not None and codec.path == "native":
+            from hil import wire_native
+
+            mod = wire_native.module()
+            self._native = getattr(mod, "frame_rows", None)
+        # frame id -> (FrameLayout, decoded writer), or None for an id the DBC lacks: what frame_rows logs itself
+        self._by_id: dict[int, Any] = {}
 
     def _decoded_writer(self, dec: Decoded) -> tuple[tuple[str, ...], Callable[..., None]]:
         names = tuple(dec.signals)
@@ -326,10 +338,25 @@ class _FrameLog:
         if self.record is None:
             return
         label = self.guard.label if direction == "rx" and self.guard is not None else None
-        raw, decoded, decode = self._raw, self._decoded, self.decode
+        raw = self._raw
         if raw is None:
             raw = self._raw = self._rows(CAN_RAW, CAN_RAW_FIELDS, CAN_RAW_KINDS)
         wall = time.time()  # the frames of one call are logged at one wall instant
+        native = self._native
+        if native is None or frames.__class__ is not list:
+            self._rows_py(frames, t, wall, sender, direction, label, raw)
+            return
+        i, n = 0, len(frames)
+        while True:
+            i = native(frames, i, t, wall, sender, direction, label, raw, self._by_id)
+            if i >= n:
+                return
+            self._rows_py(frames[i:i + 1], t, wall, sender, direction, label, raw)
+            i += 1
+
+    def _rows_py(self, frames: list[can.Message], t: float, wall: float, sender: str, direction: str,
+                 label: Callable[[can.Message, str], str] | None, raw: Callable[..., None]) -> None:
+        decoded, decode = self._decoded, self.decode
         for msg in frames:
             node = getattr(msg, "sender", None)  # the bus's word on who sent it, where it knows
             data = msg.data
@@ -346,6 +373,20 @@ class _FrameLog:
                 if entry is None or len(entry[0]) != len(signals):
                     entry = self._decoded_writer(dec)
                 entry[1](t, t, *map(float, signals.values()), int(dec.crc_ok), direction)
+            if self._native is not None and not msg.is_extended_id:
+                self._learn(msg.arbitration_id, dec, decoded.get(dec.name) if dec is not None else None)
+
+    def _learn(self, frame_id: int, dec: Decoded | None, entry) -> None:
+        """What frame_rows may log itself from now on for this frame id: a compiled layout and the
+        writer the twin used for it, or nothing but the raw row for an id the DBC lacks."""
+        c = self._codec.codecs.get(frame_id)
+        if c is None:
+            self._by_id[frame_id] = None
+            return
+        layout = getattr(c, "layout", None)
+        if layout is not None and dec is not None and entry is not None \
+                and tuple(layout.names) == entry[0] == tuple(dec.signals):
+            self._by_id[frame_id] = (layout, entry[1])
 
 
 def _record_pose(write: Callable[..., None], codec, t: float, buf: bytes) -> Pose:
@@ -943,7 +984,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     codec = FrameCodec()
     decode = _Decodes(codec)
     rows: Rows = deferred.row_writer
-    frame_log = _FrameLog(rec if recorder is not None else None, decode, rows=rows if recorder is not None else None)
+    frame_log = _FrameLog(rec if recorder is not None else None, decode, rows=rows if recorder is not None else None,
+                          codec=codec)
     faults = scenario.faults
     if faults.frames:
         to_controller = FrameInjector(faults, rec, "to_controller")

@@ -911,7 +911,7 @@ fail:
 enum { RF_EXTENDED = 0x01, RF_REMOTE = 0x02, RF_ERROR = 0x04, RF_FD = 0x08, RF_BRS = 0x10, RF_ESI = 0x20 };
 static PyObject *s_sender, *s_timestamp, *s_arbitration_id, *s_is_extended_id, *s_is_remote_frame,
     *s_is_error_frame, *s_channel, *s_dlc, *s_data, *s_is_fd, *s_is_rx, *s_bitrate_switch,
-    *s_error_state_indicator;
+    *s_error_state_indicator, *s_pid, *s_node_id;
 
 static int intern_frame_names(void)
 {
@@ -919,6 +919,7 @@ static int intern_frame_names(void)
     INTERN(sender); INTERN(timestamp); INTERN(arbitration_id); INTERN(is_extended_id);
     INTERN(is_remote_frame); INTERN(is_error_frame); INTERN(channel); INTERN(dlc); INTERN(data);
     INTERN(is_fd); INTERN(is_rx); INTERN(bitrate_switch); INTERN(error_state_indicator);
+    INTERN(pid); INTERN(node_id);
 #undef INTERN
     return 0;
 }
@@ -1013,6 +1014,169 @@ done:
     return out;
 }
 
+/* frame_rows(frames, start, t, wall, sender, direction, label, raw_row, decoded) -> index:
+ * the runner's CAN frame log (hil.runner._FrameLog, its Python twin) from frames[start] on, each
+ * frame's raw row raw_row(t, t, wall, arbitration_id, is_extended, is_fd, dlc, data hex, sender
+ * label, sender pid, sender node id, direction) and, for a frame id decoded[id] holds as
+ * (FrameLayout, writer), its decoded row writer(t, t, *signals as floats in DBC order, crc_ok,
+ * direction): the same values the twin passes to the same writers. decoded[id] None: a frame id
+ * the DBC lacks (raw row only). It stops at a frame it leaves to the twin (an id not in decoded,
+ * data neither bytes nor bytearray) and returns that frame's index (len(frames): all done).
+ * label: guard.label(msg, sender) for the sender label, or None for sender itself. */
+static double value_double(const Signal *s, uint64_t raw)
+{
+    int64_t r = (int64_t)((raw >> s->shift) & s->mask);
+    if (s->is_crc)
+        return (double)r;
+    if (s->is_signed) {
+        int64_t sign = (int64_t)1 << (s->length - 1);
+        r = (r ^ sign) - sign;
+    }
+    if (s->linear == 2)  /* value_of's int, then float() of it */
+        return (double)(r * (int64_t)s->scale + (int64_t)s->offset);
+    if (s->linear)
+        return (double)r * s->scale + s->offset;
+    return (double)r;
+}
+
+static const char HEXDIGITS[] = "0123456789abcdef";
+
+/* 1: logged; 0: left to the twin; -1: an error */
+static int frame_row(PyObject *msg, PyObject *t, PyObject *wall, PyObject *sender, PyObject *direction,
+                     PyObject *label, PyObject *raw_row, PyObject *decoded)
+{
+    int rc = -1;
+    PyObject *arb = NULL, *ext = NULL, *fd = NULL, *dlc = NULL, *data = NULL, *node = NULL, *pid = NULL,
+             *nid = NULL, *hex = NULL, *lab = NULL, *res = NULL, *entry = NULL;
+    if (!(arb = PyObject_GetAttr(msg, s_arbitration_id)) || !(ext = PyObject_GetAttr(msg, s_is_extended_id))
+        || !(data = PyObject_GetAttr(msg, s_data)))
+        goto done;
+    int is_ext = PyObject_IsTrue(ext);
+    if (is_ext < 0)
+        goto done;
+    const uint8_t *d;
+    Py_ssize_t n;
+    if (PyByteArray_CheckExact(data)) {
+        d = (const uint8_t *)PyByteArray_AS_STRING(data);
+        n = PyByteArray_GET_SIZE(data);
+    } else if (PyBytes_CheckExact(data)) {
+        d = (const uint8_t *)PyBytes_AS_STRING(data);
+        n = PyBytes_GET_SIZE(data);
+    } else {
+        rc = 0;
+        goto done;
+    }
+    if (!is_ext) {
+        entry = PyDict_GetItemWithError(decoded, arb); /* borrowed */
+        if (!entry) {
+            rc = PyErr_Occurred() ? -1 : 0;
+            goto done;
+        }
+        Py_INCREF(entry);
+        if (entry != Py_None && !(PyTuple_CheckExact(entry) && PyTuple_GET_SIZE(entry) == 2
+                                  && Py_IS_TYPE(PyTuple_GET_ITEM(entry, 0), &FrameLayoutType))) {
+            PyErr_SetString(PyExc_TypeError, "frame_rows: decoded[id] must be (FrameLayout, writer) or None");
+            goto done;
+        }
+    }
+    if (!(fd = PyObject_GetAttr(msg, s_is_fd)) || !(dlc = PyObject_GetAttr(msg, s_dlc)))
+        goto done;
+    int is_fd = PyObject_IsTrue(fd);
+    if (is_fd < 0)
+        goto done;
+    if (!(hex = PyUnicode_New(2 * n, 127)))
+        goto done;
+    Py_UCS1 *h = PyUnicode_1BYTE_DATA(hex);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        h[2 * i] = HEXDIGITS[d[i] >> 4];
+        h[2 * i + 1] = HEXDIGITS[d[i] & 15];
+    }
+    if (_PyObject_LookupAttr(msg, s_sender, &node) < 0)
+        goto done;
+    if (node == Py_None)
+        Py_CLEAR(node);
+    if (node) {
+        if (!(pid = PyObject_GetAttr(node, s_pid)) || !(nid = PyObject_GetAttr(node, s_node_id)))
+            goto done;
+    } else {
+        pid = PyLong_FromLong(0);
+        nid = PyLong_FromLong(0);
+        if (!pid || !nid)
+            goto done;
+    }
+    if (label != Py_None) {
+        PyObject *la[2] = {msg, sender};
+        if (!(lab = PyObject_Vectorcall(label, la, 2, NULL)))
+            goto done;
+    } else {
+        lab = Py_NewRef(sender);
+    }
+    PyObject *ra[12] = {t, t, wall, arb, is_ext ? Py_True : Py_False, is_fd ? Py_True : Py_False, dlc, hex, lab,
+                        pid, nid, direction};
+    if (!(res = PyObject_Vectorcall(raw_row, ra, 12, NULL)))
+        goto done;
+    Py_CLEAR(res);
+    if (entry && entry != Py_None) {
+        const FrameLayout *lay = (const FrameLayout *)PyTuple_GET_ITEM(entry, 0);
+        if (n == lay->nbytes) {
+            uint64_t raw = 0;
+            for (int i = 0; i < lay->nbytes; i++)
+                raw |= (uint64_t)d[lay->big ? lay->nbytes - 1 - i : i] << (8 * i);
+            int crc_ok = lay->with_crc ? crc8_data(lay->crc_init, d, 7) == d[7] : 1;
+            PyObject *args[2 + 64 + 2];
+            int k = lay->nsig < 64 ? lay->nsig : 64, a = 0;
+            args[a++] = t;
+            args[a++] = t;
+            for (int i = 0; i < k; i++) {
+                if (!(args[a] = PyFloat_FromDouble(value_double(&lay->sig[i], raw)))) {
+                    for (int j = 2; j < a; j++)
+                        Py_DECREF(args[j]);
+                    goto done;
+                }
+                a++;
+            }
+            args[a++] = PyLong_FromLong(crc_ok); /* a small int: never NULL */
+            args[a++] = direction;
+            res = PyObject_Vectorcall(PyTuple_GET_ITEM(entry, 1), args, a, NULL);
+            for (int j = 2; j < a - 1; j++)
+                Py_DECREF(args[j]);
+            if (!res)
+                goto done;
+        }
+    }
+    rc = 1;
+done:
+    Py_XDECREF(arb); Py_XDECREF(ext); Py_XDECREF(fd); Py_XDECREF(dlc); Py_XDECREF(data); Py_XDECREF(node);
+    Py_XDECREF(pid); Py_XDECREF(nid); Py_XDECREF(hex); Py_XDECREF(lab); Py_XDECREF(res); Py_XDECREF(entry);
+    return rc;
+}
+
+static PyObject *py_frame_rows(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)mod;
+    if (nargs != 9 || !PyList_CheckExact(args[0]) || !PyDict_CheckExact(args[8])) {
+        PyErr_SetString(PyExc_TypeError,
+                        "frame_rows(frames: list, start, t, wall, sender, direction, label, raw_row, decoded: dict)");
+        return NULL;
+    }
+    Py_ssize_t i = PyLong_AsSsize_t(args[1]);
+    if (i == -1 && PyErr_Occurred())
+        return NULL;
+    if (i < 0)
+        i = 0;
+    for (; i < PyList_GET_SIZE(args[0]); i++) {
+        PyObject *msg = PyList_GET_ITEM(args[0], i);
+        Py_INCREF(msg); /* the writers run Python code: the list may change under us */
+        int rc = frame_row(msg, args[2], args[3], args[4], args[5], args[6], args[7], args[8]);
+        Py_DECREF(msg);
+        if (rc < 0)
+            return NULL;
+        if (rc == 0)
+            break;
+    }
+    return PyLong_FromSsize_t(i);
+}
+
 /* ------------------------------------------------------------------ module */
 
 static PyMethodDef module_methods[] = {
@@ -1024,6 +1188,8 @@ static PyMethodDef module_methods[] = {
      "can_frames(record, cls, channel, own_id, peers) -> [cls]: the frames of one ddmr_socket broker record"},
     {"recv_datagrams", py_recv_datagrams, METH_O,
      "recv_datagrams(fd) -> [(data, (host, port))]: the datagrams queued on an AF_INET UDP socket, not waiting"},
+    {"frame_rows", (PyCFunction)(void (*)(void))py_frame_rows, METH_FASTCALL,
+     "frame_rows(frames, start, t, wall, sender, direction, label, raw_row, decoded) -> index: the frame log's rows"},
     {"crc8", py_crc8, METH_VARARGS, "crc8(frame_id, data): CRC-8/SAE-J1850 over the id (2 bytes LE) and data[:7]"},
     {NULL, NULL, 0, NULL}
 };
