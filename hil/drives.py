@@ -19,6 +19,10 @@ from dataclasses import dataclass
 from hil.frames import STEP_MODULO, Decoded, answered_step
 
 
+# the WheelFeedback fault bits, in the order feedback_bits gives them
+FAULT_BITS = ("fault_timeout", "fault_disabled", "fault_bad_command", "fault_saturated")
+
+
 @dataclass
 class DriveStatus:
     cmd_age: float = float("inf")
@@ -117,9 +121,12 @@ class VirtualDrives:
 
     def feedback_faults(self) -> dict[str, bool]:
         """Fault bits for the next WheelFeedback; the bad-command bit latches until reported."""
+        return dict(zip(FAULT_BITS, self.feedback_bits()))
+
+    def feedback_bits(self) -> tuple[bool, bool, bool, bool]:
+        """feedback_faults()'s values, in FAULT_BITS order (the sim side's step: no dict)."""
         st = self.status
-        bits = {"fault_timeout": st.timeout, "fault_disabled": not st.timeout and not st.enable,
-                "fault_bad_command": self._bad_since_feedback, "fault_saturated": st.saturated}
+        timeout, bad = st.timeout, self._bad_since_feedback
         self._bad_since_feedback = False
-        st.bad_command = bits["fault_bad_command"]
-        return bits
+        st.bad_command = bad
+        return timeout, not timeout and not st.enable, bad, st.saturated

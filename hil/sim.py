@@ -140,9 +140,11 @@ class SimSide:
         w_m = o.w + (self.rng.normal(0.0, sw) if sw > 0 else 0.0)
         # the wheel encoders see the noisy body velocities through the true geometry
         omega_L, omega_R = (v_m - self.d * w_m) / self.r, (v_m + self.d * w_m) / self.r
-        faults = self.drives.feedback_faults()
+        f_timeout, f_disabled, f_bad, f_saturated = self.drives.feedback_bits()
         sync = self.codec.sync(k, t)
-        fb = self.codec.wheel_feedback(omega_L, omega_R, counter=k, **faults)
+        fb = self.codec.wheel_feedback(omega_L, omega_R, counter=k, fault_timeout=f_timeout,
+                                       fault_disabled=f_disabled, fault_bad_command=f_bad,
+                                       fault_saturated=f_saturated)
         return StepOut(k, t, sync, fb, Pose(t, o.x, o.y, o.psi, o.v, o.w))
 
     def incoming(self, k: int, frames: list[can.Message],
