@@ -9,7 +9,10 @@ hil/mavlink/wire.py pymavlink's struct format of ODOMETRY, at load time, so the 
 the MAVLink dialect stay the one source. Two receive helpers of the controller process's
 step sit beside them, each with its Python twin: ``can_frames`` builds a socket bus
 record's frames (twin: ``UnixSocketBus._decode``), ``recv_datagrams`` reads every queued
-UDP datagram in one recvmmsg call (twin: ``hil.mavlink.transport.recv_datagrams``).
+UDP datagram in one recvmmsg call (twin: ``hil.mavlink.transport.recv_datagrams``). One of
+the runner's step: ``frame_rows`` writes the CAN frame log's raw and DBC-decoded rows of a
+step's frames to the log's row writers (twin: ``hil.runner._FrameLog._rows_py``, which also
+takes each frame it leaves: a frame id first seen, data that is neither bytes nor bytearray).
 
 ``DDMR_HIL_NATIVE`` selects (read by ddmr_build): ``auto`` (default) the compiled codecs
 if built, else the pure-Python ones; ``on`` compiles them if needed and fails without a
