@@ -13,7 +13,7 @@
  * checked by tests/test_logs_row_writer.py.
  *
  * Also pose_in_frame and frame_transform: the Foxglove messages logs.scene records each step,
- * the bytes of logs.scene._Packer (its Python twin).
+ * the bytes of logs.scene._Packer (its Python twin), and path_points: the points of /scene's paths.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -477,7 +477,42 @@ static PyObject *frame_transform(PyObject *mod, PyObject *const *args, Py_ssize_
     return PyBytes_FromStringAndSize((const char *)out, p - out);
 }
 
+/* path_points(path): a line's points (foxglove.LinePrimitive field 5, each a foxglove.Point3 of
+ * (x, y, 0)) as foxglove-sdk encodes them: a coordinate equal to 0.0 (-0.0 too) left out, as proto3
+ * leaves a default; None if an item is not a pair of floats (the caller then uses foxglove-sdk).
+ * The bytes of logs.scene._Packer.path_points (its Python twin). */
+static PyObject *path_points(PyObject *mod, PyObject *path) {
+    (void)mod;
+    PyObject *seq = PySequence_Fast(path, "path_points: a sequence of (x, y)");
+    if (!seq) return NULL;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(seq);
+    PyObject *out = PyBytes_FromStringAndSize(NULL, n * 20);
+    if (!out) { Py_DECREF(seq); return NULL; }
+    unsigned char *p = (unsigned char *)PyBytes_AS_STRING(out), *start = p;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *pt = PySequence_Fast_GET_ITEM(seq, i);
+        if (!PyTuple_CheckExact(pt) || PyTuple_GET_SIZE(pt) != 2 || !PyFloat_CheckExact(PyTuple_GET_ITEM(pt, 0))
+            || !PyFloat_CheckExact(PyTuple_GET_ITEM(pt, 1))) {
+            Py_DECREF(out);
+            Py_DECREF(seq);
+            Py_RETURN_NONE;
+        }
+        double x = PyFloat_AS_DOUBLE(PyTuple_GET_ITEM(pt, 0)), y = PyFloat_AS_DOUBLE(PyTuple_GET_ITEM(pt, 1));
+        unsigned char *len = p + 1;
+        *p = 0x2A;
+        p += 2;
+        if (x != 0.0) p = put_double_field(p, 0x09, x);
+        if (y != 0.0) p = put_double_field(p, 0x11, y);
+        *len = (unsigned char)(p - len - 1);
+    }
+    Py_DECREF(seq);
+    if (_PyBytes_Resize(&out, p - start) < 0) return NULL;
+    return out;
+}
+
 static PyMethodDef module_methods[] = {
+    {"path_points", (PyCFunction)path_points, METH_O,
+     "path_points(path) -> bytes | None: the points of a line strip, as foxglove-sdk encodes them"},
     {"pose_in_frame", (PyCFunction)(void (*)(void))pose_in_frame, METH_FASTCALL,
      "pose_in_frame(t, x, y, psi): foxglove.PoseInFrame bytes (logs.scene._Packer's)"},
     {"frame_transform", (PyCFunction)(void (*)(void))frame_transform, METH_FASTCALL,

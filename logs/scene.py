@@ -55,7 +55,9 @@ def _field(number: int, wire: int) -> int:
 # number them, checked against foxglove-sdk's own schemas when a FoxgloveTopics starts
 # (and foxglove-sdk's encode is used if they ever differ). Every field is written, zeros
 # too (valid protobuf: a decoder reads the same message).
-_VEC3_QUAT = struct.Struct("<BdBdBd" "BB" "BdBdBdBd")  # Vector3 x y z, then Quaternion's tag+length and x y z w
+_VEC3_QUAT = struct.Struct("<BdBdBd" "BB" "BdBdBdBd")
+_DOUBLE = struct.Struct("<d")
+_POINT_XY = struct.Struct("<BBBdBd")  # LinePrimitive.points (field 5): a Point3 of x (1) and y (2), z = 0 left out  # Vector3 x y z, then Quaternion's tag+length and x y z w
 _EXPECTED = {
     "foxglove.Vector3": {"x": 1, "y": 2, "z": 3},
     "foxglove.Quaternion": {"x": 1, "y": 2, "z": 3, "w": 4},
@@ -67,7 +69,20 @@ _EXPECTED = {
 }
 
 
-def _numbers_match(*schemas: tuple[str, str, bytes]) -> bool:
+# /scene's paths, packed around foxglove-sdk's own encode of the rest (see FoxgloveTopics._path_entity)
+_SCENE_EXPECTED = {
+    "foxglove.SceneUpdate": {"deletions": 1, "entities": 2},
+    "foxglove.SceneEntity": {"timestamp": 1, "frame_id": 2, "id": 3, "lifetime": 4, "frame_locked": 5, "metadata": 6,
+                             "arrows": 7, "cubes": 8, "spheres": 9, "cylinders": 10, "lines": 11, "triangles": 12,
+                             "texts": 13, "models": 14},
+    "foxglove.LinePrimitive": {"type": 1, "pose": 2, "thickness": 3, "scale_invariant": 4, "points": 5, "color": 6,
+                               "colors": 7, "indices": 8},
+    "foxglove.Point3": {"x": 1, "y": 2, "z": 3},
+    "google.protobuf.Timestamp": {"seconds": 1, "nanos": 2},
+}
+
+
+def _numbers_match(*schemas: tuple[str, str, bytes], expected: dict[str, dict[str, int]] = _EXPECTED) -> bool:
     from google.protobuf import descriptor_pb2
 
     found: dict[str, dict[str, int]] = {}
@@ -75,7 +90,10 @@ def _numbers_match(*schemas: tuple[str, str, bytes]) -> bool:
         for f in descriptor_pb2.FileDescriptorSet.FromString(data).file:
             for m in f.message_type:
                 found[f"{f.package}.{m.name}"] = {fd.name: fd.number for fd in m.field}
-    return all(found.get(name, {}).get(k) == v for name, fields in _EXPECTED.items() for k, v in fields.items())
+    # every field of an expected message, and no other (a field added later would go unwritten)
+    return all(found.get(name) == fields if expected is _SCENE_EXPECTED else
+               all(found.get(name, {}).get(k) == v for k, v in fields.items())
+               for name, fields in expected.items())
 
 
 class _Packer:
@@ -107,6 +125,26 @@ class _Packer:
         return (self._stamp(t) + self._tf_frames + bytes((_field(4, 2), 27)) + vq[:27]
                 + bytes((_field(5, 2), 36)) + vq[29:])
 
+    @staticmethod
+    def path_points(path: list[tuple[float, float]]) -> bytes | None:
+        """A line strip's points (LinePrimitive.points: Point3 (x, y, 0) each) as foxglove-sdk
+        encodes them: a coordinate equal to 0.0 (-0.0 too) left out, as proto3 leaves a default.
+        None if a point is not a pair of floats (then foxglove-sdk builds the line)."""
+        parts = []
+        append, pack, both = parts.append, _DOUBLE.pack, _POINT_XY.pack
+        for pt in path:
+            if pt.__class__ is not tuple or len(pt) != 2:
+                return None
+            x, y = pt
+            if x.__class__ is not float or y.__class__ is not float:
+                return None
+            if x != 0.0 and y != 0.0:  # NaN too: only a zero is left out
+                append(both(0x2A, 18, 0x09, x, 0x11, y))
+            else:
+                body = (b"\x09" + pack(x) if x != 0.0 else b"") + (b"\x11" + pack(y) if y != 0.0 else b"")
+                append(bytes((0x2A, len(body))) + body)
+        return b"".join(parts)
+
 
 SCHEMAS = {FOXGLOVE_TF: "FrameTransform", FOXGLOVE_ROBOT_POSE: "PoseInFrame",
            FOXGLOVE_REFERENCE_POSE: "PoseInFrame", FOXGLOVE_SCENE: "SceneUpdate"}
@@ -136,6 +174,11 @@ class FoxgloveTopics:
         # the same bytes in C where the recorder runs its C hot path (logs._row_native)
         native = getattr(recorder, "native_module", None)
         self.packer = (native if native is not None else _Packer()) if fast else None
+        # /scene's path points packed (the same bytes as foxglove-sdk's; None: foxglove-sdk's Point3s)
+        self._path_points = ((native if native is not None else _Packer()).path_points
+                             if _numbers_match(self._schemas[FOXGLOVE_SCENE], expected=_SCENE_EXPECTED) else None)
+        self._line_parts: dict[str, tuple[bytes, bytes]] = {}  # path name -> (LinePrimitive's fields 1-4, its color)
+        self._body_tail: bytes | None = None  # the body entity's bytes after its timestamp
         self._next_scene = 0.0
         self._segment = 0
         self._robot_path: list[tuple[float, float]] = []
@@ -264,11 +307,12 @@ class FoxgloveTopics:
                 timestamp=self._stamp(t), frame_id=WORLD_FRAME, pose=self._pose(x, y, self._ref_psi)).encode())
         self._ref_path.append((x, y))
 
-    def _scene(self, t: float) -> None:
+    def _body_entity(self, stamp):
+        """The robot body's SceneEntity (a box and a heading arrow in base_link); stamp None: without
+        its timestamp (field 1), for the bytes that follow it."""
         fm = self.fm
-        stamp = self._stamp(t)
         length, width, height = self.body
-        entities = [fm.SceneEntity(
+        return fm.SceneEntity(
             timestamp=stamp, frame_id=ROBOT_FRAME, id="robot", frame_locked=True,
             cubes=[fm.CubePrimitive(pose=fm.Pose(position=fm.Vector3(x=0.0, y=0.0, z=height / 2),
                                                  orientation=fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
@@ -277,15 +321,48 @@ class FoxgloveTopics:
             arrows=[fm.ArrowPrimitive(pose=fm.Pose(position=fm.Vector3(x=0.0, y=0.0, z=height),
                                                    orientation=fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
                                       shaft_length=length * 0.6, shaft_diameter=0.02, head_length=0.08,
-                                      head_diameter=0.06, color=fm.Color(r=1.0, g=0.8, b=0.1, a=1.0))])]
+                                      head_diameter=0.06, color=fm.Color(r=1.0, g=0.8, b=0.1, a=1.0))])
+
+    def _scene(self, t: float) -> None:
+        fm = self.fm
+        stamp = self._stamp(t)
+        ns = round(t * 1e9)
+        if self._path_points is not None and ns >= 0:  # fields numbered as expected: the body's others encoded once
+            if self._body_tail is None:
+                self._body_tail = self._body_entity(None).encode()
+            sec, nsec = divmod(ns, 1_000_000_000)
+            # Timestamp {seconds (1), nanos (2)}, a zero left out as foxglove-sdk leaves it; field 1 of the entity
+            ts = (b"\x08" + _varint(sec) if sec else b"") + (b"\x10" + _varint(nsec) if nsec else b"")
+            encoded = [b"\x0a" + _varint(len(ts)) + ts + self._body_tail]
+        else:
+            encoded = [self._body_entity(stamp).encode()]
         for name, path, color in (("robot", self._robot_path, fm.Color(r=0.2, g=0.45, b=0.9, a=1.0)),
                                   ("reference", self._ref_path, fm.Color(r=0.9, g=0.3, b=0.2, a=1.0))):
             if len(path) >= 2:
-                entities.append(fm.SceneEntity(
-                    timestamp=stamp, frame_id=WORLD_FRAME, id=f"path/{name}/{self._segment}",
-                    lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, thickness=0.02,
-                                            scale_invariant=False, color=color,
-                                            points=[fm.Point3(x=px, y=py, z=0.0) for px, py in path])]))
+                points = self._path_points(path) if self._path_points is not None else None
+                if points is not None:
+                    encoded.append(self._path_entity(stamp, name, color, points))
+                else:
+                    encoded.append(fm.SceneEntity(
+                        timestamp=stamp, frame_id=WORLD_FRAME, id=f"path/{name}/{self._segment}",
+                        lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, thickness=0.02,
+                                                scale_invariant=False, color=color,
+                                                points=[fm.Point3(x=px, y=py, z=0.0) for px, py in path])]).encode())
             del path[:-1]  # the next segment starts where this one ends
         self._segment += 1
-        self._emit(FOXGLOVE_SCENE, t, fm.SceneUpdate(entities=entities).encode())
+        # SceneUpdate {entities (2)}: each entity's bytes as a length-delimited field, as its encode() writes them
+        self._emit(FOXGLOVE_SCENE, t, b"".join(b"\x12" + _varint(len(e)) + e for e in encoded))
+
+    def _path_entity(self, stamp, name: str, color, points: bytes) -> bytes:
+        """The SceneEntity of one path segment as foxglove-sdk encodes it, its points packed:
+        the entity's fields 1-3 and the line's other fields by foxglove-sdk, in field order."""
+        fm = self.fm
+        parts = self._line_parts.get(name)
+        if parts is None:
+            head = fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, thickness=0.02,
+                                    scale_invariant=False).encode()  # fields 1-4, before the points (5)
+            c = color.encode()
+            parts = self._line_parts[name] = (head, b"\x32" + _varint(len(c)) + c)  # color: field 6
+        line = parts[0] + points + parts[1]
+        entity = fm.SceneEntity(timestamp=stamp, frame_id=WORLD_FRAME, id=f"path/{name}/{self._segment}").encode()
+        return entity + b"\x5a" + _varint(len(line)) + line  # lines: field 11, the entity's last here

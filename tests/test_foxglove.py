@@ -147,3 +147,75 @@ def test_packed_poses_are_what_foxglove_sdk_encodes(t, x, y, psi):
         name, _, data = schema_of(cls)
         klass = runtime_class(data, name)
         assert klass.FromString(ours) == klass.FromString(theirs)
+
+
+def _sdk_scene(fm, t, body, segment, robot, reference):
+    """/scene's SceneUpdate as foxglove-sdk builds it whole (the reference for the packed paths)."""
+    ns = round(t * 1e9)
+    stamp = fm.Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
+    length, width, height = body
+    entities = [fm.SceneEntity(
+        timestamp=stamp, frame_id="base_link", id="robot", frame_locked=True,
+        cubes=[fm.CubePrimitive(pose=fm.Pose(position=fm.Vector3(x=0.0, y=0.0, z=height / 2),
+                                             orientation=fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
+                                size=fm.Vector3(x=length, y=width, z=height),
+                                color=fm.Color(r=0.2, g=0.45, b=0.9, a=0.9))],
+        arrows=[fm.ArrowPrimitive(pose=fm.Pose(position=fm.Vector3(x=0.0, y=0.0, z=height),
+                                               orientation=fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
+                                  shaft_length=length * 0.6, shaft_diameter=0.02, head_length=0.08,
+                                  head_diameter=0.06, color=fm.Color(r=1.0, g=0.8, b=0.1, a=1.0))])]
+    for name, path, color in (("robot", robot, fm.Color(r=0.2, g=0.45, b=0.9, a=1.0)),
+                              ("reference", reference, fm.Color(r=0.9, g=0.3, b=0.2, a=1.0))):
+        if len(path) >= 2:
+            entities.append(fm.SceneEntity(
+                timestamp=stamp, frame_id="world", id=f"path/{name}/{segment}",
+                lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, thickness=0.02,
+                                        scale_invariant=False, color=color,
+                                        points=[fm.Point3(x=px, y=py, z=0.0) for px, py in path])]))
+    return fm.SceneUpdate(entities=entities).encode()
+
+
+@pytest.mark.parametrize("native", [False, True], ids=["python", "native"])
+def test_scene_with_packed_paths_is_foxglove_sdks_bytes(native):
+    """/scene's paths packed (logs.scene._Packer.path_points, or logs._row_native's) give the
+    bytes foxglove-sdk's own SceneUpdate encode gives: zeros, -0.0, NaN, inf, long and short paths."""
+    import random
+
+    import foxglove.messages as fm
+    from logs import rowwriter
+    from logs.scene import FoxgloveTopics
+
+    mod = rowwriter.native_module(build=True) if native else None
+    if native and mod is None:
+        pytest.skip("logs._row_native cannot be built here (DDMR_HIL_NATIVE=off or no compiler)")
+
+    class Recorder:  # what FoxgloveTopics uses of logs.recorder.Recorder
+        native_module = mod
+
+        def write(self, topic, t, msg):
+            pass
+
+    ft = FoxgloveTopics(Recorder())
+    assert ft._path_points is not None  # the packed path is taken
+    got = []
+    ft._emit = lambda topic, t, data: got.append((topic, t, data))
+    rng = random.Random(3)
+    odd = [0.0, -0.0, math.nan, math.inf, -math.inf, 5e-324, -1.5, 1e300]
+    for segment in range(40):
+        def point():
+            return tuple(rng.choice(odd) if rng.random() < 0.2 else rng.uniform(-5, 5) for _ in range(2))
+        robot = [point() for _ in range(rng.choice((0, 1, 2, 7, 101, 300)))]
+        reference = [point() for _ in range(rng.choice((0, 1, 2, 101)))]
+        t = segment * 1.0 + 0.25 if segment else 0.0  # t = 0: a Timestamp of zeros, still written
+        ft._robot_path[:] = robot
+        ft._ref_path[:] = reference
+        ft._scene(t)
+        assert got[-1][0] == "/scene"
+        assert got[-1][2] == _sdk_scene(fm, t, ft.body, segment, robot, reference), segment
+    # a time of many seconds (a longer varint), then a point that is not a pair of floats: foxglove-sdk
+    # builds that line, with the same bytes
+    for segment, t, robot in ((40, 123456.789, [(0.5, 1.0), (2.0, 0.0)]), (41, 123457.0, [(1, 2), (0.5, 0.25)])):
+        ft._robot_path[:] = robot
+        ft._ref_path[:] = []
+        ft._scene(t)
+        assert got[-1][2] == _sdk_scene(fm, t, ft.body, segment, robot, [])
