@@ -318,8 +318,13 @@ class _FrameLog:
 
             mod = wire_native.module()
             self._native = getattr(mod, "frame_rows", None)
-        # frame id -> (FrameLayout, decoded writer), or None for an id the DBC lacks: what frame_rows logs itself
+        # frame id -> (FrameLayout, decoded writer, frame name), or None for an id the DBC lacks: what
+        # frame_rows logs itself
         self._by_id: dict[int, Any] = {}
+        # the step's decode memo, which frame_rows fills with the frames it decodes (decoded once a
+        # step, as the twin's decode(msg) does): where decode is this codec's _Decodes
+        self._memo = (decode._memo if isinstance(decode, _Decodes) and codec is not None
+                      and decode._decode == codec.decode else None)
 
     def _decoded_writer(self, dec: Decoded) -> tuple[tuple[str, ...], Callable[..., None]]:
         names = tuple(dec.signals)
@@ -348,7 +353,7 @@ class _FrameLog:
             return
         i, n = 0, len(frames)
         while True:
-            i = native(frames, i, t, wall, sender, direction, label, raw, self._by_id)
+            i = native(frames, i, t, wall, sender, direction, label, raw, self._by_id, self._memo, Decoded)
             if i >= n:
                 return
             self._rows_py(frames[i:i + 1], t, wall, sender, direction, label, raw)
@@ -386,7 +391,7 @@ class _FrameLog:
         layout = getattr(c, "layout", None)
         if layout is not None and dec is not None and entry is not None \
                 and tuple(layout.names) == entry[0] == tuple(dec.signals):
-            self._by_id[frame_id] = (layout, entry[1])
+            self._by_id[frame_id] = (layout, entry[1], dec.name)
 
 
 def _record_pose(write: Callable[..., None], codec, t: float, buf: bytes) -> Pose:

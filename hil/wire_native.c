@@ -1014,15 +1014,18 @@ done:
     return out;
 }
 
-/* frame_rows(frames, start, t, wall, sender, direction, label, raw_row, decoded) -> index:
+/* frame_rows(frames, start, t, wall, sender, direction, label, raw_row, decoded, memo, make) -> index:
  * the runner's CAN frame log (hil.runner._FrameLog, its Python twin) from frames[start] on, each
  * frame's raw row raw_row(t, t, wall, arbitration_id, is_extended, is_fd, dlc, data hex, sender
  * label, sender pid, sender node id, direction) and, for a frame id decoded[id] holds as
- * (FrameLayout, writer), its decoded row writer(t, t, *signals as floats in DBC order, crc_ok,
+ * (FrameLayout, writer, name), its decoded row writer(t, t, *signals as floats in DBC order, crc_ok,
  * direction): the same values the twin passes to the same writers. decoded[id] None: a frame id
  * the DBC lacks (raw row only). It stops at a frame it leaves to the twin (an id not in decoded,
  * data neither bytes nor bytearray) and returns that frame's index (len(frames): all done).
- * label: guard.label(msg, sender) for the sender label, or None for sender itself. */
+ * label: guard.label(msg, sender) for the sender label, or None for sender itself.
+ * decoded[id] is (FrameLayout, writer, name); memo (a list, or None) gets (msg, make(name, signals,
+ * crc_ok)) for each frame decoded here that it does not hold yet: the step's decode memo
+ * (hil.runner._Decodes), the signals dict as FrameLayout.decode gives it. */
 static double value_double(const Signal *s, uint64_t raw)
 {
     int64_t r = (int64_t)((raw >> s->shift) & s->mask);
@@ -1042,8 +1045,43 @@ static double value_double(const Signal *s, uint64_t raw)
 static const char HEXDIGITS[] = "0123456789abcdef";
 
 /* 1: logged; 0: left to the twin; -1: an error */
+/* memo gets (msg, make(name, {signal: value}, crc_ok)) unless it holds msg already; -1 on an error */
+static int remember(PyObject *memo, PyObject *make, PyObject *msg, PyObject *name, const FrameLayout *lay,
+                    uint64_t raw, int crc_ok)
+{
+    for (Py_ssize_t i = 0; i < PyList_GET_SIZE(memo); i++) {
+        PyObject *it = PyList_GET_ITEM(memo, i);
+        if (PyTuple_CheckExact(it) && PyTuple_GET_SIZE(it) == 2 && PyTuple_GET_ITEM(it, 0) == msg)
+            return 0;
+    }
+    PyObject *signals = PyDict_New();
+    if (!signals)
+        return -1;
+    for (int i = 0; i < lay->nsig; i++) {
+        PyObject *v = value_of(&lay->sig[i], raw);
+        if (!v || PyDict_SetItem(signals, lay->sig[i].name, v) < 0) {
+            Py_XDECREF(v);
+            Py_DECREF(signals);
+            return -1;
+        }
+        Py_DECREF(v);
+    }
+    PyObject *ma[3] = {name, signals, crc_ok ? Py_True : Py_False};
+    PyObject *dec = PyObject_Vectorcall(make, ma, 3, NULL);
+    Py_DECREF(signals);
+    if (!dec)
+        return -1;
+    PyObject *pair = PyTuple_Pack(2, msg, dec);
+    Py_DECREF(dec);
+    if (!pair)
+        return -1;
+    int rc = PyList_Append(memo, pair);
+    Py_DECREF(pair);
+    return rc;
+}
+
 static int frame_row(PyObject *msg, PyObject *t, PyObject *wall, PyObject *sender, PyObject *direction,
-                     PyObject *label, PyObject *raw_row, PyObject *decoded)
+                     PyObject *label, PyObject *raw_row, PyObject *decoded, PyObject *memo, PyObject *make)
 {
     int rc = -1;
     PyObject *arb = NULL, *ext = NULL, *fd = NULL, *dlc = NULL, *data = NULL, *node = NULL, *pid = NULL,
@@ -1073,9 +1111,9 @@ static int frame_row(PyObject *msg, PyObject *t, PyObject *wall, PyObject *sende
             goto done;
         }
         Py_INCREF(entry);
-        if (entry != Py_None && !(PyTuple_CheckExact(entry) && PyTuple_GET_SIZE(entry) == 2
+        if (entry != Py_None && !(PyTuple_CheckExact(entry) && PyTuple_GET_SIZE(entry) == 3
                                   && Py_IS_TYPE(PyTuple_GET_ITEM(entry, 0), &FrameLayoutType))) {
-            PyErr_SetString(PyExc_TypeError, "frame_rows: decoded[id] must be (FrameLayout, writer) or None");
+            PyErr_SetString(PyExc_TypeError, "frame_rows: decoded[id] must be (FrameLayout, writer, name) or None");
             goto done;
         }
     }
@@ -1142,6 +1180,8 @@ static int frame_row(PyObject *msg, PyObject *t, PyObject *wall, PyObject *sende
                 Py_DECREF(args[j]);
             if (!res)
                 goto done;
+            if (memo != Py_None && remember(memo, make, msg, PyTuple_GET_ITEM(entry, 2), lay, raw, crc_ok) < 0)
+                goto done;
         }
     }
     rc = 1;
@@ -1154,9 +1194,10 @@ done:
 static PyObject *py_frame_rows(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
 {
     (void)mod;
-    if (nargs != 9 || !PyList_CheckExact(args[0]) || !PyDict_CheckExact(args[8])) {
-        PyErr_SetString(PyExc_TypeError,
-                        "frame_rows(frames: list, start, t, wall, sender, direction, label, raw_row, decoded: dict)");
+    if (nargs != 11 || !PyList_CheckExact(args[0]) || !PyDict_CheckExact(args[8])
+        || !(args[9] == Py_None || PyList_CheckExact(args[9]))) {
+        PyErr_SetString(PyExc_TypeError, "frame_rows(frames: list, start, t, wall, sender, direction, label, "
+                                         "raw_row, decoded: dict, memo: list | None, make)");
         return NULL;
     }
     Py_ssize_t i = PyLong_AsSsize_t(args[1]);
@@ -1167,7 +1208,7 @@ static PyObject *py_frame_rows(PyObject *mod, PyObject *const *args, Py_ssize_t 
     for (; i < PyList_GET_SIZE(args[0]); i++) {
         PyObject *msg = PyList_GET_ITEM(args[0], i);
         Py_INCREF(msg); /* the writers run Python code: the list may change under us */
-        int rc = frame_row(msg, args[2], args[3], args[4], args[5], args[6], args[7], args[8]);
+        int rc = frame_row(msg, args[2], args[3], args[4], args[5], args[6], args[7], args[8], args[9], args[10]);
         Py_DECREF(msg);
         if (rc < 0)
             return NULL;
@@ -1189,7 +1230,8 @@ static PyMethodDef module_methods[] = {
     {"recv_datagrams", py_recv_datagrams, METH_O,
      "recv_datagrams(fd) -> [(data, (host, port))]: the datagrams queued on an AF_INET UDP socket, not waiting"},
     {"frame_rows", (PyCFunction)(void (*)(void))py_frame_rows, METH_FASTCALL,
-     "frame_rows(frames, start, t, wall, sender, direction, label, raw_row, decoded) -> index: the frame log's rows"},
+     "frame_rows(frames, start, t, wall, sender, direction, label, raw_row, decoded, memo, make) -> index: "
+     "the frame log's rows"},
     {"crc8", py_crc8, METH_VARARGS, "crc8(frame_id, data): CRC-8/SAE-J1850 over the id (2 bytes LE) and data[:7]"},
     {NULL, NULL, 0, NULL}
 };

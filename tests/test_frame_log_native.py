@@ -128,3 +128,31 @@ def test_frame_rows_values_are_the_decoders(codec):
     raw = [r for r in rows.written if r[0] == "/can/raw"]
     assert raw[-1][2][6] == _bits(bytes(msgs[1].data).hex()) and raw[-1][2][2] == _bits(SYNC_ID)
     assert raw[-1][2][1][0] == "float" and math.isfinite(float.fromhex(raw[-1][2][1][1]))  # the wall time
+
+
+def test_frame_rows_fill_the_steps_decode_memo(codec):
+    """A frame decoded by frame_rows is in the step's memo as the codec decodes it (names, values
+    and their types, CRC verdict): the drives and the controller read it without a second decode."""
+    calls = []
+    decodes = _Decodes(codec)
+    inner = decodes._decode
+
+    def counted(msg):
+        calls.append(msg)
+        return inner(msg)
+    log = _FrameLog(lambda topic, t, msg: None, decodes, rows=_Rows(), codec=codec)
+    decodes._decode = counted  # after the log took the memo: its decodes are counted from here
+    sync, tq = codec.sync(5, 0.05), codec.torque_command(0.5, -0.25, enable=True, step=5)
+    bad = can.Message(arbitration_id=TORQUE_ID, data=bytes(b ^ 0xFF for b in tq.data), is_extended_id=False)
+    log([sync, tq, bad], 0.05, "sim", "tx")  # the first sight of each id: the twin's, which decodes
+    decodes.next_step()
+    calls.clear()
+    log([sync, tq, bad], 0.06, "sim", "tx")
+    assert calls == []  # frame_rows decoded them itself
+    for msg in (sync, tq, bad):
+        dec = decodes(msg)
+        want = codec.decode(msg)
+        assert dec == want and list(map(_bits, dec.signals.values())) == list(map(_bits, want.signals.values()))
+    assert calls == [] and decodes(bad).crc_ok is False
+    other = codec.sync(6, 0.06)
+    assert decodes(other) == codec.decode(other) and calls == [other]  # not in the memo: decoded
