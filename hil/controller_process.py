@@ -89,7 +89,7 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
                    gcs_allow_remote: bool = False, signing_key: bytes | None = None) -> int:
     from hil.canbus.socketcan_rx import DropWatch
     from hil.canbus.spec import open_bus
-    from hil.mavlink import GroundStationLink, ParamTable, PoseReceiver
+    from hil.mavlink import PoseReceiver  # without pymavlink: the ground-station link imports it, if asked for
 
     # SIGTERM (the runner ending the run) leaves through the finally below: bus closed cleanly
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
@@ -136,6 +136,8 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
     pose_rx = PoseReceiver(pose_url)
     try:
         if gcs_url and gcs_url != "none":
+            from hil.mavlink import GroundStationLink, ParamTable
+
             def set_param(name: str, value: float) -> None:
                 ctrl.set_param(name, value)
                 operator_event("param_set", f"{name}={value!r}")

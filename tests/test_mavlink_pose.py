@@ -415,3 +415,72 @@ def test_pose_datagrams_are_the_bytes_pymavlinks_write_sends():
         fast.close()
         slow.close()
         rx.close()
+
+
+# ---- the receive side without pymavlink -------------------------------------
+
+def test_odometry_layout_and_enums_are_the_dialects():
+    # hil.mavlink.wire's copy, which the receive side frames with: a dialect update that moved
+    # any of them fails here
+    from hil.mavlink import wire
+
+    m = mavlink2.MAVLink_odometry_message
+    assert (wire.ODOMETRY.id, wire.ODOMETRY.msgname, wire.ODOMETRY.crc_extra) == (m.id, m.msgname, m.crc_extra)
+    assert wire.ODOMETRY.unpacker.format == m.unpacker.format and wire.ODOMETRY.unpacker.size == m.unpacker.size
+    assert (wire.MAV_FRAME_LOCAL_NED, wire.MAV_FRAME_BODY_FRD, wire.MAV_ESTIMATOR_TYPE_MOCAP) == (
+        mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD, mavlink2.MAV_ESTIMATOR_TYPE_MOCAP)
+    assert (wire.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, wire.MAV_COMP_ID_ONBOARD_COMPUTER) == (
+        mavlink2.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER)
+    from pymavlink import mavutil
+
+    assert wire.UDP_MAX_PACKET_LEN == mavutil.UDP_MAX_PACKET_LEN
+
+
+def test_listen_only_socket_is_mavudps():
+    # the socket a PoseReceiver binds without pymavlink has mavudp's options
+    import socket
+
+    rx = PoseReceiver("udpin:127.0.0.1:0")
+    try:
+        sock = rx.endpoint._conn.port
+        assert type(rx.endpoint._conn).__name__ == "_UdpListenConn"
+        assert (sock.family, sock.type) == (socket.AF_INET, socket.SOCK_DGRAM)
+        assert sock.getsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR) == 1
+        assert sock.getblocking() is False and not os.get_inheritable(sock.fileno())
+        assert rx.local_address[0] == "127.0.0.1" and rx.local_address[1] > 0
+    finally:
+        rx.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        rx.recv(0.0)
+
+
+def test_pose_receiver_imports_pymavlink_only_for_what_it_does_not_frame():
+    # a fresh interpreter (as the controller process with --gcs none): poses framed by
+    # hil.mavlink.wire are received with no pymavlink module loaded; a HEARTBEAT (which the
+    # struct path does not frame) loads it, and is counted as pymavlink decodes it
+    import subprocess
+    import sys
+
+    mav = mavlink2.MAVLink(None, srcSystem=3, srcComponent=1)
+    heartbeat = mav.heartbeat_encode(0, 0, 0, 0, 0).pack(mav).hex()
+    code = f"""
+import socket, sys
+from hil.mavlink import PoseReceiver
+from hil.mavlink.pose_link import pack_pose
+rx = PoseReceiver("udpin:127.0.0.1:0")
+tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+for k in range(3):
+    tx.sendto(pack_pose(k, 1, 197, 0.01 * k, 1.5, -2.0, 0.5, 0.25, 0.125), rx.local_address)
+    p = rx.recv(2.0, at_time=0.01 * k)
+    assert (p.t, p.x, p.y, p.v, p.w) == (0.01 * k, 1.5, -2.0, 0.25, 0.125), p
+assert not [m for m in sys.modules if m.startswith("pymavlink")], "pymavlink imported for poses"
+tx.sendto(bytes.fromhex("{heartbeat}"), rx.local_address)
+tx.sendto(pack_pose(3, 1, 197, 0.03, 1.5, -2.0, 0.5, 0.25, 0.125), rx.local_address)
+assert rx.recv(2.0).t == 0.03
+assert "pymavlink" in sys.modules and rx.endpoint.messages_received == {{"ODOMETRY": 4, "HEARTBEAT": 1}}
+assert rx.last_message.get_type() == "ODOMETRY" and rx.last_message.time_usec == 30000
+print("ok")
+"""
+    env = {k: v for k, v in os.environ.items() if k != "DDMR_HIL_MAVLINK_CODEC"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr

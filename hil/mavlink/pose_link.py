@@ -44,7 +44,8 @@ import socket
 import time
 from typing import Any, NamedTuple
 
-from .transport import MavlinkEndpoint, check_finite, mavlink2
+from . import wire as _spec
+from .transport import MavlinkEndpoint, check_finite
 from .wire import MessageWire, native_wire, struct_codec_enabled
 
 __all__ = ["PoseSample", "encode_pose", "decode_pose", "pose_message", "wrap_angle",
@@ -53,10 +54,12 @@ __all__ = ["PoseSample", "encode_pose", "decode_pose", "pose_message", "wrap_ang
 _NAN21 = [math.nan] + [0.0] * 20
 POSE_RECEIVE_BUFFER = 4 << 20  # bytes asked for the pose socket's receive buffer
 # ODOMETRY framed with struct (hil.mavlink.wire), byte-identical to pymavlink's; pymavlink
-# frames it when signing is on, and DDMR_HIL_MAVLINK_CODEC=pymavlink forces its path
-ODOMETRY_WIRE = MessageWire(mavlink2.MAVLink_odometry_message)
-_FRAME_LOCAL_NED, _FRAME_BODY_FRD = mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD
-_MOCAP = mavlink2.MAV_ESTIMATOR_TYPE_MOCAP
+# frames it when signing is on, and DDMR_HIL_MAVLINK_CODEC=pymavlink forces its path. Its
+# layout and enum values are hil.mavlink.wire's copy of the dialect's: importing this module
+# does not import pymavlink (the paths that need its codec import it when they run).
+ODOMETRY_WIRE = MessageWire(_spec.ODOMETRY)
+_FRAME_LOCAL_NED, _FRAME_BODY_FRD = _spec.MAV_FRAME_LOCAL_NED, _spec.MAV_FRAME_BODY_FRD
+_MOCAP = _spec.MAV_ESTIMATOR_TYPE_MOCAP
 _NAN20 = (0.0,) * 20
 _NATIVE_WIRES: dict[int, Any] = {}  # id of the native module -> its ODOMETRY framing
 _POSE_FNS: dict[int, tuple[Any, Any]] = {}  # id of a native framing -> its module's (pose_pack, pose_unpack)
@@ -75,7 +78,7 @@ def odometry_wire(native: bool | None = None) -> Any:
         return ODOMETRY_WIRE
     w = _NATIVE_WIRES.get(id(mod))
     if w is None:
-        w = _NATIVE_WIRES[id(mod)] = native_wire(mavlink2.MAVLink_odometry_message) or ODOMETRY_WIRE
+        w = _NATIVE_WIRES[id(mod)] = native_wire(_spec.ODOMETRY) or ODOMETRY_WIRE
         if w is not ODOMETRY_WIRE:
             _POSE_FNS[id(w)] = (mod.pose_pack, mod.pose_unpack)
     return w
@@ -146,22 +149,23 @@ def _pose_of_fields(f: tuple) -> PoseSample:
     return _pose_of(f[0], f[56], f[57], f[4], f[5], f[6], f[7], f[1], f[2], f[8], f[13])
 
 
-def pose_message(mav: mavlink2.MAVLink, t: float, x: float, y: float, psi: float,
+def pose_message(mav: Any, t: float, x: float, y: float, psi: float,
                  v: float, w: float) -> Any:
-    """The ODOMETRY message for a pose (not packed). See the module doc for the mapping."""
+    """The ODOMETRY message for a pose (not packed), from ``mav`` (a mavlink2.MAVLink).
+    See the module doc for the mapping."""
     time_usec, x, y, q, v, w = _checked(t, x, y, psi, v, w)
     return mav.odometry_encode(
         time_usec=time_usec,
-        frame_id=mavlink2.MAV_FRAME_LOCAL_NED,
-        child_frame_id=mavlink2.MAV_FRAME_BODY_FRD,
+        frame_id=_FRAME_LOCAL_NED,
+        child_frame_id=_FRAME_BODY_FRD,
         x=y, y=x, z=0.0, q=q,
         vx=v, vy=0.0, vz=0.0,
         rollspeed=0.0, pitchspeed=0.0, yawspeed=-w,
         pose_covariance=_NAN21, velocity_covariance=_NAN21,
-        reset_counter=0, estimator_type=mavlink2.MAV_ESTIMATOR_TYPE_MOCAP, quality=100)
+        reset_counter=0, estimator_type=_MOCAP, quality=100)
 
 
-def encode_pose(mav: mavlink2.MAVLink, t: float, x: float, y: float, psi: float,
+def encode_pose(mav: Any, t: float, x: float, y: float, psi: float,
                 v: float, w: float) -> bytes:
     """Pack one pose as an ODOMETRY frame with ``mav``'s ids, sequence and signing.
 
@@ -211,7 +215,7 @@ class PoseSender:
     """
 
     def __init__(self, url: str, sysid: int = 1,
-                 compid: int = mavlink2.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, *,
+                 compid: int = _spec.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, *,
                  allow_remote: bool = False, signing_key: bytes | None = None) -> None:
         self._ep = MavlinkEndpoint(url, sysid=sysid, compid=compid, allow_remote=allow_remote,
                                    signing_key=signing_key)
@@ -261,8 +265,9 @@ class PoseReceiver:
     def __init__(self, url: str, *, from_sysid: int | None = None, allow_remote: bool = False,
                  signing_key: bytes | None = None) -> None:
         # Our own ids are never sent (the receiver only listens); 255 is the GCS-style id.
-        self._ep = MavlinkEndpoint(url, sysid=255, compid=mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER,
-                                   allow_remote=allow_remote, signing_key=signing_key)
+        # listen_only: a udpin/udp socket without pymavlink (imported only if a datagram needs it)
+        self._ep = MavlinkEndpoint(url, sysid=255, compid=_spec.MAV_COMP_ID_ONBOARD_COMPUTER,
+                                   allow_remote=allow_remote, signing_key=signing_key, listen_only=True)
         # The default UDP receive buffer holds ~166 ODOMETRY datagrams (1.7 s at 100 Hz): a
         # controller that stalls longer would lose poses. Ask for POSE_RECEIVE_BUFFER (the
         # kernel caps it at net.core.rmem_max).
@@ -424,8 +429,10 @@ class PoseCodec:
     native: as FrameCodec's (None: DDMR_HIL_NATIVE decides); :attr:`path` says which runs.
     """
 
-    def __init__(self, sysid: int = 1, compid: int = mavlink2.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, *,
+    def __init__(self, sysid: int = 1, compid: int = _spec.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, *,
                  native: bool | None = None):
+        from .transport import mavlink2
+
         self._tx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._rx = mavlink2.MAVLink(None)
         self._struct = struct_codec_enabled()

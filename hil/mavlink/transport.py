@@ -26,14 +26,39 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 
+from .wire import UDP_MAX_PACKET_LEN
+
 # pymavlink picks its wire protocol from this variable when mavutil is first
 # imported; the codec below is forced to MAVLink 2 regardless.
 os.environ.setdefault("MAVLINK20", "1")
 
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
-
 __all__ = ["MessageEvent", "MavlinkEndpoint", "check_url", "mavlink2", "SIGNING_KEY_LEN"]
+
+
+def __getattr__(name: str) -> Any:
+    """``mavutil`` and ``mavlink2`` (pymavlink's "common" dialect, v2), imported on first use:
+    pymavlink costs ~75 ms of a process's start (mavutil loads every dialect), which a
+    controller receiving only poses (its own framing, hil.mavlink.wire) never needs."""
+    if name == "mavutil":
+        from pymavlink import mavutil as mod
+    elif name == "mavlink2":
+        from pymavlink.dialects.v20 import common as mod
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = mod
+    return mod
+
+
+def _mavutil():
+    from pymavlink import mavutil
+
+    return mavutil
+
+
+def _mavlink2():
+    from pymavlink.dialects.v20 import common
+
+    return common
 
 SIGNING_KEY_LEN = 32  # MAVLink 2 signing: a 32-byte secret key (sha256 HMAC-like)
 
@@ -117,6 +142,55 @@ class _Signing:
     allowed_unsigned: frozenset[int] = field(default_factory=frozenset)
 
 
+class _UdpListenConn:
+    """What MavlinkEndpoint uses of pymavlink's mavudp for a udpin/udp endpoint that only
+    receives (listen_only: the pose link's receiver): the same socket (SO_REUSEADDR, bound
+    to HOST:PORT, non-blocking, close-on-exec), the same recv and sender bookkeeping; the
+    MAVLink codec is pymavlink's, made on first use (a datagram the struct path does not frame)."""
+
+    fd = None  # as mavudp: select on the socket itself
+    udp_server = True
+    broadcast = False
+
+    def __init__(self, host: str, port: int, sysid: int, compid: int) -> None:
+        self.port = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # close-on-exec: Python's default
+        try:
+            self.port.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self.port.bind((host, port))
+            self.port.setblocking(False)
+        except OSError:
+            self.port.close()
+            raise
+        self.last_address = None
+        self.clients: set = set()
+        self.clients_last_alive: dict = {}
+        self._ids = (sysid, compid)
+        self._mav: Any = None
+
+    @property
+    def mav(self) -> Any:
+        if self._mav is None:
+            mav = self._mav = _mavlink2().MAVLink(self, srcSystem=self._ids[0], srcComponent=self._ids[1])
+            mav.robust_parsing = True  # bad frames come back as BAD_DATA, never raise
+        return self._mav
+
+    def recv(self, n: int | None = None) -> bytes:
+        """mavudp.recv: one datagram, or b"" if none is queued."""
+        try:
+            data, addr = self.port.recvfrom(UDP_MAX_PACKET_LEN)
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            return b""
+        self.clients.add(addr)
+        self.clients_last_alive[addr] = time.time()
+        return data
+
+    def write(self, buf: bytes) -> None:
+        raise RuntimeError("a listen-only MAVLink endpoint sends nothing")
+
+    def close(self) -> None:
+        self.port.close()
+
+
 class MavlinkEndpoint:
     """A MAVLink 2 connection with counters, a message hook and optional signing.
 
@@ -127,7 +201,7 @@ class MavlinkEndpoint:
 
     def __init__(self, url: str, *, sysid: int, compid: int, allow_remote: bool = False,
                  signing_key: bytes | None = None,
-                 allowed_unsigned: Iterable[int] = ()) -> None:
+                 allowed_unsigned: Iterable[int] = (), listen_only: bool = False) -> None:
         _check_id("sysid", sysid, 1, 255)
         _check_id("compid", compid, 0, 255)
         if signing_key is not None:
@@ -144,6 +218,14 @@ class MavlinkEndpoint:
         self._lock = threading.RLock()
         self._closed = False
         self._recv_datagrams: tuple[Callable[[Any], list], Any] | None = None  # (fn, arg): see _read_datagrams
+        if listen_only and self.scheme in ("udpin", "udp") and signing_key is None:
+            # a receiving UDP endpoint: the socket pymavlink's mavudp would bind, without
+            # pymavlink; its codec is made the first time a frame needs it (_UdpListenConn.mav)
+            self._conn = _UdpListenConn(self.host, self.port, sysid, compid)
+            self.signing_enabled = False
+            self._sendto = None
+            return
+        mavutil, mavlink2 = _mavutil(), _mavlink2()
         self._conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
         if self.scheme == "udpout" and _is_loopback(self.host):
             # pymavlink leaves a udpout socket unbound, so its first send binds it to
@@ -207,7 +289,8 @@ class MavlinkEndpoint:
 
     # ---- for subclasses -----------------------------------------------
     @property
-    def mav(self) -> mavlink2.MAVLink:
+    def mav(self) -> Any:
+        """The endpoint's pymavlink codec (mavlink2.MAVLink)."""
         return self._conn.mav
 
     def _send(self, msg: Any) -> bytes:
@@ -382,7 +465,7 @@ def recv_datagrams(sock, poll: Callable[[int], list] | None = None) -> list[tupl
     recvfrom = sock.recvfrom
     while poll(0):
         try:
-            out.append(recvfrom(mavutil.UDP_MAX_PACKET_LEN))
+            out.append(recvfrom(UDP_MAX_PACKET_LEN))
         except (BlockingIOError, InterruptedError, ConnectionRefusedError):
             break
     return out

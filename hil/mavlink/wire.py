@@ -7,8 +7,9 @@ standard library (``binascii.crc_hqx`` on bit-reversed bytes: CRC-16/MCRF4XX is 
 reflected form of the CCITT CRC that crc_hqx computes).
 
 Everything that defines the frame comes from pymavlink's generated dialect (field
-order and struct format, message id, CRC_EXTRA, payload size), so a dialect update
-moves both paths together. Only unsigned frames are framed here (signing stays with
+order and struct format, message id, CRC_EXTRA, payload size): read from its message
+class, or, for ODOMETRY, copied here (:data:`ODOMETRY`, checked against the dialect
+by the tests) so that a process receiving poses need not import pymavlink. Only unsigned frames are framed here (signing stays with
 pymavlink); ``decode`` returns None for anything it does not frame (another message,
 a signed frame, a bad CRC or length), and the caller hands that to pymavlink, which
 says what it is. tests/test_mavlink_pose.py holds the two paths byte for byte on
@@ -25,7 +26,7 @@ from __future__ import annotations
 import binascii
 import os
 import struct
-from typing import Any
+from typing import Any, NamedTuple
 
 CODEC_ENV = "DDMR_HIL_MAVLINK_CODEC"
 CODECS = ("struct", "pymavlink")
@@ -35,6 +36,27 @@ _HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysi
 _CRC = struct.Struct("<H")
 MAGIC_V2 = 0xFD
 IFLAG_SIGNED = 0x01
+UDP_MAX_PACKET_LEN = 65535  # pymavlink's mavutil.UDP_MAX_PACKET_LEN: a read takes any datagram whole
+
+
+class MessageSpec(NamedTuple):
+    """What MessageWire takes of a pymavlink message class (id, name, CRC_EXTRA, wire-order struct)."""
+    id: int
+    msgname: str
+    crc_extra: int
+    unpacker: struct.Struct
+
+
+# ODOMETRY and the enum values the pose link writes, as pymavlink's "common" dialect (v2) has them,
+# written here so that the controller's receive side frames poses without importing the dialect
+# (~75 ms of a process's start: mavutil loads every dialect). tests/test_mavlink_pose.py holds them
+# to pymavlink's generated module, so a dialect update that changed them fails there.
+ODOMETRY = MessageSpec(331, "ODOMETRY", 91, struct.Struct("<Qfff4fffffff21f21fBBBBb"))
+MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_BODY_FRD = 12
+MAV_ESTIMATOR_TYPE_MOCAP = 6
+MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY = 197
+MAV_COMP_ID_ONBOARD_COMPUTER = 191
 
 
 def struct_codec_enabled() -> bool:
