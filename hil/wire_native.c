@@ -786,6 +786,35 @@ static double get_f32(const uint8_t *d)
     return f;
 }
 
+/* The pose of one datagram, as pose_unpack: 1 and *ids, *pose (a new reference) for an unsigned
+ * ODOMETRY in frames (frame_id, child) with finite fields; 0 for anything but an unsigned ODOMETRY
+ * frame; -1 for one in other frames or with non-finite fields; -2 with an exception set */
+static int pose_of(MessageWire *wire, const uint8_t *d, Py_ssize_t n, long frame_id, long child, PyObject *make,
+                   uint8_t ids[3], PyObject **pose)
+{
+    uint8_t pl[MAV_MAX_PAYLOAD];
+    if (!frame_of(wire, d, n, pl))
+        return 0;
+    memcpy(ids, d + 4, 3);
+    if (pl[228] != frame_id || pl[229] != child)
+        return -1;
+    double nx = get_f32(pl + 8), ey = get_f32(pl + 12), q0 = get_f32(pl + 20), q1 = get_f32(pl + 24),
+           q2 = get_f32(pl + 28), q3 = get_f32(pl + 32), vx = get_f32(pl + 36), yawspeed = get_f32(pl + 56);
+    if (!isfinite(nx) || !isfinite(ey) || !isfinite(q0) || !isfinite(q1) || !isfinite(q2) || !isfinite(q3)
+        || !isfinite(vx) || !isfinite(yawspeed))
+        return -1;
+    double yaw = atan2(2.0 * (q0 * q3 + q1 * q2), 1.0 - 2.0 * (q2 * q2 + q3 * q3));
+    PyObject *vals[6] = {
+        PyFloat_FromDouble((double)get_le(pl, 8) / 1e6), PyFloat_FromDouble(ey), PyFloat_FromDouble(nx),
+        PyFloat_FromDouble(wrap_angle(M_PI / 2 - yaw)), PyFloat_FromDouble(vx), PyFloat_FromDouble(-yawspeed)};
+    *pose = NULL;
+    if (vals[0] && vals[1] && vals[2] && vals[3] && vals[4] && vals[5])
+        *pose = PyObject_Vectorcall(make, vals, 6, NULL);
+    for (int i = 0; i < 6; i++)
+        Py_XDECREF(vals[i]);
+    return *pose ? 1 : -2;
+}
+
 /* pose_unpack(wire, buf, frame_id, child_frame_id, make) -> ((seq, sysid, compid),
  * make(t, x, y, psi, v, w)); None for anything but an unsigned ODOMETRY frame; False for one in
  * other frames or with non-finite fields (pose_link's Python path says what it is) */
@@ -804,30 +833,15 @@ static PyObject *py_pose_unpack(PyObject *mod, PyObject *const *args, Py_ssize_t
     Py_buffer b;
     if (PyObject_GetBuffer(args[1], &b, PyBUF_SIMPLE) < 0)
         return NULL;
-    uint8_t pl[MAV_MAX_PAYLOAD], ids[3];
-    int ok = frame_of(wire, b.buf, b.len, pl);
-    if (ok)
-        memcpy(ids, (const uint8_t *)b.buf + 4, 3);
-    PyBuffer_Release(&b);
-    if (!ok)
-        Py_RETURN_NONE;
-    if (pl[228] != frame_id || pl[229] != child)
-        Py_RETURN_FALSE;
-    double nx = get_f32(pl + 8), ey = get_f32(pl + 12), q0 = get_f32(pl + 20), q1 = get_f32(pl + 24),
-           q2 = get_f32(pl + 28), q3 = get_f32(pl + 32), vx = get_f32(pl + 36), yawspeed = get_f32(pl + 56);
-    if (!isfinite(nx) || !isfinite(ey) || !isfinite(q0) || !isfinite(q1) || !isfinite(q2) || !isfinite(q3)
-        || !isfinite(vx) || !isfinite(yawspeed))
-        Py_RETURN_FALSE;
-    double yaw = atan2(2.0 * (q0 * q3 + q1 * q2), 1.0 - 2.0 * (q2 * q2 + q3 * q3));
-    PyObject *vals[6] = {
-        PyFloat_FromDouble((double)get_le(pl, 8) / 1e6), PyFloat_FromDouble(ey), PyFloat_FromDouble(nx),
-        PyFloat_FromDouble(wrap_angle(M_PI / 2 - yaw)), PyFloat_FromDouble(vx), PyFloat_FromDouble(-yawspeed)};
+    uint8_t ids[3];
     PyObject *pose = NULL;
-    if (vals[0] && vals[1] && vals[2] && vals[3] && vals[4] && vals[5])
-        pose = PyObject_Vectorcall(args[4], vals, 6, NULL);
-    for (int i = 0; i < 6; i++)
-        Py_XDECREF(vals[i]);
-    if (!pose)
+    int got = pose_of(wire, b.buf, b.len, frame_id, child, args[4], ids, &pose);
+    PyBuffer_Release(&b);
+    if (got == 0)
+        Py_RETURN_NONE;
+    if (got == -1)
+        Py_RETURN_FALSE;
+    if (got < 0)
         return NULL;
     return Py_BuildValue("((iii)N)", ids[0], ids[1], ids[2], pose);
 }
@@ -885,6 +899,84 @@ static PyObject *py_recv_datagrams(PyObject *mod, PyObject *arg)
             }
             PyObject *item = Py_BuildValue("(y#(si))", (const char *)iov[i].iov_base, (Py_ssize_t)msgs[i].msg_len,
                                            host, (int)ntohs(addrs[i].sin_port));
+            if (!item || PyList_Append(out, item) < 0) {
+                Py_XDECREF(item);
+                goto fail;
+            }
+            Py_DECREF(item);
+        }
+        if (n < DGRAM_VLEN)
+            break;
+    }
+    return out;
+fail:
+    Py_DECREF(out);
+    return NULL;
+}
+
+/* recv_poses(fd, wire, frame_id, child_frame_id, make): every datagram queued on a non-blocking
+ * UDP socket, in arrival order, each decoded as pose_unpack would: (seq, sysid, compid, pose,
+ * data) for an unsigned ODOMETRY in those frames with finite fields, else the datagram's bytes
+ * (for the Python path to say what it is); [] if none. The pose receiver's step in one call: one
+ * recvmmsg for up to DGRAM_VLEN datagrams, no sender addresses (a listen-only endpoint answers
+ * nobody). Twin: hil/mavlink/pose_link.py's recv_poses. */
+static PyObject *py_recv_poses(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)mod;
+    if (nargs != 5 || !PyObject_TypeCheck(args[1], &MessageWireType)
+        || !((MessageWire *)args[1])->is_odometry) {
+        PyErr_SetString(PyExc_TypeError, "recv_poses(fd, ODOMETRY wire, frame_id, child_frame_id, make)");
+        return NULL;
+    }
+    int fd = (int)PyLong_AsLong(args[0]);
+    long frame_id = PyLong_AsLong(args[2]), child = PyLong_AsLong(args[3]);
+    if (PyErr_Occurred())
+        return NULL;
+    MessageWire *wire = (MessageWire *)args[1];
+    if (!dgram_buf && !(dgram_buf = PyMem_RawMalloc((size_t)DGRAM_VLEN * DGRAM_MAX)))
+        return PyErr_NoMemory();
+    PyObject *out = PyList_New(0);
+    if (!out)
+        return NULL;
+    struct mmsghdr msgs[DGRAM_VLEN];
+    struct iovec iov[DGRAM_VLEN];
+    for (;;) {
+        memset(msgs, 0, sizeof msgs);
+        for (int i = 0; i < DGRAM_VLEN; i++) {
+            iov[i].iov_base = dgram_buf + (size_t)i * DGRAM_MAX;
+            iov[i].iov_len = DGRAM_MAX;
+            msgs[i].msg_hdr.msg_iov = &iov[i];
+            msgs[i].msg_hdr.msg_iovlen = 1;
+        }
+        int n = recvmmsg(fd, msgs, DGRAM_VLEN, MSG_DONTWAIT, NULL);
+        if (n < 0) {
+            if (errno == EINTR) {
+                if (PyErr_CheckSignals() < 0)
+                    goto fail;
+                continue;
+            }
+            if (errno == EAGAIN || errno == EWOULDBLOCK || errno == ECONNREFUSED)
+                break;
+            PyErr_SetFromErrno(PyExc_OSError);
+            goto fail;
+        }
+        for (int i = 0; i < n; i++) {
+            const uint8_t *d = iov[i].iov_base;
+            Py_ssize_t len = (Py_ssize_t)msgs[i].msg_len;
+            PyObject *data = PyBytes_FromStringAndSize((const char *)d, len), *item;
+            if (!data)
+                goto fail;
+            uint8_t ids[3];
+            PyObject *pose = NULL;
+            int got = pose_of(wire, d, len, frame_id, child, args[4], ids, &pose);
+            if (got == -2) {
+                Py_DECREF(data);
+                goto fail;
+            }
+            if (got == 1)
+                item = Py_BuildValue("(iiiNN)", ids[0], ids[1], ids[2], pose, data);
+            else
+                item = data;
             if (!item || PyList_Append(out, item) < 0) {
                 Py_XDECREF(item);
                 goto fail;
@@ -1022,6 +1114,8 @@ static PyMethodDef module_methods[] = {
      "pose_unpack(wire, buf, frame_id, child_frame_id, make) -> ((seq, sysid, compid), pose) | None | False"},
     {"can_frames", (PyCFunction)(void (*)(void))py_can_frames, METH_FASTCALL,
      "can_frames(record, cls, channel, own_id, peers) -> [cls]: the frames of one ddmr_socket broker record"},
+    {"recv_poses", (PyCFunction)(void (*)(void))py_recv_poses, METH_FASTCALL,
+     "recv_poses(fd, wire, frame_id, child_frame_id, make) -> [(seq, sysid, compid, pose, data) | data]"},
     {"recv_datagrams", py_recv_datagrams, METH_O,
      "recv_datagrams(fd) -> [(data, (host, port))]: the datagrams queued on an AF_INET UDP socket, not waiting"},
     {"crc8", py_crc8, METH_VARARGS, "crc8(frame_id, data): CRC-8/SAE-J1850 over the id (2 bytes LE) and data[:7]"},

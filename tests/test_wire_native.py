@@ -235,8 +235,8 @@ def test_the_selection_follows_ddmr_hil_native(native, monkeypatch):
 # ---- MAVLink ODOMETRY ---------------------------------------------------------------------
 
 from hil.mavlink import mavlink2  # noqa: E402
-from hil.mavlink.pose_link import (ODOMETRY_WIRE, PoseSample, decode_pose, odometry_wire, pack_pose,  # noqa: E402
-                                   pose_message, unpack_pose)
+from hil.mavlink.pose_link import (ODOMETRY_WIRE, PoseSample, decode_pose, encode_pose, odometry_wire,  # noqa: E402
+                                   pack_pose, pose_message, unpack_pose)
 
 _ODO = mavlink2.MAVLink_odometry_message
 _CODES = list(_ODO.unpacker.format.lstrip("<").replace("4f", "ffff").replace("21f", "f" * 21))
@@ -355,12 +355,71 @@ def test_the_pose_link_uses_the_compiled_path_end_to_end(wire):
     # over UDP: the receiver's native path takes what the sender's native path sends
     with PoseReceiver("udpin:127.0.0.1:0") as rx:
         assert rx._pose_unpack is not None
+        from hil import wire_native
+
+        assert rx._recv_poses[0] is wire_native.module().recv_poses  # the listen-only socket's one-call read
         with PoseSender(f"udpout:127.0.0.1:{rx.local_address[1]}") as tx:
             sent = [tx.send(k * 0.01, 1.0 + k, -2.0, 0.5, 0.25, 0.125) for k in range(20)]
             got = [rx.recv(timeout=5.0) for _ in range(20)]
         assert [p.x for p in got] == [float(np.float32(1.0 + k)) for k in range(20)] and rx.lost == 0
         assert rx.last_message.x == np.float32(-2.0) and sent[-1] == pack_pose(19, 1, 197, 0.19, 20.0, -2.0, 0.5,
                                                                                0.25, 0.125)
+
+
+@settings(deadline=None, max_examples=60)
+@given(st.lists(st.tuples(st.lists(st.floats(width=32) | st.sampled_from([math.nan, math.inf]), min_size=8,
+                                   max_size=8),
+                          st.sampled_from([(1, 12), (0, 12), (1, 8)]), st.integers(0, 2**64 - 1),
+                          st.sampled_from(["pose", "odometry", "junk", "heartbeat", "signed", "empty"])),
+                min_size=0, max_size=9))
+def test_the_compiled_pose_read_is_the_pythons(wire, datagrams):
+    # recv_poses: one read of every queued datagram with its poses decoded, compiled and Python,
+    # on the same datagrams: poses, ODOMETRY in other frames or with non-finite fields, other
+    # messages, signed frames, junk, empty datagrams; the same list, bit for bit
+    import socket
+
+    from hil import wire_native
+    from hil.mavlink.pose_link import recv_poses
+
+    native = wire_native.required()
+    rx = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for r in rx:
+            r.bind(("127.0.0.1", 0))
+            r.setblocking(False)
+            r.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        mav = mavlink2.MAVLink(None, srcSystem=4, srcComponent=1)
+        signer = mavlink2.MAVLink(None, srcSystem=4, srcComponent=197)
+        signer.signing.secret_key, signer.signing.sign_outgoing = bytes(range(32)), True
+        sent = []
+        for k, (f, frames, time_usec, kind) in enumerate(datagrams):
+            values = [time_usec, f[0], f[1], 0.0, f[2], f[3], f[4], f[5], f[6], 0.0, 0.0, 0.0, 0.0, f[7],
+                      *[0.0] * 42, frames[0], frames[1], 0, 6, 100]
+            data = {"pose": lambda: pack_pose(k, 1, 197, 0.01 * k, 1.0, 2.0, 0.3, 0.1, 0.2),
+                    "odometry": lambda: ODOMETRY_WIRE.pack(k, 2, 3, *values),
+                    "junk": lambda: bytes([0xFD, k]) + bytes(range(k)),
+                    "heartbeat": lambda: mav.heartbeat_encode(0, 0, 0, 0, 0).pack(mav),
+                    "signed": lambda: encode_pose(signer, 0.01 * k, 1.0, 2.0, 0.3, 0.1, 0.2),
+                    "empty": lambda: b""}[kind]()
+            sent.append(data)
+            for r in rx:
+                tx.sendto(data, r.getsockname())
+        fast = native.recv_poses(rx[0].fileno(), wire, 1, 12, PoseSample)
+        slow = recv_poses(rx[1], ODOMETRY_WIRE, 1, 12, PoseSample)
+        assert len(fast) == len(slow) == len(sent)
+        for a, b, data in zip(fast, slow, sent):
+            assert type(a) is type(b)
+            if isinstance(a, bytes):
+                assert a == b == data
+            else:
+                assert a[:3] == b[:3] and a[4] == b[4] == data and type(a[3]) is PoseSample
+                assert _bits(a[3]) == _bits(b[3]) == _bits(unpack_pose(data)[1])
+        assert native.recv_poses(rx[0].fileno(), wire, 1, 12, PoseSample) == recv_poses(rx[1], ODOMETRY_WIRE, 1, 12,
+                                                                                        PoseSample) == []
+    finally:
+        for r in rx + [tx]:
+            r.close()
 
 
 def test_the_compiled_datagram_read_is_the_pythons(native):
@@ -407,7 +466,7 @@ def test_the_compiled_datagram_read_is_the_pythons(native):
                     ptx.send(k * 0.01, 1.0 + k, -2.0, 0.5, 0.25, 0.125)
                 got = [prx.recv(timeout=5.0, at_time=k * 0.01) for k in range(2, 6)]
                 assert [p.x for p in got] == [3.0, 4.0, 5.0, 6.0] and prx.lost == 0
-                assert prx.endpoint._conn.clients == {("127.0.0.1", ptx.endpoint.local_address[1])}
+                assert prx.endpoint._conn.clients == set()  # listen-only: it answers nobody, keeps no senders
         finally:
             mp.undo()
 

@@ -62,7 +62,7 @@ _FRAME_LOCAL_NED, _FRAME_BODY_FRD = _spec.MAV_FRAME_LOCAL_NED, _spec.MAV_FRAME_B
 _MOCAP = _spec.MAV_ESTIMATOR_TYPE_MOCAP
 _NAN20 = (0.0,) * 20
 _NATIVE_WIRES: dict[int, Any] = {}  # id of the native module -> its ODOMETRY framing
-_POSE_FNS: dict[int, tuple[Any, Any]] = {}  # id of a native framing -> its module's (pose_pack, pose_unpack)
+_POSE_FNS: dict[int, tuple[Any, Any, Any]] = {}  # id of a native framing -> its module's (pose_pack, pose_unpack, recv_poses)
 
 
 def odometry_wire(native: bool | None = None) -> Any:
@@ -80,7 +80,7 @@ def odometry_wire(native: bool | None = None) -> Any:
     if w is None:
         w = _NATIVE_WIRES[id(mod)] = native_wire(_spec.ODOMETRY) or ODOMETRY_WIRE
         if w is not ODOMETRY_WIRE:
-            _POSE_FNS[id(w)] = (mod.pose_pack, mod.pose_unpack)
+            _POSE_FNS[id(w)] = (mod.pose_pack, mod.pose_unpack, getattr(mod, "recv_poses", None))
     return w
 
 
@@ -147,6 +147,35 @@ def _pose_of_fields(f: tuple) -> PoseSample:
     # f in wire order: time_usec, x, y, z, q0..q3, vx, vy, vz, roll, pitch, yawspeed,
     # 42 covariances, frame_id, child_frame_id, reset_counter, estimator_type, quality
     return _pose_of(f[0], f[56], f[57], f[4], f[5], f[6], f[7], f[1], f[2], f[8], f[13])
+
+
+def recv_poses(sock: Any, wire: Any, frame_id: int, child_frame_id: int, make: Any) -> list:
+    """Every datagram queued on a non-blocking UDP socket, in arrival order, each as
+    ``(seq, sysid, compid, make(t, x, y, psi, v, w), data)`` if it is an unsigned ODOMETRY in
+    those frames with finite fields, else its bytes: the Python twin of hil/wire_native.c's
+    recv_poses (the same list). ``wire``: ODOMETRY's framing (MessageWire or the compiled one)."""
+    out: list = []
+    recv = sock.recv
+    while True:
+        try:
+            data = recv(_spec.UDP_MAX_PACKET_LEN)
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            return out
+        got = wire.unpack(data)
+        if got is not None:
+            (seq, sysid, compid), f = got
+            # f in wire order: time_usec, x, y, z, q0..q3, vx, ..., yawspeed (13), ..., frame_id (56), child (57)
+            if f[56] == frame_id and f[57] == child_frame_id and _finite(f[1], f[2], f[4], f[5], f[6], f[7], f[8],
+                                                                         f[13]):
+                pose = _pose_of(f[0], f[56], f[57], f[4], f[5], f[6], f[7], f[1], f[2], f[8], f[13])
+                out.append((seq, sysid, compid, make(*pose), data))
+                continue
+        out.append(data)
+
+
+def _finite(*xs: float) -> bool:
+    isfinite = math.isfinite
+    return all(isfinite(x) for x in xs)
 
 
 def pose_message(mav: Any, t: float, x: float, y: float, psi: float,
@@ -291,6 +320,13 @@ class PoseReceiver:
         self._sock = sock
         self._wire = odometry_wire()
         self._pose_unpack = _POSE_FNS[id(self._wire)][1] if self._wire is not ODOMETRY_WIRE else None
+        # a listen-only socket (no pymavlink, no one to answer): each read is recv_poses, compiled
+        # (hil/wire_native.c) with the compiled framing, else its Python twin below; (fn, arg)
+        self._recv_poses: tuple[Any, Any] | None = None
+        if self._fast and getattr(self._ep._conn, "listen_only", False):
+            fns = _POSE_FNS.get(id(self._wire))
+            self._recv_poses = (fns[2], sock.fileno()) if fns is not None and fns[2] is not None else (
+                recv_poses, sock)
 
     @property
     def last_message(self) -> Any:
@@ -327,10 +363,12 @@ class PoseReceiver:
         return the first at or after it. Raises TimeoutError.
         """
         timeout = check_finite("timeout", timeout)
-        deadline = time.monotonic() + timeout
+        deadline = None
         queue = self._queue
         while True:
-            if self._fast and not self._ep._hooks:  # _pump's choice, one call fewer
+            if self._recv_poses is not None and not self._ep._hooks:  # _pump's choice, one call fewer
+                self._pump_poses()
+            elif self._fast and not self._ep._hooks:
                 self._pump_struct()
             else:
                 self._pump()
@@ -338,6 +376,8 @@ class PoseReceiver:
                 p = queue.pop(0)
                 if at_time is None or p.t >= at_time - 0.5e-6:
                     return p
+            if deadline is None:  # the step's pose is normally there at the first read: no clock read for it
+                deadline = time.monotonic() + timeout
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 at = "" if at_time is None else f" for t={at_time:.6f} s"
@@ -348,6 +388,9 @@ class PoseReceiver:
             self._ep._wait_readable(remaining)
 
     def _pump(self) -> None:
+        if self._recv_poses is not None and not self._ep._hooks:
+            self._pump_poses()
+            return
         if self._fast and not self._ep._hooks:
             self._pump_struct()
             return
@@ -389,6 +432,46 @@ class PoseReceiver:
             (seq, sysid, compid), fields = got
             ep.messages_received["ODOMETRY"] += 1
             self._take(None, (sysid, compid), seq, fields, data)
+
+    def _pump_poses(self) -> None:
+        """_pump_struct for a listen-only socket: the datagrams read and the poses decoded in one
+        recv_poses call; a datagram it leaves as bytes goes the struct path's way (_datagram)."""
+        ep = self._ep
+        with ep._lock:
+            ep._check_open()
+            got = self._recv_poses[0](self._recv_poses[1], self._wire, _FRAME_LOCAL_NED, _FRAME_BODY_FRD, PoseSample)
+        for item in got:
+            if item.__class__ is bytes:
+                self._datagram(item)
+                continue
+            seq, sysid, compid, pose, data = item
+            ep.messages_received["ODOMETRY"] += 1
+            src = (sysid, compid)
+            if self._from_sysid is None and src in self._last_seq:  # _take's common case, inline
+                gap = (seq - self._last_seq[src] - 1) % 256
+                if gap < 128:
+                    self.lost += gap
+                self._last_seq[src] = seq
+                self.poses_received += 1
+                self._last_message, self._last_raw = None, data
+                self._queue.append(pose)
+            else:
+                self._take(None, src, seq, None, data, pose)
+
+    def _datagram(self, data: bytes) -> None:
+        """One datagram that is no unsigned ODOMETRY in the link's frames (or has non-finite fields),
+        as _pump_struct takes it: framed by struct if it is an ODOMETRY, else by pymavlink."""
+        got = self._wire.unpack(data)
+        ep = self._ep
+        if got is None:
+            for m in ep._decode_all(data):
+                ep._count_rx(m)
+                if m.get_type() == "ODOMETRY":
+                    self._take(m, (m.get_srcSystem(), m.get_srcComponent()), m.get_seq(), None, None)
+            return
+        (seq, sysid, compid), fields = got
+        ep.messages_received["ODOMETRY"] += 1
+        self._take(None, (sysid, compid), seq, fields, data)
 
     def _take(self, m: Any, src: tuple[int, int], seq: int, fields: tuple | None, raw: bytes | None,
               pose: PoseSample | None = None) -> None:

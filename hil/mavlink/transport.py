@@ -145,10 +145,12 @@ class _Signing:
 class _UdpListenConn:
     """What MavlinkEndpoint uses of pymavlink's mavudp for a udpin/udp endpoint that only
     receives (listen_only: the pose link's receiver): the same socket (SO_REUSEADDR, bound
-    to HOST:PORT, non-blocking, close-on-exec), the same recv and sender bookkeeping; the
-    MAVLink codec is pymavlink's, made on first use (a datagram the struct path does not frame)."""
+    to HOST:PORT, non-blocking, close-on-exec) and recv, without the senders' bookkeeping
+    (``clients``: whom mavudp.write answers; this endpoint writes nothing). The MAVLink codec
+    is pymavlink's, made on first use (a datagram the struct path does not frame)."""
 
     fd = None  # as mavudp: select on the socket itself
+    listen_only = True  # PoseReceiver reads it with recv_poses (no sender bookkeeping: it answers nobody)
     udp_server = True
     broadcast = False
 
@@ -177,12 +179,9 @@ class _UdpListenConn:
     def recv(self, n: int | None = None) -> bytes:
         """mavudp.recv: one datagram, or b"" if none is queued."""
         try:
-            data, addr = self.port.recvfrom(UDP_MAX_PACKET_LEN)
+            return self.port.recv(UDP_MAX_PACKET_LEN)
         except (BlockingIOError, InterruptedError, ConnectionRefusedError):
             return b""
-        self.clients.add(addr)
-        self.clients_last_alive[addr] = time.time()
-        return data
 
     def write(self, buf: bytes) -> None:
         raise RuntimeError("a listen-only MAVLink endpoint sends nothing")
