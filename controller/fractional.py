@@ -89,6 +89,12 @@ class FractionalDerivative(ABC):
         self.steps += 1
         return out
 
+    def update2(self, e0: float, e1: float) -> tuple[float, float]:
+        """update of the 2-vector (e0, e1), as two floats: ``tuple(map(float, update(array((e0, e1)))))``,
+        bit for bit (what the inner loop calls; GLSOE does it without the arrays)."""
+        out = self.update(np.array((e0, e1)))
+        return float(out[0]), float(out[1])
+
     def reset(self) -> None:
         self._e0 = None
         self.steps = 0
@@ -417,6 +423,8 @@ class GLSOE(FractionalDerivative):
     """
 
     method = "gl-soe"
+    _e0_of: np.ndarray | None = None  # the e(0) array _e0_floats were read from (update2)
+    _e0_floats: list[float] = []
 
     def __init__(self, alpha: float, h: float, dim: int = 2, window: int = SOE_WINDOW,
                  horizon: int | float = SOE_HORIZON, tol: float = SOE_TOLERANCE):
@@ -479,6 +487,28 @@ class GLSOE(FractionalDerivative):
         np.subtract(x, self._e0, out=self._slots[p])
         self.steps += 1
         return np.add.reduce(np.multiply(self._state, self._table[p], out=self._tmp), 1)
+
+    def update2(self, e0: float, e1: float) -> tuple[float, float]:
+        """update((e0, e1)) as two floats, bit for bit, with three numpy calls fewer: the new
+        sample is written into its ring slot as two float differences (the same IEEE subtraction
+        as np.subtract's) and the result read with tolist (no 2-arrays built or indexed)."""
+        if self.dim != 2:
+            return super().update2(e0, e1)
+        z = self._e0
+        if z is None:
+            z = self._e0 = np.array((e0, e1))  # Caputo: differentiate e - e(0)
+        if z is not self._e0_of:  # its floats, once per e(0) (reset, rebuilt and update set _e0)
+            self._e0_of, self._e0_floats = z, z.tolist()
+        z0, z1 = self._e0_floats
+        p = self._pos = (self._pos + 1) % self.window
+        S = self._S
+        S *= self._rates
+        S += self._cols[p]  # f_{k-n0}, the sample leaving the window (zero before the start)
+        slot = self._slots[p]
+        slot[0] = e0 - z0
+        slot[1] = e1 - z1
+        self.steps += 1
+        return np.add.reduce(np.multiply(self._state, self._table[p], self._tmp), 1).tolist()
 
     def _push(self, f: np.ndarray) -> np.ndarray:  # the same step for an f = e - e(0) given directly
         p = self._pos = (self._pos + 1) % self.window

@@ -96,6 +96,7 @@ class AdaptiveSliding(Controller):
         super()._configure()
         s = self.settings
         self._den_floor = s.boundary_width if s.boundary_layer else s.eps
+        self._det_floor = 1e-12 * abs(det(self.K_B_nominal))  # below it K_B_hat counts as singular
         KA, KB = self.K_A_nominal, self.K_B_nominal
         w = s.projection_width
         self._box = []
@@ -155,34 +156,49 @@ class AdaptiveSliding(Controller):
         return V
 
     def _inner(self, v, w, v_ref, dv_ref):
+        # Written out (no matvec/det/inverse/_clip/lyapunov calls, no 2-arrays for D^alpha): the
+        # same floating-point expressions, in the same order, as those helpers evaluate.
         st = self.settings
         e0, e1 = v - v_ref[0], w - v_ref[1]  # eq. 4.5
-        if self._frac is not None:
-            De = self._frac.update(np.array((e0, e1)))
-            De0, De1 = float(De[0]), float(De[1])
-            s0, s1 = e0 + st.lambda1 * De0, e1 + st.lambda1 * De1  # eq. 4.6
+        frac = self._frac
+        if frac is not None:
+            De0, De1 = frac.update2(e0, e1)
+            lambda1 = st.lambda1
+            s0, s1 = e0 + lambda1 * De0, e1 + lambda1 * De1  # eq. 4.6
         else:
             s0, s1 = e0, e1  # STA-AC / SMC-AC: lambda1 = 0
         ns = math.hypot(s0, s1)  # Euclidean |s| (see module docstring)
         den = max(ns, self._den_floor)  # errata 7
         sh0, sh1 = s0 / den, s1 / den
+        nu = self.nu
         if self.super_twisting:
             sw = st.k1 * ns ** st.mu  # eq. 4.11
-            u_sw = (-sw * sh0 + self.nu[0], -sw * sh1 + self.nu[1])
+            u_sw0, u_sw1 = -sw * sh0 + nu[0], -sw * sh1 + nu[1]
         else:
-            u_sw = (-st.k1 * sh0, -st.k1 * sh1)
-        ka = matvec(self.K_A_hat, v, w)
-        a0 = -ka[0] + dv_ref[0] - st.K_v * s0 + u_sw[0]  # eq. 4.12
-        a1 = -ka[1] + dv_ref[1] - st.K_w * s1 + u_sw[1]
+            u_sw0, u_sw1 = -st.k1 * sh0, -st.k1 * sh1
+        (ka00, ka01), (ka10, ka11) = self.K_A_hat
+        a0 = -(ka00 * v + ka01 * w) + dv_ref[0] - st.K_v * s0 + u_sw0  # eq. 4.12
+        a1 = -(ka10 * v + ka11 * w) + dv_ref[1] - st.K_w * s1 + u_sw1
         KB = self.K_B_hat
-        dKB = det(KB)
-        if not (math.isfinite(dKB) and abs(dKB) > 1e-12 * abs(det(self.K_B_nominal))):
+        (kb00, kb01), (kb10, kb11) = KB
+        dKB = kb00 * kb11 - kb01 * kb10
+        if not (math.isfinite(dKB) and abs(dKB) > self._det_floor):
             return None  # singular estimate (possible only without projection)
-        u0, u1 = matvec(inverse(KB), a0, a1)
+        i00, i01, i10, i11 = kb11 / dKB, -kb01 / dKB, -kb10 / dKB, kb00 / dKB  # inverse(KB)
+        u0, u1 = i00 * a0 + i01 * a1, i10 * a0 + i11 * a1
         if not math.isfinite(u0 + u1):
             return None
-        tau_L, tau_R, saturated = self._clip(u0, u1)
-        V = self.lyapunov(s0, s1)
+        m = self._tau_max
+        tau_L, tau_R = min(max(u0, -m), m), min(max(u1, -m), m)
+        saturated = tau_L != u0 or tau_R != u1
+        # V of eq. 5.1 before this step's update (lyapunov(s0, s1), its terms in its order)
+        (a00, a01), (a10, a11) = self.K_A_nominal
+        tA = (a00 - ka00) ** 2 + (a01 - ka01) ** 2 + (a10 - ka10) ** 2 + (a11 - ka11) ** 2
+        (a00, a01), (a10, a11) = self.K_B_nominal
+        tB = (a00 - kb00) ** 2 + (a01 - kb01) ** 2 + (a10 - kb10) ** 2 + (a11 - kb11) ** 2
+        V = st.k2 * ns + tA / (2.0 * st.b_A) + tB / (2.0 * st.b_B)
+        if self.super_twisting:
+            V += 0.5 * (nu[0] ** 2 + nu[1] ** 2)
 
         # Explicit Euler over one period (eq. 4.11 and 5.9 with errata 5).
         dt = self.dt
@@ -191,10 +207,10 @@ class AdaptiveSliding(Controller):
         if not (saturated and st.freeze_on_saturation):
             gA = _ERRATA5_SIGN * dt * st.b_A * st.k2
             gB = _ERRATA5_SIGN * dt * st.b_B * st.k2
-            KA_hat = ((self.K_A_hat[0][0] + gA * sh0 * v, self.K_A_hat[0][1] + gA * sh0 * w),
-                      (self.K_A_hat[1][0] + gA * sh1 * v, self.K_A_hat[1][1] + gA * sh1 * w))
-            KB_hat = ((KB[0][0] + gB * sh0 * tau_L, KB[0][1] + gB * sh0 * tau_R),
-                      (KB[1][0] + gB * sh1 * tau_L, KB[1][1] + gB * sh1 * tau_R))
+            KA_hat = ((ka00 + gA * sh0 * v, ka01 + gA * sh0 * w),
+                      (ka10 + gA * sh1 * v, ka11 + gA * sh1 * w))
+            KB_hat = ((kb00 + gB * sh0 * tau_L, kb01 + gB * sh0 * tau_R),
+                      (kb10 + gB * sh1 * tau_L, kb11 + gB * sh1 * tau_R))
             if st.projection:
                 KA_hat = self._project(KA_hat, self._box[0])
                 KB_hat = self._project(KB_hat, self._box[1])
