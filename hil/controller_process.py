@@ -38,26 +38,33 @@ from logs.topics import (BUS_DROPS, CONTROLLER_EVENTS, CONTROLLER_STATE, CONTROL
 
 STATE_EVERY = 10  # steps between ground-station state messages
 HEARTBEAT_PERIOD = 1.0  # s of sim time
+PENDING_LINES = 256  # telemetry lines held at most before they are written without a step's flush
 
 
 class Telemetry:
-    """JSON lines to the runner's pipe (orjson: exact float round trip, ~1 us a record)."""
+    """JSON lines to the runner's pipe (orjson: exact float round trip, ~1 us a record).
+
+    Lines are held until :meth:`flush` and go out together in one write system call (the
+    controller flushes once a step, with its state line): no buffered-file layer between."""
 
     def __init__(self, fd: int | None):
-        self._f = os.fdopen(fd, "wb", buffering=1 << 16) if fd is not None else None
+        self._fd = fd
+        self._pending: list[bytes] = []
         self._state_fields: tuple[str, ...] | None = None  # those of the last /controller/state object line
 
     def emit(self, topic: str, t: float, msg: dict[str, Any]) -> None:
-        if self._f is not None:
-            self._f.write(orjson.dumps({"topic": topic, "t": t, "msg": msg}) + b"\n")
+        if self._fd is not None:
+            self._pending.append(orjson.dumps({"topic": topic, "t": t, "msg": msg}, option=orjson.OPT_APPEND_NEWLINE))
+            if len(self._pending) >= PENDING_LINES:  # idle, a ground station talking: as a full buffer would
+                self.flush()
 
     def emit_state(self, t: float, msg: dict[str, Any]) -> None:
         """The step's /controller/state: ``[t, *values]`` when its fields are the last object
         line's, in order (the runner reads them by those names), else an object line."""
-        if self._f is not None:
+        if self._fd is not None:
             fields = tuple(msg)
             if fields == self._state_fields:
-                self._f.write(orjson.dumps([t, *msg.values()]) + b"\n")
+                self._pending.append(orjson.dumps([t, *msg.values()], option=orjson.OPT_APPEND_NEWLINE))
             else:
                 self._state_fields = fields
                 self.emit(CONTROLLER_STATE, t, msg)
@@ -65,23 +72,36 @@ class Telemetry:
     def emit_state_values(self, t: float, fields: tuple[str, ...], values: list) -> None:
         """emit_state of the record dict(zip(fields, values)), the same bytes, without the dict
         when the fields are the last object line's (ControllerNode.state_values)."""
-        if self._f is not None:
+        if self._fd is not None:
             if fields == self._state_fields:
-                self._f.write(orjson.dumps([t, *values], option=orjson.OPT_APPEND_NEWLINE))
+                self._pending.append(orjson.dumps([t, *values], option=orjson.OPT_APPEND_NEWLINE))
             else:
                 self._state_fields = fields
                 self.emit(CONTROLLER_STATE, t, dict(zip(fields, values)))
 
     def flush(self) -> None:
-        if self._f is not None:
-            self._f.flush()
+        """Write the held lines, in order, in one system call (more only if the pipe takes part)."""
+        pending = self._pending
+        if pending:
+            data = pending[0] if len(pending) == 1 else b"".join(pending)
+            pending.clear()
+            n = os.write(self._fd, data)
+            while n < len(data):  # a blocking pipe takes all but on a signal; the rest, then
+                data = data[n:]
+                n = os.write(self._fd, data)
 
     def close(self) -> None:
-        if self._f is not None:
+        if self._fd is not None:
             try:
-                self._f.close()
+                self.flush()
             except OSError:
                 pass
+            finally:
+                try:
+                    os.close(self._fd)
+                except OSError:
+                    pass
+                self._fd = None
 
 
 def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | None, armed: bool,
