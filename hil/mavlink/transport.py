@@ -11,6 +11,10 @@ answers come back to our ephemeral port, bound to 127.0.0.1 when HOST is loopbac
 HOST:PORT, answer whoever sent last; port 0 picks a free port, read it back
 from ``local_address``), ``tcp:HOST:PORT`` (client), ``tcpin:HOST:PORT``
 (server), or a serial device path ``/dev/...`` (a telemetry radio).
+
+pymavlink is imported when an endpoint first needs it: a ``listen_only`` udpin/udp
+endpoint without signing (the pose receiver) binds its socket itself and makes
+pymavlink's codec only for a datagram that its caller's own framing leaves to it.
 """
 from __future__ import annotations
 
