@@ -14,13 +14,27 @@ tests/test_logs_mcap_writer.py writes both on random inputs and compares the
 files, and reads this writer's file back with mcap's seeking reader
 (summary, indexes, CRCs). The caller cuts chunks (``flush``); there is no
 size limit of its own.
+
+``background=True`` moves every stream operation (compression, file writes,
+flushes) to one writer thread, in call order: the caller's thread only appends
+records and hands each finished chunk over (a copy of its bytes and its message
+index), so a real-time loop never waits for zstd or the disk (a chunk's
+compression and write took up to 1.4 ms in the 1 kHz loop). The bytes are the
+same as without it. A chunk handed over is written and flushed at once, not
+held; a full queue (``max_pending`` chunks) makes the caller wait (bounded
+memory); an error of the writer thread is raised, as
+:class:`ChunkWriteError`, by the caller's next call to the writer and by
+``finish``.
 """
 from __future__ import annotations
 
+import queue
 import struct
+import threading
 import zlib
-from typing import BinaryIO
+from typing import Any, BinaryIO, Callable
 
+from ddmr_errors import RunFailedError
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (
@@ -28,7 +42,7 @@ from mcap.records import (
     MetadataIndex, Schema, Statistics, SummaryOffset,
 )
 
-__all__ = ["ChunkedWriter", "MAGIC", "MESSAGE_HEAD"]
+__all__ = ["ChunkWriteError", "ChunkedWriter", "MAGIC", "MESSAGE_HEAD"]
 
 MAGIC = b"\x89MCAP0\r\n"
 MESSAGE_HEAD = _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
@@ -52,17 +66,68 @@ def _compressor(compression: str):
     raise ValueError(f"compression must be 'zstd', 'lz4' or 'none', got {compression!r}")
 
 
+class ChunkWriteError(RunFailedError, OSError):
+    """The writer thread of a ``background`` ChunkedWriter failed (a full disk, a closed
+    stream): what it was writing and why; nothing after it reaches the file. A run that
+    meets it has failed (exit status 1), as one whose disk fills without the thread would."""
+
+
+_STOP = object()  # the writer thread's last task
+
+
+class _WriterThread:
+    """Runs a ChunkedWriter's stream tasks in order on one daemon thread (daemon: a
+    recorder closed by its finalizer at interpreter exit still finds it running)."""
+
+    def __init__(self, name: str, max_pending: int):
+        self.tasks: queue.Queue = queue.Queue(maxsize=max_pending)
+        self.error: BaseException | None = None
+        self.failed_at = ""
+        self.thread = threading.Thread(target=self._work, name=name, daemon=True)
+        self.thread.start()
+
+    def _work(self) -> None:
+        tasks = self.tasks
+        while True:
+            task = tasks.get()
+            if task is _STOP:
+                return
+            if self.error is not None:
+                continue  # after a failure nothing more is written (the caller is told)
+            fn, args = task
+            try:
+                fn(*args)
+            except BaseException as e:  # noqa: BLE001 - handed to the caller's thread
+                self.error, self.failed_at = e, fn.__name__.strip("_").replace("_", " ")
+
+    def submit(self, fn: Callable[..., Any], args: tuple) -> None:
+        self.tasks.put((fn, args))  # blocks while max_pending tasks wait: the back-pressure
+
+    def stop(self) -> None:
+        if self.thread.is_alive():
+            self.tasks.put(_STOP)
+            self.thread.join()
+
+
 class ChunkedWriter:
     """Write one MCAP file: chunks of messages, indexes and a summary.
 
     The calls mirror ``mcap.writer.Writer`` (start, register_schema,
     register_channel, add_message, add_metadata, add_attachment, flush,
     finish). ``flush`` writes the chunk in progress (if it holds a message)
-    and flushes the stream. Not thread-safe.
+    and flushes the stream. Call it from one thread. ``background``: the
+    stream is written by a writer thread (see the module docstring), at most
+    ``max_pending`` chunks and records waiting for it.
     """
 
-    def __init__(self, stream: BinaryIO, compression: str = "zstd"):
+    def __init__(self, stream: BinaryIO, compression: str = "zstd", *, background: bool = False,
+                 max_pending: int = 16):
         self._stream = stream
+        self._thread = _WriterThread(f"mcap writer {getattr(stream, 'name', '')}", max_pending) if background else None
+        #: messages in chunks written and flushed to the stream (by the writer thread if background)
+        self.durable_messages = 0
+        self.handed_messages = 0  # messages in chunks finished (handed to the thread if background)
+        self._unflushed_messages = 0
         self._compress = _compressor(compression)
         self._compression = "" if self._compress is None else compression
         self._schemas: dict[int, Schema] = {}
@@ -102,7 +167,28 @@ class ChunkedWriter:
         record.write(builder)
         self.chunk_buffer += builder.end()
 
+    def _run(self, fn: Callable[..., Any], *args: Any) -> None:
+        """A stream task: now, or in order on the writer thread."""
+        thread = self._thread
+        if thread is None:
+            fn(*args)
+            return
+        self.check()
+        thread.submit(fn, args)
+
+    def check(self) -> None:
+        """Raise the writer thread's error, if it had one (ChunkWriteError)."""
+        thread = self._thread
+        if thread is not None and thread.error is not None:
+            e = thread.error
+            raise ChunkWriteError(f"writing {getattr(self._stream, 'name', 'the MCAP stream')}: the writer thread "
+                                  f"failed at {thread.failed_at}: {type(e).__name__}: {e}; "
+                                  "nothing after it is in the file") from e
+
     def start(self, profile: str = "", library: str = "") -> None:
+        self._run(self._write_start, profile, library)
+
+    def _write_start(self, profile: str, library: str) -> None:
         self._stream.write(MAGIC)
         self._write_records(Header(profile, library))
 
@@ -138,17 +224,31 @@ class ChunkedWriter:
         index = self.chunk_index
         if not index:
             return  # mcap's Writer keeps schemas and channels of an empty chunk for the next one
+        raw = bytes(self.chunk_buffer)
+        # the index's lists go with the chunk; the channel states make new ones (they look
+        # their channel's list up on every message)
+        taken = dict(index)
+        self.chunk_buffer.clear()
+        index.clear()
+        self.handed_messages += sum(map(len, taken.values())) // 2
+        self._run(self._write_chunk, raw, taken)
+
+    def _write_chunk(self, raw: bytes, index: dict[int, list[int]]) -> None:
+        """Compress one chunk's records, write the chunk and its message indexes."""
+        packed = raw if self._compress is None else self._compress(raw)
         self._chunks += 1
         start_ns = min(min(flat[0::2]) for flat in index.values())
         end_ns = max(max(flat[0::2]) for flat in index.values())
         counts = self._channel_counts
+        messages = 0
         for channel_id, flat in index.items():
-            counts[channel_id] = counts.get(channel_id, 0) + len(flat) // 2
+            n = len(flat) // 2
+            counts[channel_id] = counts.get(channel_id, 0) + n
+            messages += n
+        self._unflushed_messages += messages
         if self._start_ns is None or start_ns < self._start_ns:
             self._start_ns = start_ns
         self._end_ns = max(self._end_ns, end_ns)
-        raw = bytes(self.chunk_buffer)
-        packed = raw if self._compress is None else self._compress(raw)
         chunk = Chunk(compression=self._compression, data=packed, message_start_time=start_ns,
                       message_end_time=end_ns, uncompressed_crc=zlib.crc32(raw),
                       uncompressed_size=len(raw))
@@ -166,21 +266,35 @@ class ChunkedWriter:
             message_start_time=start_ns, message_end_time=end_ns, chunk_start_offset=start,
             chunk_length=length, message_index_offsets=offsets, message_index_length=len(out),
             compression=self._compression, compressed_size=len(packed), uncompressed_size=len(raw)))
-        self.chunk_buffer.clear()
-        index.clear()
+
+    def _flush_stream(self) -> None:
+        self._stream.flush()
+        self.durable_messages += self._unflushed_messages
+        self._unflushed_messages = 0
 
     def flush(self) -> None:
+        """Write the chunk in progress (if any) and flush the stream (background: hand both over)."""
         self._finish_chunk()
-        self._stream.flush()
+        self._run(self._flush_stream)
+
+    def flush_stream(self) -> None:
+        """Flush the stream (background: after what was handed over before)."""
+        self._run(self._flush_stream)
 
     # -- metadata and attachments -------------------------------------------------
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._run(self._write_metadata, name, dict(data))
+
+    def _write_metadata(self, name: str, data: dict[str, str]) -> None:
         offset = self._stream.tell()
         self._metadata += 1
         length = self._write_records(Metadata(name=name, metadata=data))
         self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
 
     def add_attachment(self, create_time: int, log_time: int, name: str, media_type: str, data: bytes) -> None:
+        self._run(self._write_attachment, create_time, log_time, name, media_type, bytes(data))
+
+    def _write_attachment(self, create_time: int, log_time: int, name: str, media_type: str, data: bytes) -> None:
         offset = self._stream.tell()
         self._attachments += 1
         length = self._write_records(Attachment(create_time=create_time, log_time=log_time, name=name,
@@ -192,18 +306,27 @@ class ChunkedWriter:
     # -- the end ------------------------------------------------------------------
     def finish(self) -> None:
         """The last chunk, data end, summary (schemas, channels, statistics, indexes,
-        summary offsets) and footer. Does not close the stream."""
-        self._finish_chunk()
+        summary offsets) and footer, and the writer thread's end (after which its error,
+        if it had one, is raised). Does not close the stream."""
+        try:
+            self._finish_chunk()
+            self._run(self._write_end, list(self._schemas.values()), list(self._channels.values()))
+        finally:
+            if self._thread is not None:
+                self._thread.stop()  # everything handed over is written (or the thread failed)
+        self.check()
+
+    def _write_end(self, schemas: list[Schema], channels: list[Channel]) -> None:
         self._write_records(DataEnd(0))
         summary_start = self._stream.tell()
         builder = RecordBuilder()
         offsets: list[SummaryOffset] = []
         statistics = Statistics(
-            attachment_count=self._attachments, channel_count=len(self._channels),
+            attachment_count=self._attachments, channel_count=len(channels),
             channel_message_counts=self._channel_counts, chunk_count=self._chunks,
             message_count=sum(self._channel_counts.values()), metadata_count=self._metadata,
-            message_start_time=self._start_ns or 0, message_end_time=self._end_ns, schema_count=len(self._schemas))
-        groups = [(Opcode.SCHEMA, list(self._schemas.values())), (Opcode.CHANNEL, list(self._channels.values())),
+            message_start_time=self._start_ns or 0, message_end_time=self._end_ns, schema_count=len(schemas))
+        groups = [(Opcode.SCHEMA, schemas), (Opcode.CHANNEL, channels),
                   (Opcode.STATISTICS, [statistics]), (Opcode.CHUNK_INDEX, self._chunk_indexes),
                   (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
                   (Opcode.METADATA_INDEX, self._metadata_indexes)]

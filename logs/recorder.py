@@ -17,7 +17,11 @@ Why it is shaped this way:
   reader (logs.reader.load_run) streams it up to the last one. close() writes
   the summary and footer; it also runs at interpreter exit (an exception or
   KeyboardInterrupt that ends the program still closes the file). A SIGKILL
-  or a power cut loses at most the chunk in progress.
+  or a power cut loses at most the chunk in progress. ``background=True``
+  (real-time runs) hands each complete chunk to a writer thread, which
+  compresses, writes and flushes it at once (logs.mcap_writer): the same file,
+  and the caller never waits for zstd or the disk; a kill loses at most the
+  chunk in progress and the chunks still queued (milliseconds of them).
 - The hot path (about 17 records a control step) has two doors. write(topic,
   t, dict): one C-level pass to check the value types against the channel's
   schema, one encode, one append to the chunk (logs.mcap_writer: mcap's file
@@ -213,6 +217,9 @@ class Recorder:
       environment variable DDMR_HIL_NATIVE (auto: the C extension if built),
       True requires the C extension, False takes the pure-Python twin. The
       file is the same byte for byte either way.
+    background: chunks are compressed and written by a writer thread
+      (logs.mcap_writer), the same bytes; its failure is raised by the next
+      flush (a chunk complete) or close() as logs.mcap_writer.ChunkWriteError.
 
     Not thread-safe: call it from one thread (the runner's loop).
     """
@@ -229,6 +236,7 @@ class Recorder:
         profile: str = PROFILE,
         sinks: Sequence[Any] = (),
         native: bool | None = None,
+        background: bool = False,
     ):
         if not isinstance(chunk_size, int) or chunk_size < 1:
             raise ValueError(f"chunk_size must be a positive int (bytes), got {chunk_size!r}")
@@ -245,15 +253,13 @@ class Recorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         stream = open(self.path, "wb")
         # Chunks are cut here, at chunk_size bytes of records, and the file flushed.
-        writer = ChunkedWriter(stream, compression=compression)
+        writer = ChunkedWriter(stream, compression=compression, background=background)
         self._sink = _Sink(stream, writer)
         self._finalizer = weakref.finalize(self, self._sink.close)
         self._writer = writer
-        self._stream = stream
         self._chunk_size = chunk_size
         self._channels: dict[str, _Channel] = {}
         self._registered: dict[str, dict] = {}
-        self._durable = 0
         self._nonfinite: dict[str, int] = {}
         self._encode = json.JSONEncoder(
             separators=(",", ":"), allow_nan=False, check_circular=False, default=_encode_default
@@ -568,10 +574,10 @@ class Recorder:
 
     def flush(self) -> None:
         """Write the chunk in progress (if any) and flush the file: everything
-        written so far survives a kill of this process from here on."""
+        written so far survives a kill of this process from here on (background:
+        once the writer thread has written it, at once unless it is behind)."""
         self._check_open()
         self._writer.flush()
-        self._durable = sum(c.seq for c in self._channels.values())
 
     # -- metadata, attachments, counts -----------------------------------------
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
@@ -582,7 +588,7 @@ class Recorder:
         if name == META_RUN:
             checked["schema_version"] = str(SCHEMA_VERSION)
         self._writer.add_metadata(name, checked)
-        self._stream.flush()
+        self._writer.flush_stream()
 
     def add_attachment(self, name: str, data: bytes | str, media_type: str = "text/plain") -> None:
         """Attach a file's content (a str is stored as UTF-8)."""
@@ -595,7 +601,7 @@ class Recorder:
             raise ValueError(f"attachment {name!r} must be bytes or str, got {type(data).__name__}")
         self._writer.add_attachment(create_time=time.time_ns(), log_time=max((c.last_ns for c in self._channels.values()), default=0), name=name,
                                     media_type=media_type, data=bytes(data))
-        self._stream.flush()
+        self._writer.flush_stream()
 
     def counts(self) -> dict[str, int]:
         """Messages written per topic so far."""
@@ -603,8 +609,9 @@ class Recorder:
 
     @property
     def durable_count(self) -> int:
-        """Messages in complete chunks already handed to the OS (they survive a SIGKILL)."""
-        return self._durable
+        """Messages in complete chunks already handed to the OS (they survive a SIGKILL);
+        background: as the writer thread has written them."""
+        return self._writer.durable_messages
 
     def nonfinite_counts(self) -> dict[str, int]:
         """Per topic, how many non-finite float values were written (NaN, infinities)."""

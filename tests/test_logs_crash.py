@@ -22,12 +22,15 @@ REPO = Path(__file__).resolve().parents[1]
 # number, and reports on stdout how many messages are durable (in flushed
 # chunks). In "idle" mode it stops writing after `limit` messages with a
 # chunk in progress and waits to be killed; in "busy" mode it writes until
-# killed.
+# killed. With "background" the chunks go through the writer thread (real-time runs):
+# when idle it reports ready once that thread has written every chunk handed to it, by
+# itself (the promise: a chunk handed over is written at once, not held to the end).
 CHILD = r"""
 import sys, time
 from logs.recorder import Recorder
-path, mode, limit = sys.argv[1], sys.argv[2], int(sys.argv[3])
-rec = Recorder(path, chunk_size=2048, metadata={"scenario": {"toml": "a = 1", "path": "a.toml"}})
+path, mode, limit, background = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4] == "background"
+rec = Recorder(path, chunk_size=2048, metadata={"scenario": {"toml": "a = 1", "path": "a.toml"}},
+               background=background)
 durable = -1
 k = 0
 deadline = time.monotonic() + 60
@@ -38,13 +41,15 @@ while time.monotonic() < deadline:
         durable = rec.durable_count
         print("durable", durable, flush=True)
     if mode == "idle" and k == limit:
+        while rec.durable_count < rec._writer.handed_messages and time.monotonic() < deadline:
+            time.sleep(0.001)
         print("ready", rec.durable_count, k, flush=True)
         time.sleep(60)
 """
 
 
-def _spawn(path: Path, mode: str, limit: int) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", CHILD, str(path), mode, str(limit)], cwd=REPO,
+def _spawn(path: Path, mode: str, limit: int, writer: str = "direct") -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", CHILD, str(path), mode, str(limit), writer], cwd=REPO,
                             stdout=subprocess.PIPE, text=True)
 
 
@@ -67,9 +72,10 @@ def _mcap_stream_count(path: Path) -> int:
     return n
 
 
-def test_sigkill_while_idle_keeps_exactly_the_flushed_chunks(tmp_path):
+@pytest.mark.parametrize("writer", ["direct", "background"])
+def test_sigkill_while_idle_keeps_exactly_the_flushed_chunks(tmp_path, writer):
     path = tmp_path / "killed.mcap"
-    proc = _spawn(path, "idle", 1000)
+    proc = _spawn(path, "idle", 1000, writer)
     durable = written = None
     for line in proc.stdout:
         if line.startswith("ready"):
@@ -90,9 +96,10 @@ def test_sigkill_while_idle_keeps_exactly_the_flushed_chunks(tmp_path):
     assert _mcap_stream_count(path) == durable
 
 
-def test_sigkill_while_writing_keeps_at_least_the_flushed_chunks(tmp_path):
+@pytest.mark.parametrize("writer", ["direct", "background"])
+def test_sigkill_while_writing_keeps_at_least_the_flushed_chunks(tmp_path, writer):
     path = tmp_path / "killed.mcap"
-    proc = _spawn(path, "busy", 0)
+    proc = _spawn(path, "busy", 0, writer)
     last = 0
     for line in proc.stdout:
         last = int(line.split()[1])

@@ -5,6 +5,7 @@ import json
 import math
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import jsonschema
@@ -278,3 +279,54 @@ def test_a_registered_schema_with_other_types_stays_json(tmp_path):
 def test_bad_encoding_is_refused(tmp_path):
     with pytest.raises(ValueError, match="encoding"):
         Recorder(tmp_path / "a.mcap", encoding="cbor")
+
+
+def _record_mix(rec: Recorder, steps: int) -> None:
+    rows = rec.row_writer("/plant/state", ["t", "x", "n"], [float, float, int])
+    for k in range(steps):
+        rows(k * 0.001, k * 0.001, 0.25 * k, k)
+        rec.write("/events", k * 0.001, {"t": k * 0.001, "kind": "tick", "detail": "x" * (k % 7)})
+        if k == steps // 2:
+            rec.add_metadata("mid", {"k": str(k)})
+
+
+def test_writer_thread_writes_the_same_file_byte_for_byte(tmp_path):
+    """background=True (real-time runs): the same bytes, metadata between chunks included."""
+    files = {}
+    for background in (False, True):
+        path = tmp_path / f"{background}.mcap"
+        rec = Recorder(path, chunk_size=4096, metadata={"run": {"controller": "x"}}, background=background)
+        _record_mix(rec, 3000)
+        rec.close()
+        files[background] = path.read_bytes()
+    assert files[True] == files[False]
+    run = load_run(tmp_path / "True.mcap")
+    assert not run.partial and run.table("/plant/state")["n"].tolist() == list(range(3000))
+
+
+def test_writer_thread_a_failing_run_still_closes_its_log_with_everything(tmp_path):
+    path = tmp_path / "failed.mcap"
+    with pytest.raises(RuntimeError, match="the run failed"):
+        with Recorder(path, chunk_size=2048, background=True) as rec:
+            _record_mix(rec, 2500)
+            raise RuntimeError("the run failed")
+    run = load_run(path)
+    assert not run.partial  # summary and footer written: the chunk in progress and the queue too
+    assert run.table("/plant/state")["n"].tolist() == list(range(2500))
+    assert run.counts()["/events"] == 2500
+
+
+def test_writer_thread_failure_is_a_clear_error_of_the_run(tmp_path):
+    from logs.mcap_writer import ChunkWriteError
+
+    path = tmp_path / "broken.mcap"
+    rec = Recorder(path, chunk_size=2048, background=True)
+    rec._writer._stream.close()  # the file is gone under the writer thread (as a full disk would fail it)
+    with pytest.raises(ChunkWriteError, match=f"writing {path}: the writer thread failed at .*closed file"):
+        for k in range(100_000):
+            rec.write("/x", k * 0.001, {"k": k, "pad": "y" * 50})
+            if k % 100 == 0:
+                time.sleep(0.002)
+    with pytest.raises(ChunkWriteError):
+        rec.close()
+    assert rec.closed
