@@ -10,6 +10,13 @@ step-path issue: zero missed deadlines and a 99.9th percentile below 20 % of
 the period (200 us), on a quiet machine. The machine's load while it runs is
 reported with it (/proc/loadavg at the start and the end), since on a shared
 machine the figure says as much about the neighbours as about the stack.
+
+Each step's parts, timed in the loop (hil.pacing.PartTimes, /run/summary
+``part_*``), are figures too (``realtime.1khz.part.<name>_<p>_us``): the sleep's
+wake-up lateness, the spin, the send, the work in the receive window (the frame
+log and the recorder's flush), how late the window's end was seen, and the
+step's work after it. They say where the tail comes from and are less
+sensitive to the neighbours than the lateness.
 """
 from __future__ import annotations
 
@@ -56,7 +63,16 @@ def realtime_run(duration_s: float, period_s: float = PERIOD_S) -> dict:
     metrics = json.loads((out / "metrics.json").read_text())
     rt = next(iter(metrics["runs"].values()))["realtime"] or {}
     return {"duration_s": duration_s, "period_s": period_s, "wall_s": wall, "realtime": rt,
-            "loadavg_start": load0, "loadavg_end": _loadavg()}
+            "parts": _parts(out / "run.mcap"), "loadavg_start": load0, "loadavg_end": _loadavg()}
+
+
+def _parts(mcap: Path) -> dict[str, float]:
+    """The run's /run/summary part_* fields (s): each step part's percentiles (hil.pacing.PartTimes)."""
+    from logs.reader import load_run
+    from logs.topics import RUN_SUMMARY
+
+    summary = load_run(mcap).table(RUN_SUMMARY)
+    return {name[len("part_"):]: float(col[-1]) for name, col in summary.items() if name.startswith("part_")}
 
 
 def run() -> list[dict]:
@@ -80,6 +96,10 @@ def run() -> list[dict]:
             figs.append({"name": f"realtime.1khz.window_margin_{key}_us", "value": 1e6 * v, "unit": "us",
                          "what": f"{what}: how early each step's receive window closed before the next step was "
                                  f"due (the measured advance plus a wake-up allowance; hil/pacing.py), {key}"})
+    for name, v in sorted(r["parts"].items()):
+        figs.append({"name": f"realtime.1khz.part.{name[:-2]}_us", "value": 1e6 * v, "unit": "us",
+                     "what": f"{what}: the step part {name.rsplit('_', 2)[0]} timed in the loop "
+                             f"(hil.pacing.PartTimes), {name.rsplit('_', 2)[1]}"})
     figs.append({"name": "realtime.goal.1khz", "value": 1.0 if met else 0.0, "unit": "met",
                  "what": f"goal: zero missed deadlines and p99.9 lateness < {GOAL_P999_FRACTION:.0%} of the period "
                          f"({GOAL_P999_FRACTION * period * 1e6:.0f} us) at 1 kHz: "

@@ -18,6 +18,11 @@ plus a wake-up allowance, at most half the slot, and the send waits, sleeping
 then spinning for the last stretch, until its due time. A command arriving
 after its step's window closed is taken in the next step's window, as one
 after the slot's end was before.
+
+:class:`PartTimes` keeps the duration of each named part of every real-time
+step (int64 ns, 8 bytes a step and part; time.perf_counter_ns around it), for
+percentiles in /run/summary (``part_<name>_p50_s`` ... ``_max_s``): where the
+tail of the lateness comes from, by measurement.
 """
 from __future__ import annotations
 
@@ -28,7 +33,7 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["Lateness", "Pacer"]
+__all__ = ["Lateness", "Pacer", "PartTimes"]
 
 
 class Lateness:
@@ -53,6 +58,28 @@ class Lateness:
                 "deadline_slot_s": float(self.slot_s)}
 
 
+class PartTimes:
+    """Durations (ns) of named parts of each step; ``add(name, ns)``, summary() at the end."""
+
+    def __init__(self, names: tuple[str, ...]):
+        self._ns = {name: array("q") for name in names}
+
+    def add(self, name: str, ns: int) -> None:
+        self._ns[name].append(ns)
+
+    def summary(self) -> dict[str, float]:
+        """``part_<name>_p50_s``, ``_p99_s``, ``_p999_s``, ``_max_s`` (s) of each part measured."""
+        out: dict[str, float] = {}
+        for name, ns in self._ns.items():
+            if not len(ns):
+                continue
+            v = np.frombuffer(ns, dtype=np.int64) * 1e-9
+            p50, p99, p999 = np.percentile(v, [50.0, 99.0, 99.9])
+            out.update({f"part_{name}_p50_s": float(p50), f"part_{name}_p99_s": float(p99),
+                        f"part_{name}_p999_s": float(p999), f"part_{name}_max_s": float(v.max())})
+        return out
+
+
 class Pacer:
     """Real time: when step k's receive window ends, and step k's wait until it is due.
 
@@ -68,7 +95,8 @@ class Pacer:
 
     def __init__(self, wall0: float, slot_s: float, *, history: int = 200, allowance_s: float = 100e-6,
                  max_fraction: float = 0.5, initial_fraction: float = 0.25, spin_s: float = 300e-6,
-                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep):
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
+                 parts: PartTimes | None = None):
         self.wall0, self.slot_s = wall0, slot_s
         self.allowance_s, self.spin_s = allowance_s, spin_s
         self.max_margin_s = max_fraction * slot_s
@@ -78,6 +106,7 @@ class Pacer:
         self._ended: float | None = None  # the last window's end (its target: the wake-up counts as advance)
         self.advance_max_s = 0.0
         self._clock, self._sleep = clock, sleep
+        self.parts = parts  # given: the sleep's wake-up lateness ("wake") and the spin ("spin") per step
 
     def due(self, k: int) -> float:
         return self.wall0 + k * self.slot_s
@@ -99,11 +128,17 @@ class Pacer:
             self.advance_max_s = max(self.advance_max_s, advance)
             self.margin_s = min(max(self._advance) + self.allowance_s, self.max_margin_s)
         due = self.due(k)
+        parts = self.parts
         if due - now > self.spin_s:
             self._sleep(due - now - self.spin_s)
             now = clock()
+            if parts is not None:
+                parts.add("wake", round((now - (due - self.spin_s)) * 1e9))
+        spun = now
         while now < due:
             now = clock()
+        if parts is not None:
+            parts.add("spin", round((now - spun) * 1e9))
         return now
 
     def summary(self) -> dict[str, float]:

@@ -47,7 +47,7 @@ from hil.faults import FrameInjector, link_changes, process_actions
 from hil.frames import SYNC_ID, TORQUE_ID, Decoded, FrameCodec, dbc_sha256
 from hil.node import ControllerNode, Pose, build_controller
 from hil.outdir import lock_out_dir
-from hil.pacing import Lateness, Pacer
+from hil.pacing import Lateness, Pacer, PartTimes
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import Rows, SimSide, StepOut, dict_rows
 from logs.topics import (BUS_DROPS, CAN_PREFIX, CAN_RAW, CONTROLLER_STATE, DRIVE_STATUS, EVENTS, MAVLINK_ODOMETRY,
@@ -502,6 +502,7 @@ class _BusTransport:
         self._answered = False  # the controller has answered a step of this run
         self._newest_sent: int | None = None  # the newest step whose Sync went out
         self.stalls = 0  # stall events the controller reported (real time)
+        self.parts: PartTimes | None = None  # real time: exchange_realtime's parts timed (hil.pacing)
         codec = FrameCodec()
         self.decode: Callable[[can.Message], Decoded | None] = codec.decode  # the runner's, per step
         self.step_modulo = codec.step_modulo
@@ -582,17 +583,30 @@ class _BusTransport:
 
     def exchange_realtime(self, so: StepOut, frames: list[can.Message], send_pose: bool,
                           until: float, while_waiting: Callable[[], None] = lambda: None) -> list[can.Message]:
+        parts = self.parts
+        if parts is not None:
+            t0 = time.perf_counter_ns()
         self._send(so, frames, send_pose)
+        if parts is not None:
+            t1 = time.perf_counter_ns()
+            parts.add("send", t1 - t0)
         while_waiting()
+        if parts is not None:
+            parts.add("while_waiting", time.perf_counter_ns() - t1)
         got = []
         while True:
             msg = self.bus.recv(timeout=max(0.0, until - time.monotonic()))
             if msg is None:
                 break
             got.append(msg)
+        if parts is not None:
+            t2 = time.perf_counter_ns()
+            parts.add("window_overrun", round((time.monotonic() - until) * 1e9))
         self._check_alive(so.t)
         self._drain_telemetry(so.t, states=0)
         self._check_drops(so.t)
+        if parts is not None:
+            parts.add("after_window", time.perf_counter_ns() - t2)
         return got
 
     def _check_drops(self, t: float) -> None:
@@ -921,8 +935,11 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         settings = {"controller": scenario.controller, "trajectory": scenario.trajectory, "plant": scenario.plant_params(),
                     "noise": scenario.noise, "disturbance": scenario.disturbance, "control_period": scenario.control_period,
                     "duration": scenario.duration, "drive_timeout": scenario.drive_timeout}
+        # real time: zstd and the file writes on the recorder's writer thread, never in a step
+        # (a chunk's took up to 1.4 ms inside the receive window at 1 kHz)
         recorder = Recorder(mcap_path, attachments={"scenario.toml": scenario.text,
-                                                    "settings.json": json.dumps(settings, indent=2)}, sinks=sinks)
+                                                    "settings.json": json.dumps(settings, indent=2)}, sinks=sinks,
+                            background=mode == "realtime")
     deferred = _Deferred(FoxgloveTopics(recorder) if recorder is not None else None)  # + Foxglove's 3D topics
     rec: Record = deferred.record
 
@@ -932,6 +949,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     pinned = _Pinned(None)
     lateness: Lateness | None = None  # real time only
     pacer: Pacer | None = None
+    parts: PartTimes | None = None  # real time: each step's parts timed, for /run/summary
     ahead = None  # the report's writer, started ahead (hil.report_ahead)
     frozen = False  # the GC's generations frozen for a real-time loop
     tmp_scenario: Path | None = None
@@ -1017,7 +1035,10 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         wall0 = time.monotonic()
         if realtime:
             lateness = Lateness(wall0, scenario.control_period / scenario.speed)
-            pacer = Pacer(wall0, scenario.control_period / scenario.speed)
+            parts = PartTimes(("wake", "spin", "send", "while_waiting", "record_flush", "window_overrun",
+                               "after_window", "step_work"))
+            pacer = Pacer(wall0, scenario.control_period / scenario.speed, parts=parts)
+            transport.parts = parts
         t_prev = -1.0
         if realtime:
             # start-up's objects (imports, FMU, codecs: ~10^5) out of the cyclic GC's reach for the
@@ -1046,7 +1067,12 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                 def while_waiting(frames=out_frames, t=so.t) -> None:
                     with stop.deferred():  # the log is written whole: a signal waits for it
                         frame_log(frames, t, "sim", "tx")
-                        deferred.flush()
+                        if parts is None:
+                            deferred.flush()
+                        else:
+                            t_flush = time.perf_counter_ns()
+                            deferred.flush()
+                            parts.add("record_flush", time.perf_counter_ns() - t_flush)
 
                 send_pose = not (faults.links and faults.link_down("pose", so.t))
                 with stop.interruptible():  # only the wait for the answer: a signal ends it at once
@@ -1057,11 +1083,14 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                     else:
                         got = transport.exchange(so, out_frames, send_pose, while_waiting)
                 if realtime:
+                    t_work = time.perf_counter_ns()
                     got = _guard_realtime(guard, got, so, rec, frame_log)
                 got = to_drives(k, so.t, got)
                 frame_log(got, so.t, "controller", "rx")
                 sim.incoming(k, got, decode)
                 sim.advance(k)
+                if parts is not None:
+                    parts.add("step_work", time.perf_counter_ns() - t_work)
                 if bar is not None and k % 200 == 0:
                     bar(k)
             k = steps
@@ -1118,6 +1147,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                                            "telemetry_dropped": deferred.dropped_late,
                                            **(lateness.summary() if lateness is not None else {}),
                                            **(pacer.summary() if pacer is not None else {}),
+                                           **(parts.summary() if parts is not None else {}),
                                            **(sim.guard.count_record() if sim is not None else {})})
             counts = recorder.counts()
             recorder.close()

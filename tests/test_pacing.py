@@ -76,3 +76,39 @@ def test_pacer_margin_is_capped_at_half_the_slot_and_a_late_step_goes_at_once():
     now = pacer.wait_due(1)
     assert now == pytest.approx(0.0024, abs=2e-6) and clock.slept == []  # already late: no wait
     assert pacer.margin_s == 0.5 * slot
+
+
+def test_part_times_percentiles_are_exact_per_part():
+    from hil.pacing import PartTimes
+
+    rng = np.random.default_rng(3)
+    flush = rng.integers(5_000, 2_000_000, 3000)
+    send = rng.integers(1_000, 90_000, 2000)
+    parts = PartTimes(("record_flush", "send", "never"))
+    for ns in flush:
+        parts.add("record_flush", int(ns))
+    for ns in send:
+        parts.add("send", int(ns))
+    s = parts.summary()
+    for name, ns in (("record_flush", flush), ("send", send)):
+        want = np.array([*np.percentile(ns * 1e-9, [50, 99, 99.9]), ns.max() * 1e-9])
+        got = np.array([s[f"part_{name}_{p}_s"] for p in ("p50", "p99", "p999", "max")])
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=0)
+    assert not any(k.startswith("part_never") for k in s)  # a part never measured has no figures
+
+
+def test_pacer_times_the_sleeps_wake_up_and_the_spin():
+    from hil.pacing import Pacer, PartTimes
+
+    slot = 0.001
+    clock = _Clock(5.0)
+    parts = PartTimes(("wake", "spin"))
+    pacer = Pacer(5.0, slot, spin_s=300e-6, clock=clock, sleep=clock.sleep, parts=parts)
+    for k in range(1, 6):
+        pacer.window_end(k - 1)
+        clock.t = 5.0 + k * slot - 0.0008  # 800 us before step k is due: a sleep of 500 us, then the spin
+        pacer.wait_due(k)
+    s = parts.summary()
+    # the clock's sleep wakes 150 us late (plus the read's microsecond); the spin takes the rest of 300 us
+    assert s["part_wake_p50_s"] == pytest.approx(151e-6, abs=1.5e-6)
+    assert s["part_spin_max_s"] == pytest.approx(300e-6 - 151e-6, abs=3e-6)
