@@ -27,13 +27,38 @@ tail of the lateness comes from, by measurement.
 from __future__ import annotations
 
 import collections
+import ctypes
+import sys
 import time
 from array import array
 from typing import Callable
 
 import numpy as np
 
-__all__ = ["Lateness", "Pacer", "PartTimes"]
+__all__ = ["Lateness", "Pacer", "PartTimes", "timer_slack"]
+
+_PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30  # linux/prctl.h
+
+
+def timer_slack(ns: int) -> int | None:
+    """Set the calling thread's timer slack (Linux prctl PR_SET_TIMERSLACK); returns the one it had,
+    or None where it cannot be set (another OS).
+
+    Every timed wait of a thread (sleep, select's timeout) may end up to its slack late, so
+    that the kernel can group wake-ups: 50 us by default, which each sleep and each window's
+    end of a real-time step paid (their median overshoot here: 90-100 us with it, 40-55 us with
+    1 ns). ``ns`` = 0 restores the thread's default.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    before = prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+    if before < 0 or prctl(_PR_SET_TIMERSLACK, ns, 0, 0, 0) != 0:
+        return None
+    return before
 
 
 class Lateness:

@@ -47,7 +47,7 @@ from hil.faults import FrameInjector, link_changes, process_actions
 from hil.frames import SYNC_ID, TORQUE_ID, Decoded, FrameCodec, dbc_sha256
 from hil.node import ControllerNode, Pose, build_controller
 from hil.outdir import lock_out_dir
-from hil.pacing import Lateness, Pacer, PartTimes
+from hil.pacing import Lateness, Pacer, PartTimes, timer_slack
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import Rows, SimSide, StepOut, dict_rows
 from logs.topics import (BUS_DROPS, CAN_PREFIX, CAN_RAW, CONTROLLER_STATE, DRIVE_STATUS, EVENTS, MAVLINK_ODOMETRY,
@@ -595,13 +595,16 @@ class _BusTransport:
             parts.add("while_waiting", time.perf_counter_ns() - t1)
         got = []
         while True:
-            msg = self.bus.recv(timeout=max(0.0, until - time.monotonic()))
+            called = time.monotonic()
+            msg = self.bus.recv(timeout=max(0.0, until - called))
             if msg is None:
                 break
             got.append(msg)
         if parts is not None:
             t2 = time.perf_counter_ns()
-            parts.add("window_overrun", round((time.monotonic() - until) * 1e9))
+            # the last wait's wake-up: how long after its timeout (the window's end, or its call
+            # if the window was over already) the wait gave up
+            parts.add("window_overrun", round((time.monotonic() - max(until, called)) * 1e9))
         self._check_alive(so.t)
         self._drain_telemetry(so.t, states=0)
         self._check_drops(so.t)
@@ -950,6 +953,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     lateness: Lateness | None = None  # real time only
     pacer: Pacer | None = None
     parts: PartTimes | None = None  # real time: each step's parts timed, for /run/summary
+    slack_before: int | None = None  # real time: this thread's timer slack before the loop
     ahead = None  # the report's writer, started ahead (hil.report_ahead)
     frozen = False  # the GC's generations frozen for a real-time loop
     tmp_scenario: Path | None = None
@@ -1039,6 +1043,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                                "after_window", "step_work"))
             pacer = Pacer(wall0, scenario.control_period / scenario.speed, parts=parts)
             transport.parts = parts
+            slack_before = timer_slack(1)  # the sleeps and the windows' ends wake when asked (hil.pacing)
         t_prev = -1.0
         if realtime:
             # start-up's objects (imports, FMU, codecs: ~10^5) out of the cyclic GC's reach for the
@@ -1124,6 +1129,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
             _mark("last_step")
         if frozen:
             gc.unfreeze()
+        if slack_before is not None:
+            timer_slack(slack_before)
         if probe is not None and transport is not None and looping:
             probe.loop_ended(transport)
         if transport is not None:

@@ -112,3 +112,23 @@ def test_pacer_times_the_sleeps_wake_up_and_the_spin():
     # the clock's sleep wakes 150 us late (plus the read's microsecond); the spin takes the rest of 300 us
     assert s["part_wake_p50_s"] == pytest.approx(151e-6, abs=1.5e-6)
     assert s["part_spin_max_s"] == pytest.approx(300e-6 - 151e-6, abs=3e-6)
+
+
+@pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="prctl timer slack is Linux's")
+def test_timer_slack_is_set_for_the_thread_and_given_back():
+    import threading
+
+    from hil.pacing import timer_slack
+
+    before = timer_slack(1)
+    assert before is not None and before > 0
+    try:
+        assert timer_slack(1) == 1  # what the first call set
+        seen = []
+        t = threading.Thread(target=lambda: seen.append((timer_slack(777), timer_slack(777))))
+        t.start()
+        t.join()
+        assert seen == [(1, 777)]  # a new thread starts with its creator's, and sets its own
+    finally:
+        assert timer_slack(before) == 1  # this thread's was not changed by the other
+    assert timer_slack(before) == before
