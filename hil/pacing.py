@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import collections
 import ctypes
+import os
 import sys
 import time
 from array import array
@@ -35,9 +36,62 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["Lateness", "Pacer", "PartTimes", "timer_slack"]
+from ddmr_errors import UserError
+
+__all__ = ["Lateness", "Pacer", "PartTimes", "PRIORITY_ENV", "fifo_priority", "priority_setting",
+           "restore_scheduling", "timer_slack"]
+
+PRIORITY_ENV = "DDMR_HIL_RT_PRIORITY"  # real time: the loop thread's SCHED_FIFO priority (1-99), unset/off: none
 
 _PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30  # linux/prctl.h
+
+
+def priority_setting(setting: str | None = None) -> int:
+    """The SCHED_FIFO priority asked for: ``setting`` (None: the DDMR_HIL_RT_PRIORITY variable);
+    unset, "", "off", "0": 0 (none). Anything else but a priority the OS has is bad input."""
+    given = os.environ.get(PRIORITY_ENV, "") if setting is None else str(setting)
+    text = given.strip().lower()
+    if text in ("", "off", "none", "no", "false", "0"):
+        return 0
+    low, high = ((os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO))
+                 if hasattr(os, "SCHED_FIFO") else (1, 99))
+    try:
+        priority = int(text)
+    except ValueError:
+        priority = -1
+    if not low <= priority <= high:
+        raise UserError(f"{PRIORITY_ENV}={given!r}: must be off or a SCHED_FIFO priority from {low} to {high}",
+                        key=PRIORITY_ENV, value=given)
+    return priority
+
+
+def fifo_priority(priority: int) -> tuple[tuple[int, int] | None, int]:
+    """Put the calling thread (a real-time run's loop) under SCHED_FIFO at ``priority``
+    (priority_setting's; 0: not).
+
+    Returns (the thread's (policy, priority) before, for restore_scheduling, or None if
+    nothing changed; the priority in effect, 0 for none). Opt-in: on a shared machine the
+    tail of the step lateness is the neighbours' preemption (20 s at 1 kHz, load ~2 on 2
+    CPUs: p99 1.8 ms as a normal process, 5 us under FIFO 1). Children do not inherit it
+    (SCHED_RESET_ON_FORK), the recorder's writer thread (started before) keeps its own, and
+    the kernel's real-time throttling leaves the other processes 5 % of each CPU at least.
+    Where it is not permitted (no CAP_SYS_NICE, RLIMIT_RTPRIO) the run goes on as it would
+    without it and says so (priority 0 in /run/summary).
+    """
+    if priority <= 0 or not hasattr(os, "SCHED_FIFO"):
+        return None, 0
+    before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0), os.sched_param(priority))
+    except OSError:  # not permitted here: a normal process
+        return None, 0
+    return before, priority
+
+
+def restore_scheduling(before: tuple[int, int] | None) -> None:
+    """The calling thread's scheduling as fifo_priority found it."""
+    if before is not None:
+        os.sched_setscheduler(0, before[0], os.sched_param(before[1]))
 
 
 def timer_slack(ns: int) -> int | None:

@@ -47,7 +47,8 @@ from hil.faults import FrameInjector, link_changes, process_actions
 from hil.frames import SYNC_ID, TORQUE_ID, Decoded, FrameCodec, dbc_sha256
 from hil.node import ControllerNode, Pose, build_controller
 from hil.outdir import lock_out_dir
-from hil.pacing import Lateness, Pacer, PartTimes, timer_slack
+from hil.pacing import (Lateness, Pacer, PartTimes, fifo_priority, priority_setting, restore_scheduling,
+                        timer_slack)
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import Rows, SimSide, StepOut, dict_rows
 from logs.topics import (BUS_DROPS, CAN_PREFIX, CAN_RAW, CONTROLLER_STATE, DRIVE_STATUS, EVENTS, MAVLINK_ODOMETRY,
@@ -933,6 +934,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
            else scenario.bus)
     transport_name = ("in-process" if in_process else f"external controller on {bus}" if external_pose_url
                       else f"process on {bus}")
+    rt_wanted = priority_setting() if mode == "realtime" else 0  # bad input before anything starts
     if record and out is not None:
         mcap_path = out / "run.mcap"
         settings = {"controller": scenario.controller, "trajectory": scenario.trajectory, "plant": scenario.plant_params(),
@@ -954,6 +956,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     pacer: Pacer | None = None
     parts: PartTimes | None = None  # real time: each step's parts timed, for /run/summary
     slack_before: int | None = None  # real time: this thread's timer slack before the loop
+    sched_before: tuple[int, int] | None = None  # real time: its scheduling before (DDMR_HIL_RT_PRIORITY)
+    rt_priority = 0
     ahead = None  # the report's writer, started ahead (hil.report_ahead)
     frozen = False  # the GC's generations frozen for a real-time loop
     tmp_scenario: Path | None = None
@@ -1044,6 +1048,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
             pacer = Pacer(wall0, scenario.control_period / scenario.speed, parts=parts)
             transport.parts = parts
             slack_before = timer_slack(1)  # the sleeps and the windows' ends wake when asked (hil.pacing)
+            sched_before, rt_priority = fifo_priority(rt_wanted)  # opt-in: SCHED_FIFO for this thread (hil.pacing)
         t_prev = -1.0
         if realtime:
             # start-up's objects (imports, FMU, codecs: ~10^5) out of the cyclic GC's reach for the
@@ -1131,6 +1136,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
             gc.unfreeze()
         if slack_before is not None:
             timer_slack(slack_before)
+        restore_scheduling(sched_before)
         if probe is not None and transport is not None and looping:
             probe.loop_ended(transport)
         if transport is not None:
@@ -1155,6 +1161,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                                            **(lateness.summary() if lateness is not None else {}),
                                            **(pacer.summary() if pacer is not None else {}),
                                            **(parts.summary() if parts is not None else {}),
+                                           **({"rt_priority": rt_priority} if pacer is not None else {}),
                                            **(sim.guard.count_record() if sim is not None else {})})
             counts = recorder.counts()
             recorder.close()

@@ -132,3 +132,35 @@ def test_timer_slack_is_set_for_the_thread_and_given_back():
     finally:
         assert timer_slack(before) == 1  # this thread's was not changed by the other
     assert timer_slack(before) == before
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "SCHED_FIFO"), reason="no SCHED_FIFO here")
+def test_fifo_priority_is_opt_in_checked_and_given_back(monkeypatch):
+    import os
+
+    from ddmr_errors import UserError
+    from hil.pacing import fifo_priority, priority_setting, restore_scheduling
+
+    for off in ("", "off", "0", " OFF "):
+        assert priority_setting(off) == 0
+    monkeypatch.delenv("DDMR_HIL_RT_PRIORITY", raising=False)
+    assert priority_setting() == 0  # unset: none
+    monkeypatch.setenv("DDMR_HIL_RT_PRIORITY", "7")
+    assert priority_setting() == 7
+    for bad in ("high", "100", "-3"):
+        with pytest.raises(UserError, match=f"DDMR_HIL_RT_PRIORITY={bad!r}: must be off or a SCHED_FIFO priority "
+                                            "from 1 to 99"):
+            priority_setting(bad)
+    assert fifo_priority(0) == (None, 0)
+    policy = os.sched_getscheduler(0)
+    before, priority = fifo_priority(1)
+    try:
+        if before is None:  # not permitted here: nothing changed
+            assert priority == 0 and os.sched_getscheduler(0) == policy
+        else:
+            assert priority == 1 and before[0] == policy
+            assert os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0) == os.SCHED_FIFO
+            assert os.sched_getparam(0).sched_priority == 1
+    finally:
+        restore_scheduling(before)
+    assert os.sched_getscheduler(0) == policy
