@@ -147,3 +147,55 @@ def test_packed_poses_are_what_foxglove_sdk_encodes(t, x, y, psi):
         name, _, data = schema_of(cls)
         klass = runtime_class(data, name)
         assert klass.FromString(ours) == klass.FromString(theirs)
+
+
+def test_scene_bytes_are_the_line_strips_of_the_rows_points(tmp_path):
+    """/scene's paths are kept as Point3 a step (not made all at once in the /scene step):
+    each SceneUpdate is, byte for byte, the one built from the rows' (x, y) at /scene time."""
+    import foxglove.messages as fm
+
+    from logs.recorder import Recorder
+    from logs.scene import FoxgloveTopics
+
+    path = tmp_path / "scene.mcap"
+    rec = Recorder(path)
+    fox = FoxgloveTopics(rec)
+    plant = fox.row_writer("/plant/state", ("t", "x", "y", "psi"), (float,) * 4)
+    reference = fox.row_writer("/reference", ("t", "x_ref", "y_ref"), (float,) * 3)
+    steps, dt = 2500, 0.001
+    xy = [(math.cos(0.002 * k) + 1e-3 * (k % 7), math.sin(0.002 * k)) for k in range(steps)]
+    ref = [(math.cos(0.002 * k + 0.1), 0.0 if k % 50 == 0 else math.sin(0.002 * k + 0.1)) for k in range(steps)]
+    for k in range(steps):
+        t = k * dt
+        reference(t, t, *ref[k])
+        plant(t, t, *xy[k], 0.002 * k)
+    rec.close()
+    with open(path, "rb") as f:
+        got = [(m.log_time, m.data) for _, c, m in make_reader(f).iter_messages(topics=[FOXGLOVE_SCENE])]
+    assert [t for t, _ in got] == [0, 1_000_000_000, 2_000_000_000]
+    # the same updates built independently: the points since the last update, joint included
+    start = 0
+    for (log_ns, data), k in zip(got, (0, 1000, 2000)):
+        stamp = fm.Timestamp(sec=log_ns // 1_000_000_000, nsec=0)
+        length, width, height = 0.30, 0.25, 0.12
+        entities = [fm.SceneEntity(
+            timestamp=stamp, frame_id="base_link", id="robot", frame_locked=True,
+            cubes=[fm.CubePrimitive(pose=fm.Pose(position=fm.Vector3(x=0.0, y=0.0, z=height / 2),
+                                                 orientation=fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
+                                    size=fm.Vector3(x=length, y=width, z=height),
+                                    color=fm.Color(r=0.2, g=0.45, b=0.9, a=0.9))],
+            arrows=[fm.ArrowPrimitive(pose=fm.Pose(position=fm.Vector3(x=0.0, y=0.0, z=height),
+                                                   orientation=fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
+                                      shaft_length=length * 0.6, shaft_diameter=0.02, head_length=0.08,
+                                      head_diameter=0.06, color=fm.Color(r=1.0, g=0.8, b=0.1, a=1.0))])]
+        for name, pts, color in (("robot", xy, fm.Color(r=0.2, g=0.45, b=0.9, a=1.0)),
+                                 ("reference", ref, fm.Color(r=0.9, g=0.3, b=0.2, a=1.0))):
+            segment = pts[start:k + 1]
+            if len(segment) >= 2:
+                entities.append(fm.SceneEntity(
+                    timestamp=stamp, frame_id="world", id=f"path/{name}/{k // 1000}",
+                    lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, thickness=0.02,
+                                            scale_invariant=False, color=color,
+                                            points=[fm.Point3(x=px, y=py, z=0.0) for px, py in segment])]))
+        assert data == fm.SceneUpdate(entities=entities).encode(), f"/scene at {log_ns} ns"
+        start = k
