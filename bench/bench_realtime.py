@@ -17,6 +17,11 @@ wake-up lateness, the spin, the send, the work in the receive window (the frame
 log and the recorder's flush), how late the window's end was seen, and the
 step's work after it. They say where the tail comes from and are less
 sensitive to the neighbours than the lateness.
+
+DDMR_BENCH_REALTIME_PRIORITY (1-99; default: none) runs it with that
+SCHED_FIFO priority for the loop thread (DDMR_HIL_RT_PRIORITY, hil.pacing): on
+a shared machine the lateness's tail is mostly the neighbours' preemption. The
+figures say which priority the run had (0: none, or not permitted).
 """
 from __future__ import annotations
 
@@ -34,6 +39,7 @@ import tomli_w
 from bench._common import ROOT
 
 DURATION_S = float(os.environ.get("DDMR_BENCH_REALTIME_S", "60"))
+PRIORITY = os.environ.get("DDMR_BENCH_REALTIME_PRIORITY", "")  # -> DDMR_HIL_RT_PRIORITY of the run
 PERIOD_S = 0.001
 GOAL_P999_FRACTION = 0.2  # of the period
 
@@ -54,7 +60,8 @@ def realtime_run(duration_s: float, period_s: float = PERIOD_S) -> dict:
     out = tmp / "run"
     load0, t0 = _loadavg(), time.monotonic()
     proc = subprocess.run([sys.executable, "-m", "hil.cli", "run", str(scenario), "--mode", "realtime",
-                           "--out", str(out)], cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
+                           "--out", str(out)], cwd=ROOT,
+                          env={**os.environ, "PYTHONPATH": str(ROOT), "DDMR_HIL_RT_PRIORITY": PRIORITY},
                           stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                           timeout=duration_s * 4 + 300)
     wall = time.monotonic() - t0
@@ -62,24 +69,28 @@ def realtime_run(duration_s: float, period_s: float = PERIOD_S) -> dict:
         raise RuntimeError(f"real-time run exited {proc.returncode}: {proc.stderr[-500:]}")
     metrics = json.loads((out / "metrics.json").read_text())
     rt = next(iter(metrics["runs"].values()))["realtime"] or {}
-    return {"duration_s": duration_s, "period_s": period_s, "wall_s": wall, "realtime": rt,
-            "parts": _parts(out / "run.mcap"), "loadavg_start": load0, "loadavg_end": _loadavg()}
+    parts, priority = _summary(out / "run.mcap")
+    return {"duration_s": duration_s, "period_s": period_s, "wall_s": wall, "realtime": rt, "parts": parts,
+            "rt_priority": priority, "loadavg_start": load0, "loadavg_end": _loadavg()}
 
 
-def _parts(mcap: Path) -> dict[str, float]:
-    """The run's /run/summary part_* fields (s): each step part's percentiles (hil.pacing.PartTimes)."""
+def _summary(mcap: Path) -> tuple[dict[str, float], int]:
+    """The run's /run/summary part_* fields (s: each step part's percentiles, hil.pacing.PartTimes)
+    and its loop thread's SCHED_FIFO priority (0: none)."""
     from logs.reader import load_run
     from logs.topics import RUN_SUMMARY
 
     summary = load_run(mcap).table(RUN_SUMMARY)
-    return {name[len("part_"):]: float(col[-1]) for name, col in summary.items() if name.startswith("part_")}
+    parts = {name[len("part_"):]: float(col[-1]) for name, col in summary.items() if name.startswith("part_")}
+    return parts, int(summary["rt_priority"][-1]) if "rt_priority" in summary else 0
 
 
 def run() -> list[dict]:
     r = realtime_run(DURATION_S)
     rt, period = r["realtime"], r["period_s"]
     what = (f"real-time circle at {1 / period:g} Hz, {r['duration_s']:g} s of sim time, full stack (controller "
-            f"process, default bus, MAVLink, recording), load average {r['loadavg_start']:.2f} -> "
+            f"process, default bus, MAVLink, recording), loop thread SCHED_FIFO priority "
+            f"{r['rt_priority']} (0: none), load average {r['loadavg_start']:.2f} -> "
             f"{r['loadavg_end']:.2f}")
     missed = rt.get("missed_deadlines", -1)
     p999 = rt.get("lateness_p999_s")
