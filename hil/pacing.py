@@ -65,33 +65,36 @@ def priority_setting(setting: str | None = None) -> int:
     return priority
 
 
-def fifo_priority(priority: int) -> tuple[tuple[int, int] | None, int]:
-    """Put the calling thread (a real-time run's loop) under SCHED_FIFO at ``priority``
-    (priority_setting's; 0: not).
+def fifo_priority(priority: int, thread_id: int = 0) -> tuple[tuple[int, int] | None, int]:
+    """Put a thread (``thread_id``, a native id; 0: the calling one, a real-time run's loop)
+    under SCHED_FIFO at ``priority`` (priority_setting's; 0: not).
 
     Returns (the thread's (policy, priority) before, for restore_scheduling, or None if
     nothing changed; the priority in effect, 0 for none). Opt-in: on a shared machine the
     tail of the step lateness is the neighbours' preemption (20 s at 1 kHz, load ~2 on 2
     CPUs: p99 1.8 ms as a normal process, 5 us under FIFO 1). Children do not inherit it
-    (SCHED_RESET_ON_FORK), the recorder's writer thread (started before) keeps its own, and
-    the kernel's real-time throttling leaves the other processes 5 % of each CPU at least.
-    Where it is not permitted (no CAP_SYS_NICE, RLIMIT_RTPRIO) the run goes on as it would
-    without it and says so (priority 0 in /run/summary).
+    (SCHED_RESET_ON_FORK), and the kernel's real-time throttling leaves the other processes
+    5 % of each CPU at least. Where it is not permitted (no CAP_SYS_NICE, RLIMIT_RTPRIO)
+    the run goes on as it would without it and says so (priority 0 in /run/summary).
     """
     if priority <= 0 or not hasattr(os, "SCHED_FIFO"):
         return None, 0
-    before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0), os.sched_param(priority))
-    except OSError:  # not permitted here: a normal process
+        before = (os.sched_getscheduler(thread_id), os.sched_getparam(thread_id).sched_priority)
+        os.sched_setscheduler(thread_id, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0),
+                              os.sched_param(priority))
+    except OSError:  # not permitted here (or the thread is gone): as it was
         return None, 0
     return before, priority
 
 
-def restore_scheduling(before: tuple[int, int] | None) -> None:
-    """The calling thread's scheduling as fifo_priority found it."""
+def restore_scheduling(before: tuple[int, int] | None, thread_id: int = 0) -> None:
+    """A thread's scheduling as fifo_priority found it (a thread that has ended meanwhile: nothing)."""
     if before is not None:
-        os.sched_setscheduler(0, before[0], os.sched_param(before[1]))
+        try:
+            os.sched_setscheduler(thread_id, before[0], os.sched_param(before[1]))
+        except ProcessLookupError:
+            pass
 
 
 def timer_slack(ns: int) -> int | None:

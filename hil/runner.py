@@ -957,6 +957,7 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     parts: PartTimes | None = None  # real time: each step's parts timed, for /run/summary
     slack_before: int | None = None  # real time: this thread's timer slack before the loop
     sched_before: tuple[int, int] | None = None  # real time: its scheduling before (DDMR_HIL_RT_PRIORITY)
+    writer_sched: tuple[int, tuple[int, int] | None] | None = None  # the recorder's writer thread's: (id, before)
     rt_priority = 0
     ahead = None  # the report's writer, started ahead (hil.report_ahead)
     frozen = False  # the GC's generations frozen for a real-time loop
@@ -1049,6 +1050,11 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
             transport.parts = parts
             slack_before = timer_slack(1)  # the sleeps and the windows' ends wake when asked (hil.pacing)
             sched_before, rt_priority = fifo_priority(rt_wanted)  # opt-in: SCHED_FIFO for this thread (hil.pacing)
+            writer_id = recorder.writer_thread_id if recorder is not None else None
+            if rt_priority and writer_id is not None:
+                # the writer thread too: a neighbour preempting it while it holds the GIL held the loop
+                # (a priority inversion: the loop waited for the GIL up to ms after each timed wait)
+                writer_sched = (writer_id, fifo_priority(rt_priority, writer_id)[0])
         t_prev = -1.0
         if realtime:
             # start-up's objects (imports, FMU, codecs: ~10^5) out of the cyclic GC's reach for the
@@ -1137,6 +1143,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         if slack_before is not None:
             timer_slack(slack_before)
         restore_scheduling(sched_before)
+        if writer_sched is not None:
+            restore_scheduling(writer_sched[1], writer_sched[0])
         if probe is not None and transport is not None and looping:
             probe.loop_ended(transport)
         if transport is not None:

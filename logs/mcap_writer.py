@@ -176,6 +176,12 @@ class ChunkedWriter:
         self.check()
         thread.submit(fn, args)
 
+    @property
+    def thread_id(self) -> int | None:
+        """The writer thread's native id (background), else None: e.g. to give it the
+        scheduling of a real-time loop, which waits for the GIL it holds."""
+        return self._thread.thread.native_id if self._thread is not None else None
+
     def check(self) -> None:
         """Raise the writer thread's error, if it had one (ChunkWriteError)."""
         thread = self._thread

@@ -283,6 +283,11 @@ class Recorder:
         self._finalizer()
 
     @property
+    def writer_thread_id(self) -> int | None:
+        """The native id of the writer thread (background=True), else None."""
+        return self._writer.thread_id
+
+    @property
     def closed(self) -> bool:
         return self._sink.closed
 

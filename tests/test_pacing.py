@@ -164,3 +164,27 @@ def test_fifo_priority_is_opt_in_checked_and_given_back(monkeypatch):
     finally:
         restore_scheduling(before)
     assert os.sched_getscheduler(0) == policy
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "SCHED_FIFO"), reason="no SCHED_FIFO here")
+def test_fifo_priority_of_another_thread_and_of_one_gone(tmp_path):
+    import os
+
+    from hil.pacing import fifo_priority, restore_scheduling
+    from logs.recorder import Recorder
+
+    rec = Recorder(tmp_path / "x.mcap", background=True)
+    tid = rec.writer_thread_id
+    assert tid is not None and tid != __import__("threading").get_native_id()
+    policy = os.sched_getscheduler(tid)
+    before, priority = fifo_priority(2, tid)
+    if before is not None:  # permitted here
+        assert priority == 2 and before[0] == policy
+        assert os.sched_getscheduler(tid) & ~getattr(os, "SCHED_RESET_ON_FORK", 0) == os.SCHED_FIFO
+        assert os.sched_getparam(tid).sched_priority == 2
+        assert os.sched_getscheduler(0) == policy  # the caller's own is untouched
+        restore_scheduling(before, tid)
+        assert os.sched_getscheduler(tid) == policy
+    rec.close()
+    restore_scheduling((policy, 0), tid)  # the thread has ended: nothing to do, no error
+    assert Recorder(tmp_path / "y.mcap").writer_thread_id is None  # no writer thread
