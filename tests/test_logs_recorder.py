@@ -247,11 +247,12 @@ def test_register_declares_the_schema(tmp_path, encoding):
         jsonschema.validate(obj, s)
 
 
-def test_an_uncaught_exception_still_closes_the_file(tmp_path):
+@pytest.mark.parametrize("background", [False, True], ids=["direct", "writer_thread"])
+def test_an_uncaught_exception_still_closes_the_file(tmp_path, background):
     path = tmp_path / "run.mcap"
     script = (
         "from logs.recorder import Recorder\n"
-        f"rec = Recorder({str(path)!r})\n"
+        f"rec = Recorder({str(path)!r}, chunk_size=512, background={background})\n"
         "for k in range(100):\n"
         "    rec.write('/x', k * 0.01, {'k': k})\n"
         "raise KeyboardInterrupt\n"
