@@ -7,7 +7,12 @@ gives the same frames and states on every bus and under any load.
 
 Real time: the same loop paced to the wall clock times ``speed``; it never
 waits for the controller: the drives apply the newest command and zero the
-torque once it is older than their timeout.
+torque once it is older than their timeout. The recorder compresses and
+writes its chunks on a writer thread (logs.recorder ``background``), the loop
+thread's timed waits have a 1 ns timer slack, each step's parts are timed
+into /run/summary (hil.pacing.PartTimes), and DDMR_HIL_RT_PRIORITY=1-99 runs
+the loop thread and the writer thread under SCHED_FIFO where permitted (the
+tail of the lateness on a shared machine is preemption: hil.pacing.fifo_priority).
 
 The controller runs as its own OS process (``ProcessTransport``) or, for
 sweeps and for the equivalence test, called in this process through the same
