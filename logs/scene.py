@@ -138,12 +138,8 @@ class FoxgloveTopics:
         self.packer = (native if native is not None else _Packer()) if fast else None
         self._next_scene = 0.0
         self._segment = 0
-        # the paths since the last /scene, as the Point3 its line strips take: made one a step
-        # rather than all at once in the /scene step (at 1 kHz 2000 of them, ~0.5 ms inside one
-        # real-time step's receive window)
-        self._point = fm.Point3
-        self._robot_path: list[Any] = []
-        self._ref_path: list[Any] = []
+        self._robot_path: list[tuple[float, float]] = []
+        self._ref_path: list[tuple[float, float]] = []
         self._last_ref: tuple[float, float] | None = None
         self._ref_psi = 0.0
         self._encoded: dict[str, Callable[[float, bytes], None]] = {}  # _writer's, per topic
@@ -230,7 +226,7 @@ class FoxgloveTopics:
                 self._plant_writers = (self._encoded[FOXGLOVE_TF], self._encoded[FOXGLOVE_ROBOT_POSE])
         else:
             self._plant_sdk(t, x, y, psi)
-        self._robot_path.append(self._point(x=x, y=y, z=0.0))
+        self._robot_path.append((x, y))
         if t >= self._next_scene - 1e-9:
             self._scene(t)
             self._next_scene = t + self.scene_period_s
@@ -266,7 +262,7 @@ class FoxgloveTopics:
         else:
             self._emit(FOXGLOVE_REFERENCE_POSE, t, self.fm.PoseInFrame(
                 timestamp=self._stamp(t), frame_id=WORLD_FRAME, pose=self._pose(x, y, self._ref_psi)).encode())
-        self._ref_path.append(self._point(x=x, y=y, z=0.0))
+        self._ref_path.append((x, y))
 
     def _scene(self, t: float) -> None:
         fm = self.fm
@@ -289,7 +285,7 @@ class FoxgloveTopics:
                     timestamp=stamp, frame_id=WORLD_FRAME, id=f"path/{name}/{self._segment}",
                     lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, thickness=0.02,
                                             scale_invariant=False, color=color,
-                                            points=path)]))
+                                            points=[fm.Point3(x=px, y=py, z=0.0) for px, py in path])]))
             del path[:-1]  # the next segment starts where this one ends
         self._segment += 1
         self._emit(FOXGLOVE_SCENE, t, fm.SceneUpdate(entities=entities).encode())
