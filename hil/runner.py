@@ -7,7 +7,12 @@ gives the same frames and states on every bus and under any load.
 
 Real time: the same loop paced to the wall clock times ``speed``; it never
 waits for the controller: the drives apply the newest command and zero the
-torque once it is older than their timeout.
+torque once it is older than their timeout. The recorder compresses and
+writes its chunks on a writer thread (logs.recorder ``background``), the loop
+thread's timed waits have a 1 ns timer slack, each step's parts are timed
+into /run/summary (hil.pacing.PartTimes), and DDMR_HIL_RT_PRIORITY=1-99 runs
+the loop thread and the writer thread under SCHED_FIFO where permitted (the
+tail of the lateness on a shared machine is preemption: hil.pacing.fifo_priority).
 
 The controller runs as its own OS process (``ProcessTransport``) or, for
 sweeps and for the equivalence test, called in this process through the same
@@ -47,7 +52,8 @@ from hil.faults import FrameInjector, link_changes, process_actions
 from hil.frames import SYNC_ID, TORQUE_ID, Decoded, FrameCodec, dbc_sha256
 from hil.node import ControllerNode, Pose, build_controller
 from hil.outdir import lock_out_dir
-from hil.pacing import Lateness, Pacer
+from hil.pacing import (Lateness, Pacer, PartTimes, fifo_priority, priority_setting, restore_scheduling,
+                        timer_slack)
 from hil.scenario import DEFAULT_BUS, Scenario
 from hil.sim import Rows, SimSide, StepOut, dict_rows
 from logs.topics import (BUS_DROPS, CAN_PREFIX, CAN_RAW, CONTROLLER_STATE, DRIVE_STATUS, EVENTS, MAVLINK_ODOMETRY,
@@ -548,6 +554,7 @@ class _BusTransport:
         self._answered = False  # the controller has answered a step of this run
         self._newest_sent: int | None = None  # the newest step whose Sync went out
         self.stalls = 0  # stall events the controller reported (real time)
+        self.parts: PartTimes | None = None  # real time: exchange_realtime's parts timed (hil.pacing)
         codec = FrameCodec()
         self.decode: Callable[[can.Message], Decoded | None] = codec.decode  # the runner's, per step
         self.step_modulo = codec.step_modulo
@@ -628,17 +635,33 @@ class _BusTransport:
 
     def exchange_realtime(self, so: StepOut, frames: list[can.Message], send_pose: bool,
                           until: float, while_waiting: Callable[[], None] = lambda: None) -> list[can.Message]:
+        parts = self.parts
+        if parts is not None:
+            t0 = time.perf_counter_ns()
         self._send(so, frames, send_pose)
+        if parts is not None:
+            t1 = time.perf_counter_ns()
+            parts.add("send", t1 - t0)
         while_waiting()
+        if parts is not None:
+            parts.add("while_waiting", time.perf_counter_ns() - t1)
         got = []
         while True:
-            msg = self.bus.recv(timeout=max(0.0, until - time.monotonic()))
+            called = time.monotonic()
+            msg = self.bus.recv(timeout=max(0.0, until - called))
             if msg is None:
                 break
             got.append(msg)
+        if parts is not None:
+            t2 = time.perf_counter_ns()
+            # the last wait's wake-up: how long after its timeout (the window's end, or its call
+            # if the window was over already) the wait gave up
+            parts.add("window_overrun", round((time.monotonic() - max(until, called)) * 1e9))
         self._check_alive(so.t)
         self._drain_telemetry(so.t, states=0)
         self._check_drops(so.t)
+        if parts is not None:
+            parts.add("after_window", time.perf_counter_ns() - t2)
         return got
 
     def _check_drops(self, t: float) -> None:
@@ -962,13 +985,17 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
            else scenario.bus)
     transport_name = ("in-process" if in_process else f"external controller on {bus}" if external_pose_url
                       else f"process on {bus}")
+    rt_wanted = priority_setting() if mode == "realtime" else 0  # bad input before anything starts
     if record and out is not None:
         mcap_path = out / "run.mcap"
         settings = {"controller": scenario.controller, "trajectory": scenario.trajectory, "plant": scenario.plant_params(),
                     "noise": scenario.noise, "disturbance": scenario.disturbance, "control_period": scenario.control_period,
                     "duration": scenario.duration, "drive_timeout": scenario.drive_timeout}
+        # real time: zstd and the file writes on the recorder's writer thread, never in a step
+        # (a chunk's took up to 1.4 ms inside the receive window at 1 kHz)
         recorder = Recorder(mcap_path, attachments={"scenario.toml": scenario.text,
-                                                    "settings.json": json.dumps(settings, indent=2)}, sinks=sinks)
+                                                    "settings.json": json.dumps(settings, indent=2)}, sinks=sinks,
+                            background=mode == "realtime")
     deferred = _Deferred(FoxgloveTopics(recorder) if recorder is not None else None)  # + Foxglove's 3D topics
     rec: Record = deferred.record
 
@@ -978,6 +1005,11 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
     pinned = _Pinned(None)
     lateness: Lateness | None = None  # real time only
     pacer: Pacer | None = None
+    parts: PartTimes | None = None  # real time: each step's parts timed, for /run/summary
+    slack_before: int | None = None  # real time: this thread's timer slack before the loop
+    sched_before: tuple[int, int] | None = None  # real time: its scheduling before (DDMR_HIL_RT_PRIORITY)
+    writer_sched: tuple[int, tuple[int, int] | None] | None = None  # the recorder's writer thread's: (id, before)
+    rt_priority = 0
     ahead = None  # the report's writer, started ahead (hil.report_ahead)
     frozen = False  # the GC's generations frozen for a real-time loop
     tmp_scenario: Path | None = None
@@ -1064,7 +1096,17 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
         wall0 = time.monotonic()
         if realtime:
             lateness = Lateness(wall0, scenario.control_period / scenario.speed)
-            pacer = Pacer(wall0, scenario.control_period / scenario.speed)
+            parts = PartTimes(("wake", "spin", "send", "while_waiting", "record_flush", "window_overrun",
+                               "after_window", "step_work"))
+            pacer = Pacer(wall0, scenario.control_period / scenario.speed, parts=parts)
+            transport.parts = parts
+            slack_before = timer_slack(1)  # the sleeps and the windows' ends wake when asked (hil.pacing)
+            sched_before, rt_priority = fifo_priority(rt_wanted)  # opt-in: SCHED_FIFO for this thread (hil.pacing)
+            writer_id = recorder.writer_thread_id if recorder is not None else None
+            if rt_priority and writer_id is not None:
+                # the writer thread too: a neighbour preempting it while it holds the GIL held the loop
+                # (a priority inversion: the loop waited for the GIL up to ms after each timed wait)
+                writer_sched = (writer_id, fifo_priority(rt_priority, writer_id)[0])
         t_prev = -1.0
         if realtime:
             # start-up's objects (imports, FMU, codecs: ~10^5) out of the cyclic GC's reach for the
@@ -1093,7 +1135,12 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                 def while_waiting(frames=out_frames, t=so.t) -> None:
                     with stop.deferred():  # the log is written whole: a signal waits for it
                         frame_log(frames, t, "sim", "tx")
-                        deferred.flush()
+                        if parts is None:
+                            deferred.flush()
+                        else:
+                            t_flush = time.perf_counter_ns()
+                            deferred.flush()
+                            parts.add("record_flush", time.perf_counter_ns() - t_flush)
 
                 send_pose = not (faults.links and faults.link_down("pose", so.t))
                 with stop.interruptible():  # only the wait for the answer: a signal ends it at once
@@ -1104,11 +1151,14 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                     else:
                         got = transport.exchange(so, out_frames, send_pose, while_waiting)
                 if realtime:
+                    t_work = time.perf_counter_ns()
                     got = _guard_realtime(guard, got, so, rec, frame_log)
                 got = to_drives(k, so.t, got)
                 frame_log(got, so.t, "controller", "rx")
                 sim.incoming(k, got, decode)
                 sim.advance(k)
+                if parts is not None:
+                    parts.add("step_work", time.perf_counter_ns() - t_work)
                 if bar is not None and k % 200 == 0:
                     bar(k)
             k = steps
@@ -1142,6 +1192,11 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
             _mark("last_step")
         if frozen:
             gc.unfreeze()
+        if slack_before is not None:
+            timer_slack(slack_before)
+        restore_scheduling(sched_before)
+        if writer_sched is not None:
+            restore_scheduling(writer_sched[1], writer_sched[0])
         if probe is not None and transport is not None and looping:
             probe.loop_ended(transport)
         if transport is not None:
@@ -1165,6 +1220,8 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                                            "telemetry_dropped": deferred.dropped_late,
                                            **(lateness.summary() if lateness is not None else {}),
                                            **(pacer.summary() if pacer is not None else {}),
+                                           **(parts.summary() if parts is not None else {}),
+                                           **({"rt_priority": rt_priority} if pacer is not None else {}),
                                            **(sim.guard.count_record() if sim is not None else {})})
             counts = recorder.counts()
             recorder.close()
