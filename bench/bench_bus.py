@@ -37,7 +37,8 @@ from hil.canbus.remote_hub import remote_hub
 ROOT = Path(__file__).resolve().parent.parent
 ROUNDS = 20
 BLOCK = {"raw": 500, "relay": 500, "socket": 500, "socket_python": 500, "remote": 150,
-         "broker_c_raw": 500, "broker_python_raw": 500, "raw_1cpu": 500, "socket_1cpu": 500, "socket_python_1cpu": 500}  # round trips per path per round
+         "broker_c_raw": 500, "broker_python_raw": 500, "raw_1cpu": 500, "socket_1cpu": 500, "socket_python_1cpu": 500,
+         "shm": 500, "shm_1cpu": 500}  # round trips per path per round
 WARMUP = 200
 PAYLOAD = bytes(range(8))
 STOP_ID = 0x7FF
@@ -330,6 +331,8 @@ def measure(rounds: int = ROUNDS) -> tuple[dict[str, list[int]], str | None, dic
             "remote": stack.enter_context(bus_path(remote_spec)),
         }
         if find_compiler() is not None:
+            pings["shm"] = stack.enter_context(bus_path(f"shm:{d}/bench-shm"))
+        if find_compiler() is not None:
             pings["broker_c_raw"] = stack.enter_context(broker_raw_path(d, "c"))
         pings["broker_python_raw"] = stack.enter_context(broker_raw_path(d, "python"))
         pinned = {
@@ -337,6 +340,8 @@ def measure(rounds: int = ROUNDS) -> tuple[dict[str, list[int]], str | None, dic
             "socket_1cpu": stack.enter_context(bus_path(f"socket:{d}/bench-1")),
             "socket_python_1cpu": stack.enter_context(bus_path(f"socket:{d}/bench-py-1", broker="python")),
         }
+        if find_compiler() is not None:
+            pinned["shm_1cpu"] = stack.enter_context(bus_path(f"shm:{d}/bench-shm-1"))
         for name, ping in pinned.items():
             for pid in ping.pids:
                 os.sched_setaffinity(pid, {one_cpu})
@@ -393,6 +398,11 @@ def run() -> list[dict]:
                    "two processes and the broker on one CPU", s["socket_python_1cpu"], "bus.raw_unix_rtt_1cpu")
         + (_broker_cpu_figure("socket_1cpu", "c_1cpu", cpu, s, "python_1cpu") if default_broker == "c" else [])
         + _broker_cpu_figure("socket_python_1cpu", "python_1cpu", cpu, s)
+        + (_figures("bus.shm_rtt", "shm: bus (ddmr_shm: shared-memory ring, no broker; the sender wakes the "
+                    "receiver through its FIFO), 8-byte frame, two processes", s["shm"], "bus.raw_unix_rtt")
+           if s["shm"] else [])
+        + (_figures("bus.shm_rtt_1cpu", "shm: bus, 8-byte frame, the two processes on one CPU", s["shm_1cpu"],
+                    "bus.raw_unix_rtt_1cpu") if s["shm_1cpu"] else [])
         + _figures("bus.remote_rtt", "python-can-remote (websocket hub, virtual bus), 8-byte frame, two processes",
                    s["remote"], "bus.raw_unix_rtt")
     )

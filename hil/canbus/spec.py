@@ -10,6 +10,13 @@ spec                                   when to use it
                                        lives in the per-user directory (``$DDMR_CANBUS_DIR``, else
                                        ``$XDG_RUNTIME_DIR/ddmr``, else ``/tmp/ddmr-<uid>``); a PATH's
                                        directory must have mode 0700.
+``shm:NAME``, ``shm:/dir/PATH``        The same promises as ``socket:`` (lossless, one order, any
+                                       number of nodes of one user, passive listeners) with no broker
+                                       on the frame path: one shared-memory ring per channel
+                                       (``NAME.shm`` and a FIFO per node in the same 0700 directory),
+                                       the sender wakes the receivers itself. Needs a C compiler (its
+                                       ring is C, built on first use); python-can interface
+                                       ``ddmr_shm``. A separate channel from ``socket:`` of one name.
 ``socketcan:vcan0``, ``socketcan:can0`` Linux SocketCAN: ``vcan0`` to test against the kernel's
                                        virtual CAN, ``can0`` to face a real robot or ECU through a
                                        CAN adapter. Needs a kernel with AF_CAN (and root to create
@@ -60,6 +67,7 @@ __all__ = ["BusSpec", "BusSpecError", "STANDALONE_BUS", "SCHEMES", "parse_bus_sp
 #: scheme -> the python-can interface it opens
 SCHEMES = {
     "socket": "ddmr_socket",
+    "shm": "ddmr_shm",
     "socketcan": "socketcan",
     "remote": "remote",
     "udp_multicast": "udp_multicast",
@@ -171,6 +179,7 @@ def parse_bus_spec(spec: str) -> BusSpec:
 
 _EXAMPLES = {
     "socket": "give a channel name (socket:ddmr0) or a path (socket:/run/user/1000/ddmr/can0)",
+    "shm": "give a channel name (shm:ddmr0) or a path (shm:/run/user/1000/ddmr/can0)",
     "socketcan": "give a network interface (socketcan:vcan0, socketcan:can0)",
     "remote": "give the hub's URL (remote:ws://127.0.0.1:54701)",
     "udp_multicast": "give a multicast group (udp_multicast:239.74.163.2 or udp_multicast:239.74.163.2:43113)",
@@ -184,6 +193,14 @@ def _parse_socket(spec: str, rest: str) -> BusSpec:
     if "/" not in rest and rest in (".", ".."):
         raise _err(spec, f"{rest!r} is not a channel name; " + _EXAMPLES["socket"])
     return BusSpec("socket", SCHEMES["socket"], rest)
+
+
+def _parse_shm(spec: str, rest: str) -> BusSpec:
+    if "\0" in rest:
+        raise _err(spec, "the channel contains a NUL byte")
+    if "/" not in rest and rest in (".", ".."):
+        raise _err(spec, f"{rest!r} is not a channel name; " + _EXAMPLES["shm"])
+    return BusSpec("shm", SCHEMES["shm"], rest)
 
 
 def _parse_socketcan(spec: str, rest: str) -> BusSpec:
@@ -241,6 +258,7 @@ def _parse_virtual(spec: str, rest: str) -> BusSpec:
 
 _PARSERS = {
     "socket": _parse_socket,
+    "shm": _parse_shm,
     "socketcan": _parse_socketcan,
     "remote": _parse_remote,
     "udp_multicast": _parse_udp_multicast,
@@ -264,6 +282,11 @@ def open_bus(spec: str, *, receive_own_messages: bool = False, send_only: bool =
 
         return UnixSocketBus(parsed.channel, receive_own_messages=receive_own_messages, send_only=send_only,
                              node_name=node_name, claim=claim, **{**parsed.options, **kwargs})
+    if parsed.scheme == "shm":
+        from hil.canbus.shm import ShmBus
+
+        return ShmBus(parsed.channel, receive_own_messages=receive_own_messages, send_only=send_only,
+                      node_name=node_name, claim=claim, **{**parsed.options, **kwargs})
     if parsed.scheme == "udp_multicast" and receive_own_messages:
         raise BusSpecError(f"bus spec {spec!r}: python-can's udp_multicast does not take "
                            "receive_own_messages=True (its multicast loopback delivers own frames anyway, "
