@@ -41,7 +41,6 @@ import collections
 import glob
 import logging
 import os
-import select
 import stat
 import tempfile
 import threading
@@ -187,6 +186,7 @@ class ShmBus(can.BusABC):
         self._lost: Optional[str] = None
         self.peers: dict[int, NodeInfo] = {}
         self._ring_error = mod.RingError
+        self._reader_flag = mod.F_READER
         flags = (0 if send_only else mod.F_READER) | (mod.F_ECHO if receive_own_messages else 0) | (
             mod.F_CLAIM if claim else 0)
         with _DirLock(path.parent):
@@ -210,9 +210,17 @@ class ShmBus(can.BusABC):
     def fileno(self) -> int:
         return self._fifo
 
+    def unread(self) -> dict[NodeInfo, int]:
+        """Each live reader on the channel (this node too) and how many frames of the ring it has not
+        read yet (its own frames count until it reads past them): who holds the bus, and when a
+        passive listener has seen everything."""
+        seq = self._ring.write_seq
+        return {NodeInfo(nid, pid, name.decode(errors="replace")): seq - read_seq
+                for nid, pid, name, flags, read_seq in self._ring.nodes() if flags & self._reader_flag}
+
     def _refresh_peers(self) -> None:
         self.peers.update({nid: NodeInfo(nid, pid, name.decode(errors="replace"))
-                           for nid, pid, name, _flags in self._ring.nodes()})
+                           for nid, pid, name, _flags, _read_seq in self._ring.nodes()})
 
     # -- sending ---------------------------------------------------------
     _encode = UnixSocketBus._encode  # the same frame layout and checks

@@ -725,7 +725,7 @@ static PyObject *Ring_reap(Ring *self, PyObject *unused)
     return PyLong_FromLong(dropped);
 }
 
-/* nodes() -> [(node_id, pid, name bytes, flags)] of the used slots whose owner is alive */
+/* nodes() -> [(node_id, pid, name bytes, flags, read_seq)] of the used slots whose owner is alive */
 static PyObject *Ring_nodes(Ring *self, PyObject *unused)
 {
     (void)unused;
@@ -740,7 +740,8 @@ static PyObject *Ring_nodes(Ring *self, PyObject *unused)
         slot_t *s = &h->slots[i];
         if (atomic_load(&s->state) != SL_USED || !slot_alive(self, (int)i))
             continue;
-        PyObject *t = Py_BuildValue("(IIy#I)", s->node_id, s->pid, s->name, (Py_ssize_t)strnlen(s->name, 32), s->flags);
+        PyObject *t = Py_BuildValue("(IIy#IK)", s->node_id, s->pid, s->name, (Py_ssize_t)strnlen(s->name, 32), s->flags,
+                                     (unsigned long long)atomic_load(&s->read_seq));
         if (!t || PyList_Append(out, t) < 0)
             Py_CLEAR(out);
         Py_XDECREF(t);
@@ -769,7 +770,7 @@ static PyMethodDef Ring_methods[] = {
     {"recv_msgs", (PyCFunction)Ring_recv_msgs, METH_O, "recv_msgs(timeout|None) -> [Frame] (0..64)"},
     {"configure", (PyCFunction)Ring_configure, METH_VARARGS, "configure(cls, channel, peers, refresh)"},
     {"reap", (PyCFunction)Ring_reap, METH_NOARGS, "drop dead nodes that hold the ring; how many"},
-    {"nodes", (PyCFunction)Ring_nodes, METH_NOARGS, "[(node_id, pid, name, flags)] of the live nodes"},
+    {"nodes", (PyCFunction)Ring_nodes, METH_NOARGS, "[(node_id, pid, name, flags, read_seq)] of the live nodes"},
     {"fileno", (PyCFunction)Ring_fileno, METH_NOARGS, "the FIFO this node is woken through"},
     {NULL, NULL, 0, NULL},
 };
