@@ -253,24 +253,26 @@ def test_a_node_that_does_not_read_holds_the_sender_after_a_ring(chan_dir):
 
 def test_two_nodes_sending_without_reading_do_not_deadlock(chan_dir):
     path = str(chan_dir / "c")
-    n = 2 * RING + 100
+    n = 2 * RING + 100  # each sends two rings before it reads at all: both block, and drain while blocked
     with ShmBus(path) as a, ShmBus(path) as b:
-        errors = []
+        errors, got = [], {}
 
         def blast(bus, arb):
             try:
                 for i in range(n):
                     bus.send(msg(arb, SEQ.pack(i)), timeout=30)
+                got[arb] = [SEQ.unpack(bytes(bus.recv(30).data))[0] for _ in range(n)]
             except Exception as e:  # noqa: BLE001 (reported below)
                 errors.append(e)
 
-        ta = threading.Thread(target=blast, args=(a, 0x1))
-        tb = threading.Thread(target=blast, args=(b, 0x2))
-        ta.start(), tb.start()
-        ta.join(60), tb.join(60)
-        assert not errors and not ta.is_alive() and not tb.is_alive()
-        got_a, got_b = drain([a, b])
-    assert got_a == list(range(n)) and got_b == list(range(n))
+        threads = [threading.Thread(target=blast, args=(bus, arb)) for bus, arb in ((a, 0x1), (b, 0x2))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(90)
+        assert not errors and not any(t.is_alive() for t in threads)
+        assert a.recv(0.1) is None and b.recv(0) is None
+    assert got == {0x1: list(range(n)), 0x2: list(range(n))}
 
 
 def test_a_send_only_node_is_heard_and_never_holds_the_bus(chan_dir):
@@ -384,6 +386,21 @@ def test_killed_nodes_leave_files_the_next_node_takes_over_and_the_last_removes(
         a.send(msg(0x7))
         assert b.recv(5).arbitration_id == 0x7
     # chan_dir's fixture: nothing left behind
+
+
+def test_a_new_channel_sweeps_the_rings_of_channels_whose_nodes_all_died(chan_dir):
+    path = str(chan_dir / "dead")
+    p = subprocess.Popen(node_cmd("stream", path), stdout=subprocess.PIPE)
+    assert p.stdout.readline().strip() == b"joined"
+    with ShmBus(str(chan_dir / "alive")):
+        pass  # an existing channel: created earlier, so it is no sweep
+    p.kill()
+    p.wait()
+    assert sorted(f.name for f in chan_dir.iterdir()) == ["dead.shm", "dead.shm.0"]
+    (chan_dir / "other.shm").write_bytes(b"not ours")  # not a ring: left alone
+    with ShmBus(str(chan_dir / "fresh")) as a:
+        assert sorted(f.name for f in chan_dir.iterdir()) == ["fresh.shm", f"fresh.shm.{a.slot}", "other.shm"]
+    (chan_dir / "other.shm").unlink()
 
 
 def test_a_claimed_name_is_exclusive_while_its_holder_lives(chan_dir):

@@ -54,6 +54,7 @@ from can import CanProtocol, Message
 import ddmr_build
 from hil.canbus import broker as _wire
 from hil.canbus.unix_socket import (
+    BrokerLostError,
     ChannelBusyError,
     ChannelPathError,
     Frame,
@@ -65,7 +66,7 @@ from hil.canbus.unix_socket import (
     channel_path,
     default_socket_dir,
 )
-from ddmr_errors import RunFailedError, UserError
+from ddmr_errors import UserError
 
 __all__ = ["ShmBus", "ShmUnavailableError", "ShmNodeLostError", "shm_file", "native"]
 
@@ -82,8 +83,9 @@ class ShmUnavailableError(UserError, can.CanInitializationError):
     """The shm bus cannot run here: its C module cannot be built or is switched off."""
 
 
-class ShmNodeLostError(RunFailedError, can.CanOperationError):
-    """This node was dropped from its shm channel (its slot reclaimed): open the channel again."""
+class ShmNodeLostError(BrokerLostError):
+    """This node was dropped from its shm channel (its slot reclaimed): open the channel again.
+    A BrokerLostError, so that what handles a lost socket bus (the runner's "bus_lost") handles it."""
 
 
 def native():
@@ -116,6 +118,7 @@ def _open_ring(mod, path: Path, channel: str):
     try:
         fd = os.open(path, os.O_RDWR | os.O_CLOEXEC | os.O_NOFOLLOW)
     except FileNotFoundError:
+        _sweep_stale(mod, path.parent)
         tmp_fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", dir=path.parent)
         try:
             mod.init(tmp_fd)
@@ -138,6 +141,30 @@ def _open_ring(mod, path: Path, channel: str):
             raise ChannelPathError(f"{path} (shm CAN channel {channel!r}) {e}; remove it if no node uses it") from None
     finally:
         os.close(fd)  # the mapping stays
+
+
+def _sweep_stale(mod, directory: Path) -> None:
+    """Remove the channels of ``directory`` whose every node died (killed runs leave their ring,
+    300 KiB, often in RAM: $XDG_RUNTIME_DIR is a tmpfs). Run when a channel is created, under the
+    directory lock, so no node joins one meanwhile."""
+    for name in os.listdir(directory):
+        if not name.endswith(SUFFIX) or name.startswith("."):
+            continue
+        path = directory / name
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CLOEXEC | os.O_NOFOLLOW | os.O_NONBLOCK)
+        except OSError:
+            continue
+        try:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                continue
+            ring = mod.Ring(str(path), fd)
+        except (OSError, mod.RingError):  # not one of ours: not ours to remove
+            continue
+        finally:
+            os.close(fd)
+        if not ring.nodes():
+            _remove_files(path)
 
 
 def _remove_files(path: Path) -> None:
