@@ -6,6 +6,7 @@ Run as a script, this file is also the node process of the multi-process tests:
     python tests/test_canbus_shm.py listener CHANNEL N_TOTAL OUT [SLEEP_EVERY_S]
     python tests/test_canbus_shm.py stream CHANNEL        (sends until killed)
     python tests/test_canbus_shm.py sleeper CHANNEL       (joins, never reads)
+    python tests/test_canbus_shm.py hold CHANNEL          (joins, takes the channel's mutex, keeps it)
 """
 from __future__ import annotations
 
@@ -372,6 +373,28 @@ def test_a_killed_sender_leaves_the_channel_working(chan_dir):
             assert bytes(a.recv(5).data) == b"after" and bytes(c.recv(5).data) == b"after"
 
 
+def test_a_writer_killed_holding_the_mutex_does_not_wedge_the_channel(chan_dir):
+    path = str(chan_dir / "c")
+    with ShmBus(path) as a, ShmBus(path) as b:
+        holder = subprocess.Popen(node_cmd("hold", path), stdout=subprocess.PIPE)
+        try:
+            assert holder.stdout.readline().strip() == b"holding"
+            done = []
+            t = threading.Thread(target=lambda: done.append(a.send(msg(0x1, b"x"), timeout=30)))
+            t.start()
+            t.join(0.3)
+            assert t.is_alive()  # the mutex is held: the send waits for it
+        finally:
+            holder.kill()
+            holder.wait()
+        t.join(10)
+        assert done == [None]  # the robust mutex passed on with its owner's death
+        assert bytes(b.recv(5).data) == b"x"
+        with ShmBus(path) as c:
+            a.send(msg(0x2))
+            assert c.recv(5).arbitration_id == 0x2
+
+
 def test_killed_nodes_leave_files_the_next_node_takes_over_and_the_last_removes(chan_dir):
     path = str(chan_dir / "c")
     procs = [subprocess.Popen(node_cmd("stream", path), stdout=subprocess.PIPE) for _ in range(2)]
@@ -545,6 +568,12 @@ def _node_main(argv: list[str]) -> int:
         while True:
             bus.send(msg(BASE_ID, SEQ.pack(i)))
             i += 1
+    if role == "hold":
+        bus = ShmBus(chan)
+        bus._ring._hold_mutex()
+        print("holding", flush=True)
+        time.sleep(600)
+        return 0
     if role == "sleeper":
         bus = ShmBus(chan)
         print("joined", flush=True)

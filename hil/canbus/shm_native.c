@@ -113,9 +113,15 @@ static double bus_time(void)
     return (double)ts.tv_sec + ts.tv_nsec * 1e-9;
 }
 
+/* called with the GIL held; a busy mutex is waited for without it (its holder may be a thread of ours) */
 static int lock_ring(header_t *h)
 {
-    int rc = pthread_mutex_lock(&h->lock.m);
+    int rc = pthread_mutex_trylock(&h->lock.m);
+    if (rc == EBUSY) {
+        Py_BEGIN_ALLOW_THREADS
+        rc = pthread_mutex_lock(&h->lock.m);
+        Py_END_ALLOW_THREADS
+    }
     if (rc == EOWNERDEAD) { /* a writer died holding it: every update under it is publish-last */
         pthread_mutex_consistent(&h->lock.m);
         rc = 0;
@@ -750,6 +756,17 @@ static PyObject *Ring_nodes(Ring *self, PyObject *unused)
     return out;
 }
 
+/* _hold_mutex(): take the channel's mutex and keep it: for tests, a writer that dies inside send */
+static PyObject *Ring_hold_mutex(Ring *self, PyObject *unused)
+{
+    (void)unused;
+    if (lock_ring(self->h)) {
+        PyErr_SetString(ring_error, "cannot lock the channel's mutex");
+        return NULL;
+    }
+    Py_RETURN_NONE;
+}
+
 static PyObject *Ring_fileno(Ring *self, PyObject *unused)
 {
     (void)unused;
@@ -771,6 +788,7 @@ static PyMethodDef Ring_methods[] = {
     {"configure", (PyCFunction)Ring_configure, METH_VARARGS, "configure(cls, channel, peers, refresh)"},
     {"reap", (PyCFunction)Ring_reap, METH_NOARGS, "drop dead nodes that hold the ring; how many"},
     {"nodes", (PyCFunction)Ring_nodes, METH_NOARGS, "[(node_id, pid, name, flags, read_seq)] of the live nodes"},
+    {"_hold_mutex", (PyCFunction)Ring_hold_mutex, METH_NOARGS, "for tests: take the mutex and never give it back"},
     {"fileno", (PyCFunction)Ring_fileno, METH_NOARGS, "the FIFO this node is woken through"},
     {NULL, NULL, 0, NULL},
 };
