@@ -10,6 +10,9 @@ which); ``bus.socket_python_broker_rtt`` is the same bus with the Python broker
 forced, measured in the same run. ``bus.{c,python}_broker_raw_rtt`` send bare
 80-byte records through each broker (no python-can on either side): the
 broker's own share. ``bus.broker_cpu.*`` is each broker's CPU time per record.
+``bus.shm_rtt`` (and ``_1cpu``) is the ``shm:`` bus (hil.canbus.shm): no broker, the
+sender writes into a shared ring and wakes the receiver's FIFO: one wake-up a hop, as the
+raw socket, so its ratio to ``bus.raw_unix_rtt`` is python-can's and the ring's cost.
 
 Placement matters more than code here: on this kind of VM a wakeup across vCPUs
 costs tens of microseconds, and where the scheduler puts a path's three

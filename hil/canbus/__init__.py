@@ -1,6 +1,8 @@
 """CAN buses of the project: the default ``ddmr_socket`` bus and one spec string that opens any bus.
 
 - :mod:`hil.canbus.unix_socket`: :class:`UnixSocketBus`, python-can interface ``ddmr_socket``.
+- :mod:`hil.canbus.shm`: :class:`ShmBus`, python-can interface ``ddmr_shm`` (``shm:NAME``): the same
+  promises with no broker on the frame path (a shared-memory ring per channel, C: ``shm_native.c``).
 - :mod:`hil.canbus.spec`: :func:`parse_bus_spec`, :func:`open_bus`, :data:`STANDALONE_BUS`.
 - :mod:`hil.canbus.broker`: the broker process of a ``ddmr_socket`` channel (stdlib-only Python),
   and ``broker.c``, the same broker in C that nodes start by default (:mod:`hil.canbus.broker_build`

@@ -2,6 +2,7 @@
 
     bus = can.Bus(interface="ddmr_shm", channel="can0")     # in the default directory
     bus = open_bus("shm:can0")                                # the same, by bus spec
+    python -m hil.canbus.shm                                  # build its C ring now; say where
 
 Why. The default ``socket:`` bus sends every frame through a broker process: node ->
 broker -> node is two wake-ups a hop where a raw socket has one, and on a VM a wake-up
@@ -390,3 +391,17 @@ class ShmBus(can.BusABC):
             return []
         return [{"interface": "ddmr_shm", "channel": e.path[: -len(SUFFIX)]} for e in entries
                 if e.name.endswith(SUFFIX) and e.is_file(follow_symlinks=False)]
+
+
+def main() -> int:
+    try:
+        mod = native()
+    except ShmUnavailableError as e:
+        print(f"shm bus: {e}")
+        return 1
+    print(f"shm bus: ring {mod.__file__}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
