@@ -46,6 +46,7 @@ import stat
 import tempfile
 import threading
 import time
+import weakref
 from pathlib import Path
 from typing import Any, Optional
 
@@ -226,7 +227,8 @@ class ShmBus(can.BusABC):
                                    "one per channel; use another channel")
         self.slot, self._node_id, self._fifo = joined
         self._fast = _FAST_MESSAGE  # frames built in C (the slots _decode sets), else by _decode
-        self._ring.configure(Frame, self.channel, self.peers, self._refresh_peers)
+        me = weakref.ref(self)  # not the bound method: the ring would keep this bus alive (no GC of cycles in C)
+        self._ring.configure(Frame, self.channel, self.peers, lambda: (bus := me()) and bus._refresh_peers())
         self._refresh_peers()
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
 
