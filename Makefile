@@ -28,6 +28,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m logs.rowwriter
 	# the reader's chunk scan and row decoder in C (cached; logs.reader falls back to its Python path without it)
 	$(PY) -m logs.read_native
+	# the broker-less shm: bus in C (cached; without a compiler it refuses to open, naming socket: instead)
+	$(PY) -m hil.canbus.shm
 	touch $(STAMP)
 
 # the project's bytecode, compiled ahead (only what changed): where PYTHONDONTWRITEBYTECODE is set, as on CI,

@@ -5,7 +5,9 @@ spec                                   when to use it
 =====================================  ==============================================================
 ``socket:NAME``, ``socket:/dir/PATH``  The default (``socket:ddmr0``). The project's own bus over
                                        Unix-domain sockets: any number of processes of one user on
-                                       one machine, lossless, ordered, ~3x a raw socket round trip.
+                                       one machine, lossless, ordered, ~5x a raw socket round trip
+                                       on one CPU (the broker's two hops). Each frame's sender is the
+                                       kernel's (SO_PEERCRED): a forged TorqueCommand is caught.
                                        Needs nothing: no root, no kernel module, no network. A NAME
                                        lives in the per-user directory (``$DDMR_CANBUS_DIR``, else
                                        ``$XDG_RUNTIME_DIR/ddmr``, else ``/tmp/ddmr-<uid>``); a PATH's
@@ -17,6 +19,9 @@ spec                                   when to use it
                                        the sender wakes the receivers itself. Needs a C compiler (its
                                        ring is C, built on first use); python-can interface
                                        ``ddmr_shm``. A separate channel from ``socket:`` of one name.
+                                       ~2x a raw socket round trip. Not the default: a sender's
+                                       identity is the one it wrote, so a same-user forger can pose
+                                       as the controller (foreign-sender detection is advisory here).
 ``socketcan:vcan0``, ``socketcan:can0`` Linux SocketCAN: ``vcan0`` to test against the kernel's
                                        virtual CAN, ``can0`` to face a real robot or ECU through a
                                        CAN adapter. Needs a kernel with AF_CAN (and root to create
