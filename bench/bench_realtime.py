@@ -18,10 +18,14 @@ log and the recorder's flush), how late the window's end was seen, and the
 step's work after it. They say where the tail comes from and are less
 sensitive to the neighbours than the lateness.
 
-DDMR_BENCH_REALTIME_PRIORITY (1-99; default: none) runs it with that
-SCHED_FIFO priority for the loop thread (DDMR_HIL_RT_PRIORITY, hil.pacing): on
-a shared machine the lateness's tail is mostly the neighbours' preemption. The
-figures say which priority the run had (0: none, or not permitted).
+The run is made twice where the scheduler permits real-time priority (root,
+or an RLIMIT_RTPRIO, as a real-time user's robot computer has): once as a user
+runs it by default, and once with the loop thread under SCHED_FIFO
+(DDMR_HIL_RT_PRIORITY, hil.pacing; figures ``realtime.1khz.fifo.*``), the
+configuration a real-time deployment uses. On a shared machine the lateness's
+tail is mostly the neighbours' preemption, which only the priority keeps off.
+DDMR_BENCH_REALTIME_PRIORITY sets that priority (1-99, default 50; ``none``:
+the plain run only). The figures say which priority each run had.
 """
 from __future__ import annotations
 
@@ -39,7 +43,7 @@ import tomli_w
 from bench._common import ROOT
 
 DURATION_S = float(os.environ.get("DDMR_BENCH_REALTIME_S", "60"))
-PRIORITY = os.environ.get("DDMR_BENCH_REALTIME_PRIORITY", "")  # -> DDMR_HIL_RT_PRIORITY of the run
+PRIORITY = os.environ.get("DDMR_BENCH_REALTIME_PRIORITY", "50")  # -> DDMR_HIL_RT_PRIORITY of the second run
 PERIOD_S = 0.001
 GOAL_P999_FRACTION = 0.2  # of the period
 
@@ -51,7 +55,13 @@ def _loadavg() -> float:
         return -1.0
 
 
-def realtime_run(duration_s: float, period_s: float = PERIOD_S) -> dict:
+def fifo_permitted() -> bool:
+    """Whether this process may take SCHED_FIFO (tried in a child, which then exits)."""
+    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
+    return subprocess.run([sys.executable, "-c", probe], stderr=subprocess.DEVNULL).returncode == 0
+
+
+def realtime_run(duration_s: float, period_s: float = PERIOD_S, priority: str = "") -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="bench_realtime_"))
     data = tomllib.loads((ROOT / "scenarios" / "circle.toml").read_text())
     data["run"].update(control_period=period_s, duration=duration_s, mode="realtime")
@@ -61,7 +71,7 @@ def realtime_run(duration_s: float, period_s: float = PERIOD_S) -> dict:
     load0, t0 = _loadavg(), time.monotonic()
     proc = subprocess.run([sys.executable, "-m", "hil.cli", "run", str(scenario), "--mode", "realtime",
                            "--out", str(out)], cwd=ROOT,
-                          env={**os.environ, "PYTHONPATH": str(ROOT), "DDMR_HIL_RT_PRIORITY": PRIORITY},
+                          env={**os.environ, "PYTHONPATH": str(ROOT), "DDMR_HIL_RT_PRIORITY": priority},
                           stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                           timeout=duration_s * 4 + 300)
     wall = time.monotonic() - t0
@@ -85,8 +95,7 @@ def _summary(mcap: Path) -> tuple[dict[str, float], int]:
     return parts, int(summary["rt_priority"][-1]) if "rt_priority" in summary else 0
 
 
-def run() -> list[dict]:
-    r = realtime_run(DURATION_S)
+def _figures(r: dict, prefix: str, goal_name: str) -> list[dict]:
     rt, period = r["realtime"], r["period_s"]
     what = (f"real-time circle at {1 / period:g} Hz, {r['duration_s']:g} s of sim time, full stack (controller "
             f"process, default bus, MAVLink, recording), loop thread SCHED_FIFO priority "
@@ -95,27 +104,34 @@ def run() -> list[dict]:
     missed = rt.get("missed_deadlines", -1)
     p999 = rt.get("lateness_p999_s")
     met = missed == 0 and p999 is not None and p999 < GOAL_P999_FRACTION * period
-    figs = [{"name": "realtime.1khz.missed_deadlines", "value": missed, "unit": "steps",
+    figs = [{"name": f"{prefix}.missed_deadlines", "value": missed, "unit": "steps",
              "what": f"{what}: steps that began a whole period late or more (of {rt.get('steps', 0)})"}]
     for key in ("p50", "p99", "p999", "max"):
         v = rt.get(f"lateness_{key}_s")
-        figs.append({"name": f"realtime.1khz.lateness_{key}_us", "value": 1e6 * v if v is not None else -1.0,
+        figs.append({"name": f"{prefix}.lateness_{key}_us", "value": 1e6 * v if v is not None else -1.0,
                      "unit": "us", "what": f"{what}: step lateness, {key}"})
     for key in ("p50", "max"):
         v = rt.get(f"window_margin_{key}_s")
         if v is not None:
-            figs.append({"name": f"realtime.1khz.window_margin_{key}_us", "value": 1e6 * v, "unit": "us",
+            figs.append({"name": f"{prefix}.window_margin_{key}_us", "value": 1e6 * v, "unit": "us",
                          "what": f"{what}: how early each step's receive window closed before the next step was "
                                  f"due (the measured advance plus a wake-up allowance; hil/pacing.py), {key}"})
     for name, v in sorted(r["parts"].items()):
-        figs.append({"name": f"realtime.1khz.part.{name[:-2]}_us", "value": 1e6 * v, "unit": "us",
+        figs.append({"name": f"{prefix}.part.{name[:-2]}_us", "value": 1e6 * v, "unit": "us",
                      "what": f"{what}: the step part {name.rsplit('_', 2)[0]} timed in the loop "
                              f"(hil.pacing.PartTimes), {name.rsplit('_', 2)[1]}"})
-    figs.append({"name": "realtime.goal.1khz", "value": 1.0 if met else 0.0, "unit": "met",
+    figs.append({"name": goal_name, "value": 1.0 if met else 0.0, "unit": "met",
                  "what": f"goal: zero missed deadlines and p99.9 lateness < {GOAL_P999_FRACTION:.0%} of the period "
-                         f"({GOAL_P999_FRACTION * period * 1e6:.0f} us) at 1 kHz: "
+                         f"({GOAL_P999_FRACTION * period * 1e6:.0f} us) at 1 kHz, {what}: "
                          + ("MET" if met else f"NOT MET ({missed} missed, p99.9 "
                             f"{1e6 * p999 if p999 is not None else float('nan'):.0f} us)")})
+    return figs
+
+
+def run() -> list[dict]:
+    figs = _figures(realtime_run(DURATION_S), "realtime.1khz", "realtime.goal.1khz")
+    if PRIORITY != "none" and fifo_permitted():
+        figs += _figures(realtime_run(DURATION_S, priority=PRIORITY), "realtime.1khz.fifo", "realtime.goal.1khz_fifo")
     return figs
 
 
