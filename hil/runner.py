@@ -784,11 +784,19 @@ class ProcessTransport(_BusTransport):
         return rec
 
     def _drain_telemetry(self, t: float, *, states: int) -> None:
-        """Record the controller's telemetry: at least `states` state records, then what is there."""
+        """Record the controller's telemetry: at least `states` state records, then what is there.
+
+        After a lockstep step's state (states > 0) only what the reads brought is taken, with no
+        select for more: the controller writes a step's telemetry in one write before its
+        TorqueCommand, so what it writes after comes with the next step's (one system call a
+        step less; the pipe keeps the order)."""
         if self._tele_fd is None:
             return
+        stepped = states > 0
         while True:
             if states <= 0 and b"\n" not in self._buf:
+                if stepped:
+                    return
                 ready, _, _ = select.select([self._tele_fd], [], [], 0)
                 if not ready:
                     return
