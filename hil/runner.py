@@ -194,7 +194,7 @@ def probe_points(in_process: bool) -> list[tuple[Any, str, str, dict[str, bool]]
         pts.append((this, "_record_pose", "recording", absorb))
     pts += [(_Deferred, n, "recording", {}) for n in ("record", "flush")]  # held until the wait
     pts += [(ControllerNode, n, "controller_node", {}) for n in ("on_frame", "step", "step_at", "sync_time",
-                                                                   "state_record")]
+                                                                   "state_record", "state_values")]
     pts += [(cbase.Controller, "step", "controller_law", {}), (Recorder, "write", "recording", {}),
             (_FrameLog, "__call__", "frame_log", absorb), (faults.FrameInjector, "__call__", "runner_glue", {}),
             (InProcessTransport, "exchange", "runner_glue", {}), (_BusTransport, "exchange", "runner_glue", {}),
@@ -394,12 +394,12 @@ class _FrameLog:
             self._by_id[frame_id] = (layout, entry[1], dec.name)
 
 
-def _record_pose(write: Callable[..., None], codec, t: float, buf: bytes) -> Pose:
-    """Log the pose frame as sent (raw, for replay) and as the controller decodes it.
-    write: the /mavlink/ODOMETRY row writer (ODOMETRY_FIELDS)."""
+def _record_pose(write: Callable[..., None], codec, t: float, buf: bytes):
+    """Log the pose frame as sent (raw, for replay) and as the controller decodes it; the
+    decoded pose (a PoseSample) back. write: the /mavlink/ODOMETRY row writer (ODOMETRY_FIELDS)."""
     p = codec.decode(buf)
     write(t, t, "tx", "pose", buf.hex(), round(p.t * 1e6), p.x, p.y, p.psi, p.v, p.w)
-    return Pose(p.t, p.x, p.y, p.psi, p.v, p.w)
+    return p
 
 
 class _DictRows:
@@ -496,15 +496,17 @@ class InProcessTransport:
         self._pose = None
         if send_pose:
             buf = self.pose_codec.encode(so.t, so.pose.x, so.pose.y, so.pose.psi, so.pose.v, so.pose.w)
-            self._pose = _record_pose(self._odometry, self.pose_codec, so.t, buf)
+            p = _record_pose(self._odometry, self.pose_codec, so.t, buf)
+            self._pose = Pose(p.t, p.x, p.y, p.psi, p.v, p.w)
         answers = []
         for m in frames:
             dec = self.decode(m)
             if dec is None:
                 continue
             cmd = self.node.on_frame(dec, self._pose_for)
-            if cmd is not None:
-                self._state(self.node.t, self.node.state_record())
+            if cmd is not None:  # the record state_record() makes, as its values: no dict a step
+                fields, values = self.node.state_values()
+                self._state.row(self.node.t, fields, values)
                 answers.append(cmd)
         return answers
 
