@@ -65,8 +65,11 @@ COMPONENTS = {
     "recording": "writing every record of the step (the row writers' flush of the held rows, Recorder.write "
                  "of the rest; Foxglove's topics) and holding them until the wait for the controller "
                  "(full stack: with the ODOMETRY decode that only the log needs)",
-    "frame_log": "the CAN frame log's records: each frame raw and DBC-decoded, held as rows (the decode of "
-                 "the frames it reads first is charged here)",
+    "frame_log": "the CAN frame log's records: each frame raw and DBC-decoded, held as rows (the compiled "
+                 "frame_rows unpacks each frame's signals itself, in the same call, and puts the frames it "
+                 "decoded into the step's decode memo: that unpacking is charged here; a frame's readers after "
+                 "it read the memo, with no second decode; one decoded before it, e.g. the TorqueCommand "
+                 "by the answer check, is can_codec's)",
     "runner_glue": "the transport's exchange()/send() own lines, the frame fault injectors (idle here)",
 }
 
