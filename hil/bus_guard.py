@@ -170,4 +170,6 @@ class BusGuard:
 
     def count_values(self) -> tuple[int, ...]:
         """count_record()'s values, for a row writer."""
+        if not self.counts:  # no fault counted (a clean run: every step): no lookups
+            return _ZEROS
         return tuple(map(self.counts.get, _COUNT_KINDS, _ZEROS))  # get, not []: no __missing__ call
