@@ -795,6 +795,17 @@ class ProcessTransport(_BusTransport):
         if self._tele_fd is None:
             return
         stepped = states > 0
+        if states == 1 and not self._buf and self._late_state is not None:
+            # the usual lockstep step: the pipe holds the step's state line alone, taken in one read
+            try:
+                chunk = os.read(self._tele_fd, 1 << 16)
+            except BlockingIOError:
+                chunk = b""  # not there yet: the general path below waits for it
+            if chunk[:1] == b"[" and chunk.find(b"\n") == len(chunk) - 1:
+                values = _state_values(chunk)  # the newline is JSON whitespace
+                self._late_state.row(values[0], self._state_fields, values[1:])
+                return
+            self._buf = chunk  # more (or less) than that line: line by line below
         while True:
             if states <= 0 and b"\n" not in self._buf:
                 if stepped:

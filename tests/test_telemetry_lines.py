@@ -104,3 +104,36 @@ def test_state_values_write_the_bytes_state_record_writes():
         os.close(r)
     lines = got[0].split(b"\n")[:-1]
     assert got[0] == got[1] and [ln[:1] for ln in lines] == [b"{"] + [b"["] * 11
+
+
+def test_a_step_drain_records_each_step_whole_and_in_order():
+    """Lockstep drains once a step (states=1): a step whose pipe holds its state line alone
+    (taken in one read) and steps with events before it (line by line) record the same
+    records, in the order they were written; nothing of a later step is taken early."""
+    sc = load_scenario(REPO / "scenarios" / "circle.toml")
+    r, w = os.pipe()
+    tele = Telemetry(w)
+    got: list[tuple[str, float, dict]] = []
+    tr = ProcessTransport(sc, lambda *a: got.append(a), bus="virtual:x", gcs=None, scenario_path=None,
+                          record_late=lambda *a: got.append(a))
+    tr.late_rows = dict_rows(lambda *a: got.append(a))
+    os.set_blocking(r, False)  # as ProcessTransport.launch leaves its pipe
+    tr._tele_fd, tr._buf = r, b""
+    want: list[tuple[str, float, dict]] = []
+    for k in range(8):
+        t = 0.01 * k
+        if k in (0, 3, 4):  # events before the step's state: more than the state line in the pipe
+            ev = {"t": t, "kind": "controller", "detail": f"step {k}"}
+            tele.emit(EVENTS, t, ev)
+            want.append((EVENTS, t, ev))
+        state = {"t": t, "ex": 0.5 * k, "tau_L": math.nan if k == 5 else -1.25, "armed": 1, "stale": k % 2}
+        tele.emit_state(t, state)
+        want.append((CONTROLLER_STATE, t, state))
+        tele.flush()
+        tr._drain_telemetry(t, states=1)
+        assert len(got) == len(want), k  # the step's records, no more
+    os.close(r)
+    tele.close()
+    assert [(topic, t) for topic, t, _ in got] == [(topic, t) for topic, t, _ in want]
+    for (_, _, msg), (_, _, m) in zip(got, want):
+        assert list(msg) == list(m) and all(_same(msg[f], m[f]) for f in m), (msg, m)
