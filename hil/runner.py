@@ -200,7 +200,7 @@ def probe_points(in_process: bool) -> list[tuple[Any, str, str, dict[str, bool]]
         pts.append((this, "_record_pose", "recording", absorb))
     pts += [(_Deferred, n, "recording", {}) for n in ("record", "flush")]  # held until the wait
     pts += [(ControllerNode, n, "controller_node", {}) for n in ("on_frame", "step", "step_at", "sync_time",
-                                                                   "state_record")]
+                                                                   "state_record", "state_values")]
     pts += [(cbase.Controller, "step", "controller_law", {}), (Recorder, "write", "recording", {}),
             (_FrameLog, "__call__", "frame_log", absorb), (faults.FrameInjector, "__call__", "runner_glue", {}),
             (InProcessTransport, "exchange", "runner_glue", {}), (_BusTransport, "exchange", "runner_glue", {}),
@@ -400,12 +400,12 @@ class _FrameLog:
             self._by_id[frame_id] = (layout, entry[1], dec.name)
 
 
-def _record_pose(write: Callable[..., None], codec, t: float, buf: bytes) -> Pose:
-    """Log the pose frame as sent (raw, for replay) and as the controller decodes it.
-    write: the /mavlink/ODOMETRY row writer (ODOMETRY_FIELDS)."""
+def _record_pose(write: Callable[..., None], codec, t: float, buf: bytes):
+    """Log the pose frame as sent (raw, for replay) and as the controller decodes it; the
+    decoded pose (a PoseSample) back. write: the /mavlink/ODOMETRY row writer (ODOMETRY_FIELDS)."""
     p = codec.decode(buf)
     write(t, t, "tx", "pose", buf.hex(), round(p.t * 1e6), p.x, p.y, p.psi, p.v, p.w)
-    return Pose(p.t, p.x, p.y, p.psi, p.v, p.w)
+    return p
 
 
 class _DictRows:
@@ -502,15 +502,17 @@ class InProcessTransport:
         self._pose = None
         if send_pose:
             buf = self.pose_codec.encode(so.t, so.pose.x, so.pose.y, so.pose.psi, so.pose.v, so.pose.w)
-            self._pose = _record_pose(self._odometry, self.pose_codec, so.t, buf)
+            p = _record_pose(self._odometry, self.pose_codec, so.t, buf)
+            self._pose = Pose(p.t, p.x, p.y, p.psi, p.v, p.w)
         answers = []
         for m in frames:
             dec = self.decode(m)
             if dec is None:
                 continue
             cmd = self.node.on_frame(dec, self._pose_for)
-            if cmd is not None:
-                self._state(self.node.t, self.node.state_record())
+            if cmd is not None:  # the record state_record() makes, as its values: no dict a step
+                fields, values = self.node.state_values()
+                self._state.row(self.node.t, fields, values)
                 answers.append(cmd)
         return answers
 
@@ -807,11 +809,30 @@ class ProcessTransport(_BusTransport):
         return rec
 
     def _drain_telemetry(self, t: float, *, states: int) -> None:
-        """Record the controller's telemetry: at least `states` state records, then what is there."""
+        """Record the controller's telemetry: at least `states` state records, then what is there.
+
+        After a lockstep step's state (states > 0) only what the reads brought is taken, with no
+        select for more: the controller writes a step's telemetry in one write before its
+        TorqueCommand, so what it writes after comes with the next step's (one system call a
+        step less; the pipe keeps the order)."""
         if self._tele_fd is None:
             return
+        stepped = states > 0
+        if states == 1 and not self._buf and self._late_state is not None:
+            # the usual lockstep step: the pipe holds the step's state line alone, taken in one read
+            try:
+                chunk = os.read(self._tele_fd, 1 << 16)
+            except BlockingIOError:
+                chunk = b""  # not there yet: the general path below waits for it
+            if chunk[:1] == b"[" and chunk.find(b"\n") == len(chunk) - 1:
+                values = _state_values(chunk)  # the newline is JSON whitespace
+                self._late_state.row(values[0], self._state_fields, values[1:])
+                return
+            self._buf = chunk  # more (or less) than that line: line by line below
         while True:
             if states <= 0 and b"\n" not in self._buf:
+                if stepped:
+                    return
                 ready, _, _ = select.select([self._tele_fd], [], [], 0)
                 if not ready:
                     return
