@@ -26,6 +26,13 @@ configuration a real-time deployment uses. On a shared machine the lateness's
 tail is mostly the neighbours' preemption, which only the priority keeps off.
 DDMR_BENCH_REALTIME_PRIORITY sets that priority (1-99, default 50; ``none``:
 the plain run only). The figures say which priority each run had.
+
+The machine's own floor, measured in the same run (``realtime.1khz.machine.*``,
+and ``.machine_fifo.*``): the same Pacer (sleep, then spin for the last 0.3 ms,
+timer slack 1 ns) pacing an empty step at 1 kHz for as long, in a process of
+its own with the same priority. No step of the stack can be on time more
+often than an empty one: where this baseline misses the goal, the machine
+does, whatever the stack does.
 """
 from __future__ import annotations
 
@@ -84,6 +91,34 @@ def realtime_run(duration_s: float, period_s: float = PERIOD_S, priority: str = 
             "rt_priority": priority, "loadavg_start": load0, "loadavg_end": _loadavg()}
 
 
+_BASELINE = """
+import json, sys, time
+from hil.pacing import Lateness, Pacer, fifo_priority, timer_slack
+duration_s, period_s, priority = float(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
+timer_slack(1)
+_, granted = fifo_priority(priority)
+wall0 = time.monotonic() + 0.05
+pacer, late = Pacer(wall0, period_s), Lateness(wall0, period_s)
+for k in range(int(round(duration_s / period_s))):
+    late.mark(k, pacer.wait_due(k))  # an empty step: the wake-up and the spin only
+print(json.dumps({**late.summary(), "rt_priority": granted}))
+"""
+
+
+def baseline_run(duration_s: float, period_s: float = PERIOD_S, priority: str = "") -> dict:
+    """The machine's floor: the stack's Pacer pacing an empty step (see the module's docstring)."""
+    load0 = _loadavg()
+    prio = int(priority) if priority.strip().isdigit() else 0
+    proc = subprocess.run([sys.executable, "-c", _BASELINE, str(duration_s), str(period_s), str(prio)],
+                          cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True,
+                          timeout=duration_s * 4 + 60)
+    if proc.returncode != 0:
+        raise RuntimeError(f"baseline loop exited {proc.returncode}: {proc.stderr[-500:]}")
+    rt = json.loads(proc.stdout)
+    return {"duration_s": duration_s, "period_s": period_s, "realtime": rt, "parts": {},
+            "rt_priority": rt.pop("rt_priority"), "loadavg_start": load0, "loadavg_end": _loadavg()}
+
+
 def _summary(mcap: Path) -> tuple[dict[str, float], int]:
     """The run's /run/summary part_* fields (s: each step part's percentiles, hil.pacing.PartTimes)
     and its loop thread's SCHED_FIFO priority (0: none)."""
@@ -97,8 +132,11 @@ def _summary(mcap: Path) -> tuple[dict[str, float], int]:
 
 def _figures(r: dict, prefix: str, goal_name: str) -> list[dict]:
     rt, period = r["realtime"], r["period_s"]
-    what = (f"real-time circle at {1 / period:g} Hz, {r['duration_s']:g} s of sim time, full stack (controller "
-            f"process, default bus, MAVLink, recording), loop thread SCHED_FIFO priority "
+    what = ((f"real-time circle at {1 / period:g} Hz, {r['duration_s']:g} s of sim time, full stack (controller "
+             f"process, default bus, MAVLink, recording)") if "wall_s" in r else
+            (f"the machine's floor: an empty step paced by hil.pacing.Pacer at {1 / period:g} Hz for "
+             f"{r['duration_s']:g} s, one process"))
+    what += (f", loop thread SCHED_FIFO priority "
             f"{r['rt_priority']} (0: none), load average {r['loadavg_start']:.2f} -> "
             f"{r['loadavg_end']:.2f}")
     missed = rt.get("missed_deadlines", -1)
@@ -129,9 +167,13 @@ def _figures(r: dict, prefix: str, goal_name: str) -> list[dict]:
 
 
 def run() -> list[dict]:
+    fifo = PRIORITY != "none" and fifo_permitted()
     figs = _figures(realtime_run(DURATION_S), "realtime.1khz", "realtime.goal.1khz")
-    if PRIORITY != "none" and fifo_permitted():
+    figs += _figures(baseline_run(DURATION_S), "realtime.1khz.machine", "realtime.goal.1khz_machine")
+    if fifo:
         figs += _figures(realtime_run(DURATION_S, priority=PRIORITY), "realtime.1khz.fifo", "realtime.goal.1khz_fifo")
+        figs += _figures(baseline_run(DURATION_S, priority=PRIORITY), "realtime.1khz.machine_fifo",
+                         "realtime.goal.1khz_machine_fifo")
     return figs
 
 
