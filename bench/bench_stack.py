@@ -418,6 +418,26 @@ def _top(parts: dict[str, float], n: int = 3, total: float | None = None) -> str
     return ", ".join(f"{k} {v:.0f} us ({100 * v / total:.0f}%)" for k, v in items)
 
 
+def _shm_figures(runs: dict[str, dict]) -> list[dict]:
+    """The full stack on the shm: bus against the same on the default socket: bus, both pinned."""
+    figs = []
+    for rate, (period, duration) in RATES.items():
+        sock, shm = runs.get(_key(rate, "socket", True)), runs.get(_key(rate, "shm", True))
+        if not (sock and shm and sock["ok"] and shm["ok"]):
+            continue
+        what = (f"full stack with recording at {round(1 / period)} Hz, {duration:g} s, on the shm: bus (no broker: "
+                "the sender writes the frame into shared memory and wakes the receiver itself); baseline: the "
+                "same on the default socket: bus")
+        figs.append({"name": f"{_key(rate, 'shm', True)}.rtf", "value": shm["rtf"], "unit": "x",
+                     "what": "real-time factor: " + what, "baseline": f"{_key(rate, 'socket', True)}.rtf"})
+        if sock["loop_cpu"] and shm["loop_cpu"]:
+            figs.append({"name": f"{_key(rate, 'shm', True)}.loop_us",
+                         "value": _per_step_us(shm["loop_cpu"]["wall"], shm["steps"]), "unit": "us/step",
+                         "what": f"wall per step of the loop (start-up excluded): {what}",
+                         "baseline": f"stack.{rate}.socket.rec.loop_us"})
+    return figs
+
+
 def _pinning_figures(runs: dict[str, dict]) -> list[dict]:
     figs = []
     for rate, (period, duration) in RATES.items():
@@ -663,6 +683,9 @@ def run() -> list[dict]:
                 # the same full stack without the one-CPU pinning of lockstep runs
                 attempt(_key(rate, "socket", True) + ".unpinned", runs, rate=rate, transport="socket",
                         bus="socket:", record=True, cpu="off")
+                # and on the broker-less shm: bus (hil.canbus.shm): what the broker's hops cost a step
+                attempt(_key(rate, "shm", True), runs, rate=rate, transport="socket",
+                        bus=f"shm:bench-stack-{os.getpid()}-{rate}", record=True)
                 for label, transport in (("in_process", "in_process"), ("full", "socket")):
                     attempt(f"{rate}/{label}", probed[rate], rate=rate, transport=transport, bus="socket:",
                             record=True, probe=True, duration=PROBE_DURATION[rate])
@@ -674,6 +697,7 @@ def run() -> list[dict]:
         commands = _command_runs(failures)
         figs = _throughput_figures(runs)
         figs += _pinning_figures(runs)
+        figs += _shm_figures(runs)
         figs += _command_figures(commands)
         breakdowns: dict[str, dict[str, dict]] = {}
         for rate in RATES:
