@@ -856,13 +856,47 @@ static PyObject *py_pose_unpack(PyObject *mod, PyObject *const *args, Py_ssize_t
 #define DGRAM_MAX 65535 /* pymavlink's UDP_MAX_PACKET_LEN, what its recvfrom reads */
 static uint8_t *dgram_buf; /* DGRAM_VLEN buffers of DGRAM_MAX, allocated on first use */
 
+/* One recvmmsg of up to DGRAM_VLEN datagrams into dgram_buf, non-blocking (addrs: their senders,
+ * or NULL): how many came (0: none queued, or refused), or -1 with the Python error set. An
+ * EINTR runs the signal handlers and reads again, as Python's recvfrom does. */
+static int dgram_recv(int fd, struct mmsghdr *msgs, struct iovec *iov, struct sockaddr_in *addrs)
+{
+    if (!dgram_buf && !(dgram_buf = PyMem_RawMalloc((size_t)DGRAM_VLEN * DGRAM_MAX))) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    for (;;) {
+        memset(msgs, 0, sizeof *msgs * DGRAM_VLEN);
+        for (int i = 0; i < DGRAM_VLEN; i++) {
+            iov[i].iov_base = dgram_buf + (size_t)i * DGRAM_MAX;
+            iov[i].iov_len = DGRAM_MAX;
+            if (addrs) {
+                msgs[i].msg_hdr.msg_name = &addrs[i];
+                msgs[i].msg_hdr.msg_namelen = sizeof addrs[i];
+            }
+            msgs[i].msg_hdr.msg_iov = &iov[i];
+            msgs[i].msg_hdr.msg_iovlen = 1;
+        }
+        int n = recvmmsg(fd, msgs, DGRAM_VLEN, MSG_DONTWAIT, NULL);
+        if (n >= 0)
+            return n;
+        if (errno == EINTR) {
+            if (PyErr_CheckSignals() < 0)
+                return -1;
+            continue;
+        }
+        if (errno == EAGAIN || errno == EWOULDBLOCK || errno == ECONNREFUSED)
+            return 0;
+        PyErr_SetFromErrno(PyExc_OSError);
+        return -1;
+    }
+}
+
 static PyObject *py_recv_datagrams(PyObject *mod, PyObject *arg)
 {
     int fd = (int)PyLong_AsLong(arg);
     if (fd == -1 && PyErr_Occurred())
         return NULL;
-    if (!dgram_buf && !(dgram_buf = PyMem_RawMalloc((size_t)DGRAM_VLEN * DGRAM_MAX)))
-        return PyErr_NoMemory();
     PyObject *out = PyList_New(0);
     if (!out)
         return NULL;
@@ -870,27 +904,9 @@ static PyObject *py_recv_datagrams(PyObject *mod, PyObject *arg)
     struct iovec iov[DGRAM_VLEN];
     struct sockaddr_in addrs[DGRAM_VLEN];
     for (;;) {
-        memset(msgs, 0, sizeof msgs);
-        for (int i = 0; i < DGRAM_VLEN; i++) {
-            iov[i].iov_base = dgram_buf + (size_t)i * DGRAM_MAX;
-            iov[i].iov_len = DGRAM_MAX;
-            msgs[i].msg_hdr.msg_name = &addrs[i];
-            msgs[i].msg_hdr.msg_namelen = sizeof addrs[i];
-            msgs[i].msg_hdr.msg_iov = &iov[i];
-            msgs[i].msg_hdr.msg_iovlen = 1;
-        }
-        int n = recvmmsg(fd, msgs, DGRAM_VLEN, MSG_DONTWAIT, NULL);
-        if (n < 0) {
-            if (errno == EINTR) { /* as Python's recvfrom: run the signal handlers, then again */
-                if (PyErr_CheckSignals() < 0)
-                    goto fail;
-                continue;
-            }
-            if (errno == EAGAIN || errno == EWOULDBLOCK || errno == ECONNREFUSED)
-                break;
-            PyErr_SetFromErrno(PyExc_OSError);
+        int n = dgram_recv(fd, msgs, iov, addrs);
+        if (n < 0)
             goto fail;
-        }
         for (int i = 0; i < n; i++) {
             char host[INET_ADDRSTRLEN];
             if (addrs[i].sin_family != AF_INET || !inet_ntop(AF_INET, &addrs[i].sin_addr, host, sizeof host)) {
@@ -933,33 +949,15 @@ static PyObject *py_recv_poses(PyObject *mod, PyObject *const *args, Py_ssize_t 
     if (PyErr_Occurred())
         return NULL;
     MessageWire *wire = (MessageWire *)args[1];
-    if (!dgram_buf && !(dgram_buf = PyMem_RawMalloc((size_t)DGRAM_VLEN * DGRAM_MAX)))
-        return PyErr_NoMemory();
     PyObject *out = PyList_New(0);
     if (!out)
         return NULL;
     struct mmsghdr msgs[DGRAM_VLEN];
     struct iovec iov[DGRAM_VLEN];
     for (;;) {
-        memset(msgs, 0, sizeof msgs);
-        for (int i = 0; i < DGRAM_VLEN; i++) {
-            iov[i].iov_base = dgram_buf + (size_t)i * DGRAM_MAX;
-            iov[i].iov_len = DGRAM_MAX;
-            msgs[i].msg_hdr.msg_iov = &iov[i];
-            msgs[i].msg_hdr.msg_iovlen = 1;
-        }
-        int n = recvmmsg(fd, msgs, DGRAM_VLEN, MSG_DONTWAIT, NULL);
-        if (n < 0) {
-            if (errno == EINTR) {
-                if (PyErr_CheckSignals() < 0)
-                    goto fail;
-                continue;
-            }
-            if (errno == EAGAIN || errno == EWOULDBLOCK || errno == ECONNREFUSED)
-                break;
-            PyErr_SetFromErrno(PyExc_OSError);
+        int n = dgram_recv(fd, msgs, iov, NULL);
+        if (n < 0)
             goto fail;
-        }
         for (int i = 0; i < n; i++) {
             const uint8_t *d = iov[i].iov_base;
             Py_ssize_t len = (Py_ssize_t)msgs[i].msg_len;

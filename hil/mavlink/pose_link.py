@@ -410,17 +410,7 @@ class PoseReceiver:
                 if got:
                     (seq, sysid, compid), pose = got
                     ep.messages_received["ODOMETRY"] += 1
-                    src = (sysid, compid)
-                    if self._from_sysid is None and src in self._last_seq:  # _take's common case, inline
-                        gap = (seq - self._last_seq[src] - 1) % 256
-                        if gap < 128:
-                            self.lost += gap
-                        self._last_seq[src] = seq
-                        self.poses_received += 1
-                        self._last_message, self._last_raw = None, data
-                        self._queue.append(pose)
-                    else:
-                        self._take(None, src, seq, None, data, pose)
+                    self._take_decoded((sysid, compid), seq, pose, data)
                     continue
             got = self._wire.unpack(data)
             if got is None:  # not an unsigned ODOMETRY: pymavlink decodes, counts and says what
@@ -446,17 +436,21 @@ class PoseReceiver:
                 continue
             seq, sysid, compid, pose, data = item
             ep.messages_received["ODOMETRY"] += 1
-            src = (sysid, compid)
-            if self._from_sysid is None and src in self._last_seq:  # _take's common case, inline
-                gap = (seq - self._last_seq[src] - 1) % 256
-                if gap < 128:
-                    self.lost += gap
-                self._last_seq[src] = seq
-                self.poses_received += 1
-                self._last_message, self._last_raw = None, data
-                self._queue.append(pose)
-            else:
-                self._take(None, src, seq, None, data, pose)
+            self._take_decoded((sysid, compid), seq, pose, data)
+
+    def _take_decoded(self, src: tuple[int, int], seq: int, pose, data: bytes) -> None:
+        """A pose decoded in C: _take's common case (a source already seen, no sysid filter) without
+        its general path, else _take."""
+        if self._from_sysid is None and src in self._last_seq:
+            gap = (seq - self._last_seq[src] - 1) % 256
+            if gap < 128:
+                self.lost += gap
+            self._last_seq[src] = seq
+            self.poses_received += 1
+            self._last_message, self._last_raw = None, data
+            self._queue.append(pose)
+        else:
+            self._take(None, src, seq, None, data, pose)
 
     def _datagram(self, data: bytes) -> None:
         """One datagram that is no unsigned ODOMETRY in the link's frames (or has non-finite fields),
