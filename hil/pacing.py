@@ -172,7 +172,8 @@ class Pacer:
     always has the rest; ``initial_fraction`` of the slot until a step is
     measured. ``wait_due(k)`` returns when step k is due (or at once if it is
     already late): a sleep to ``spin_s`` before the due time, then a spin, since
-    a sleep wakes 0.1-0.3 ms late on this kind of machine.
+    a sleep wakes late on a shared VM (median ~40 us with the 1 ns timer slack, 80-100 us
+    without it, milliseconds when a vCPU stalls).
     """
 
     def __init__(self, wall0: float, slot_s: float, *, history: int = 200, allowance_s: float = 100e-6,
