@@ -192,20 +192,15 @@ _EXAMPLES = {
 }
 
 
-def _parse_socket(spec: str, rest: str) -> BusSpec:
-    if "\0" in rest:
-        raise _err(spec, "the channel contains a NUL byte")
-    if "/" not in rest and rest in (".", ".."):
-        raise _err(spec, f"{rest!r} is not a channel name; " + _EXAMPLES["socket"])
-    return BusSpec("socket", SCHEMES["socket"], rest)
-
-
-def _parse_shm(spec: str, rest: str) -> BusSpec:
-    if "\0" in rest:
-        raise _err(spec, "the channel contains a NUL byte")
-    if "/" not in rest and rest in (".", ".."):
-        raise _err(spec, f"{rest!r} is not a channel name; " + _EXAMPLES["shm"])
-    return BusSpec("shm", SCHEMES["shm"], rest)
+def _parse_unix_channel(scheme: str):
+    """The parser of a bus whose channel is a name or a path in the per-user directory (socket:, shm:)."""
+    def parse(spec: str, rest: str) -> BusSpec:
+        if "\0" in rest:
+            raise _err(spec, "the channel contains a NUL byte")
+        if "/" not in rest and rest in (".", ".."):
+            raise _err(spec, f"{rest!r} is not a channel name; " + _EXAMPLES[scheme])
+        return BusSpec(scheme, SCHEMES[scheme], rest)
+    return parse
 
 
 def _parse_socketcan(spec: str, rest: str) -> BusSpec:
@@ -262,8 +257,8 @@ def _parse_virtual(spec: str, rest: str) -> BusSpec:
 
 
 _PARSERS = {
-    "socket": _parse_socket,
-    "shm": _parse_shm,
+    "socket": _parse_unix_channel("socket"),
+    "shm": _parse_unix_channel("shm"),
     "socketcan": _parse_socketcan,
     "remote": _parse_remote,
     "udp_multicast": _parse_udp_multicast,
@@ -282,16 +277,14 @@ def open_bus(spec: str, *, receive_own_messages: bool = False, send_only: bool =
     other buses cannot tell senders apart and ignore both.
     """
     parsed = parse_bus_spec(spec)
-    if parsed.scheme == "socket":
-        from hil.canbus.unix_socket import UnixSocketBus
+    if parsed.scheme in ("socket", "shm"):  # the project's own buses: one set of keywords
+        if parsed.scheme == "socket":
+            from hil.canbus.unix_socket import UnixSocketBus as bus_class
+        else:
+            from hil.canbus.shm import ShmBus as bus_class
 
-        return UnixSocketBus(parsed.channel, receive_own_messages=receive_own_messages, send_only=send_only,
-                             node_name=node_name, claim=claim, **{**parsed.options, **kwargs})
-    if parsed.scheme == "shm":
-        from hil.canbus.shm import ShmBus
-
-        return ShmBus(parsed.channel, receive_own_messages=receive_own_messages, send_only=send_only,
-                      node_name=node_name, claim=claim, **{**parsed.options, **kwargs})
+        return bus_class(parsed.channel, receive_own_messages=receive_own_messages, send_only=send_only,
+                         node_name=node_name, claim=claim, **{**parsed.options, **kwargs})
     if parsed.scheme == "udp_multicast" and receive_own_messages:
         raise BusSpecError(f"bus spec {spec!r}: python-can's udp_multicast does not take "
                            "receive_own_messages=True (its multicast loopback delivers own frames anyway, "
