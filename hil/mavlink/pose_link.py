@@ -412,16 +412,7 @@ class PoseReceiver:
                     ep.messages_received["ODOMETRY"] += 1
                     self._take_decoded((sysid, compid), seq, pose, data)
                     continue
-            got = self._wire.unpack(data)
-            if got is None:  # not an unsigned ODOMETRY: pymavlink decodes, counts and says what
-                for m in ep._decode_all(data):
-                    ep._count_rx(m)
-                    if m.get_type() == "ODOMETRY":
-                        self._take(m, (m.get_srcSystem(), m.get_srcComponent()), m.get_seq(), None, None)
-                continue
-            (seq, sysid, compid), fields = got
-            ep.messages_received["ODOMETRY"] += 1
-            self._take(None, (sysid, compid), seq, fields, data)
+            self._datagram(data)
 
     def _pump_poses(self) -> None:
         """_pump_struct for a listen-only socket: the datagrams read and the poses decoded in one
@@ -453,8 +444,8 @@ class PoseReceiver:
             self._take(None, src, seq, None, data, pose)
 
     def _datagram(self, data: bytes) -> None:
-        """One datagram that is no unsigned ODOMETRY in the link's frames (or has non-finite fields),
-        as _pump_struct takes it: framed by struct if it is an ODOMETRY, else by pymavlink."""
+        """One datagram the compiled pose decode left (or every one, without it): framed by struct
+        if it is an unsigned ODOMETRY, else decoded, counted and said by pymavlink."""
         got = self._wire.unpack(data)
         ep = self._ep
         if got is None:

@@ -44,9 +44,9 @@ def __getattr__(name: str) -> Any:
     pymavlink costs ~75 ms of a process's start (mavutil loads every dialect), which a
     controller receiving only poses (its own framing, hil.mavlink.wire) never needs."""
     if name == "mavutil":
-        from pymavlink import mavutil as mod
+        mod = _mavutil()
     elif name == "mavlink2":
-        from pymavlink.dialects.v20 import common as mod
+        mod = _mavlink2()
     else:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     globals()[name] = mod
