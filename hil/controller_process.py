@@ -61,17 +61,11 @@ class Telemetry:
     def emit_state(self, t: float, msg: dict[str, Any]) -> None:
         """The step's /controller/state: ``[t, *values]`` when its fields are the last object
         line's, in order (the runner reads them by those names), else an object line."""
-        if self._fd is not None:
-            fields = tuple(msg)
-            if fields == self._state_fields:
-                self._pending.append(orjson.dumps([t, *msg.values()], option=orjson.OPT_APPEND_NEWLINE))
-            else:
-                self._state_fields = fields
-                self.emit(CONTROLLER_STATE, t, msg)
+        self.emit_state_values(t, tuple(msg), list(msg.values()))
 
     def emit_state_values(self, t: float, fields: tuple[str, ...], values: list) -> None:
         """emit_state of the record dict(zip(fields, values)), the same bytes, without the dict
-        when the fields are the last object line's (ControllerNode.state_values)."""
+        when the fields are the last object line's (ControllerNode.state_values: the step's path)."""
         if self._fd is not None:
             if fields == self._state_fields:
                 self._pending.append(orjson.dumps([t, *values], option=orjson.OPT_APPEND_NEWLINE))
@@ -143,10 +137,8 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
     bus = open_bus(bus_spec, node_name="controller")  # the name other nodes see (the pid is the kernel's)
     drops = DropWatch(bus, "controller")  # frames a SocketCAN receive queue dropped: logged as events
 
-    counts_drops = getattr(bus, "refresh_dropped", None) is not None  # else DropWatch.check is always None
-
     def check_drops() -> None:
-        if not counts_drops:
+        if not drops.counting:  # a bus that cannot drop (socket:): nothing to check a step
             return
         drop = drops.check(t_now)
         if drop is not None:

@@ -530,7 +530,8 @@ def _drop_watch(bus):
     socket: bus) has no watch, so no per-step check that can only say None."""
     from hil.canbus.socketcan_rx import DropWatch
 
-    return DropWatch(bus, "sim") if hasattr(bus, "refresh_dropped") else None
+    watch = DropWatch(bus, "sim")
+    return watch if watch.counting else None
 
 
 class _BusTransport:

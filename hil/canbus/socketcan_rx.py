@@ -142,6 +142,9 @@ class DropWatch:
     def __init__(self, bus: Any, node: str):
         self.bus, self.node = bus, node
         self.seen = 0
+        #: whether the bus counts drops at all (else check is always None: a caller on a step's
+        #: path can skip it)
+        self.counting = getattr(bus, "refresh_dropped", None) is not None
 
     def check(self, t: float) -> tuple[dict[str, Any], dict[str, Any]] | None:
         total = rx_dropped(self.bus)
