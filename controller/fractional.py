@@ -475,18 +475,28 @@ class GLSOE(FractionalDerivative):
         self._cols = [st[:, p: p + 1] for p in range(n0)]  # (dim, 1): broadcasts over the S_i
         self._slots = [st[:, p] for p in range(n0)]
 
+    def _advance(self) -> int:
+        """The ring one step on: each S_i decayed and fed the sample leaving the window; returns
+        the slot the new sample goes to."""
+        p = self._pos = (self._pos + 1) % self.window
+        S = self._S
+        S *= self._rates
+        S += self._cols[p]  # f_{k-n0}, the sample leaving the window (zero before the start)
+        return p
+
+    def _weighted(self, p: int) -> np.ndarray:
+        """D^alpha per channel: the ring and the S_i weighted by slot p's row of the table."""
+        return np.add.reduce(np.multiply(self._state, self._table[p], out=self._tmp), 1)
+
     def update(self, e: np.ndarray) -> np.ndarray:
         # the base class's update and _push in one, for speed (a few numpy calls a step)
         x = np.asarray(e, dtype=float).reshape(self.dim)
         if self._e0 is None:
             self._e0 = x.copy()  # Caputo: differentiate e - e(0)
-        p = self._pos = (self._pos + 1) % self.window
-        S = self._S
-        S *= self._rates
-        S += self._cols[p]  # f_{k-n0}, the sample leaving the window (zero before the start)
+        p = self._advance()
         np.subtract(x, self._e0, out=self._slots[p])
         self.steps += 1
-        return np.add.reduce(np.multiply(self._state, self._table[p], out=self._tmp), 1)
+        return self._weighted(p)
 
     def update2(self, e0: float, e1: float) -> tuple[float, float]:
         """update((e0, e1)) as two floats, bit for bit, with three numpy calls fewer: the new
@@ -500,23 +510,17 @@ class GLSOE(FractionalDerivative):
         if z is not self._e0_of:  # its floats, once per e(0) (reset, rebuilt and update set _e0)
             self._e0_of, self._e0_floats = z, z.tolist()
         z0, z1 = self._e0_floats
-        p = self._pos = (self._pos + 1) % self.window
-        S = self._S
-        S *= self._rates
-        S += self._cols[p]  # f_{k-n0}, the sample leaving the window (zero before the start)
+        p = self._advance()
         slot = self._slots[p]
         slot[0] = e0 - z0
         slot[1] = e1 - z1
         self.steps += 1
-        return np.add.reduce(np.multiply(self._state, self._table[p], self._tmp), 1).tolist()
+        return self._weighted(p).tolist()
 
     def _push(self, f: np.ndarray) -> np.ndarray:  # the same step for an f = e - e(0) given directly
-        p = self._pos = (self._pos + 1) % self.window
-        S = self._S
-        S *= self._rates
-        S += self._cols[p]
+        p = self._advance()
         self._slots[p][:] = f
-        return np.add.reduce(np.multiply(self._state, self._table[p], out=self._tmp), 1)
+        return self._weighted(p)
 
     def rebuilt(self, alpha: float) -> "GLSOE":
         """New alpha, same window and states (alpha-independent rates): only the c_i are refitted."""
