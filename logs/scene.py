@@ -55,9 +55,9 @@ def _field(number: int, wire: int) -> int:
 # number them, checked against foxglove-sdk's own schemas when a FoxgloveTopics starts
 # (and foxglove-sdk's encode is used if they ever differ). Every field is written, zeros
 # too (valid protobuf: a decoder reads the same message).
-_VEC3_QUAT = struct.Struct("<BdBdBd" "BB" "BdBdBdBd")
+_VEC3_QUAT = struct.Struct("<BdBdBd" "BB" "BdBdBdBd")  # Vector3 x y z, then Quaternion's tag+length and x y z w
 _DOUBLE = struct.Struct("<d")
-_POINT_XY = struct.Struct("<BBBdBd")  # LinePrimitive.points (field 5): a Point3 of x (1) and y (2), z = 0 left out  # Vector3 x y z, then Quaternion's tag+length and x y z w
+_POINT_XY = struct.Struct("<BBBdBd")  # LinePrimitive.points (field 5): a Point3 of x (1) and y (2), z = 0 left out
 _EXPECTED = {
     "foxglove.Vector3": {"x": 1, "y": 2, "z": 3},
     "foxglove.Quaternion": {"x": 1, "y": 2, "z": 3, "w": 4},
@@ -82,7 +82,11 @@ _SCENE_EXPECTED = {
 }
 
 
-def _numbers_match(*schemas: tuple[str, str, bytes], expected: dict[str, dict[str, int]] = _EXPECTED) -> bool:
+def _numbers_match(*schemas: tuple[str, str, bytes], expected: dict[str, dict[str, int]] = _EXPECTED,
+                   exact: bool = False) -> bool:
+    """Whether the schemas number the expected messages' fields as expected; ``exact``: those
+    fields and no other (where bytes are packed around foxglove-sdk's, a field added later would
+    go unwritten)."""
     from google.protobuf import descriptor_pb2
 
     found: dict[str, dict[str, int]] = {}
@@ -90,8 +94,7 @@ def _numbers_match(*schemas: tuple[str, str, bytes], expected: dict[str, dict[st
         for f in descriptor_pb2.FileDescriptorSet.FromString(data).file:
             for m in f.message_type:
                 found[f"{f.package}.{m.name}"] = {fd.name: fd.number for fd in m.field}
-    # every field of an expected message, and no other (a field added later would go unwritten)
-    return all(found.get(name) == fields if expected is _SCENE_EXPECTED else
+    return all(found.get(name) == fields if exact else
                all(found.get(name, {}).get(k) == v for k, v in fields.items())
                for name, fields in expected.items())
 
@@ -176,7 +179,7 @@ class FoxgloveTopics:
         self.packer = (native if native is not None else _Packer()) if fast else None
         # /scene's path points packed (the same bytes as foxglove-sdk's; None: foxglove-sdk's Point3s)
         self._path_points = ((native if native is not None else _Packer()).path_points
-                             if _numbers_match(self._schemas[FOXGLOVE_SCENE], expected=_SCENE_EXPECTED) else None)
+                             if _numbers_match(self._schemas[FOXGLOVE_SCENE], expected=_SCENE_EXPECTED, exact=True) else None)
         self._line_parts: dict[str, tuple[bytes, bytes]] = {}  # path name -> (LinePrimitive's fields 1-4, its color)
         self._body_tail: bytes | None = None  # the body entity's bytes after its timestamp
         self._next_scene = 0.0
