@@ -24,7 +24,7 @@ import numpy as np
 from controller import make_trajectory
 from hil.bus_guard import BusGuard
 from hil.drives import VirtualDrives
-from hil.frames import TORQUE_ID, Decoded, FrameCodec
+from hil.frames import COUNTER_MODULO, FEEDBACK_ID, SYNC_ID, TORQUE_ID, Decoded, FrameCodec
 from hil.node import Pose
 from hil.scenario import Scenario, ScenarioError
 from logs.topics import DRIVE_STATUS, EVENTS, PLANT_STATE, REFERENCE
@@ -35,9 +35,28 @@ Record = Callable[[str, float, dict], None]
 # (logs.recorder.Recorder.row_writer, or the runner's held version of it)
 Rows = Callable[[str, Sequence[str], Sequence[type]], Callable[..., None]]
 
+NOISE_BLOCK = 256  # steps of sensor noise drawn from numpy at once (SimSide._noise)
+# the slots can.Message.__init__ sets: what sim_frames sets (else the Python twin makes the frames)
+_MESSAGE_SLOTS = frozenset(("arbitration_id", "bitrate_switch", "channel", "data", "dlc", "error_state_indicator",
+                            "is_error_frame", "is_extended_id", "is_fd", "is_remote_frame", "is_rx", "timestamp"))
+
 PLANT_STATE_FIELDS = ("t", "x", "y", "psi", "v", "w", "omega_L", "omega_R", "tau_L", "tau_R", "tau_L_actuator",
                       "tau_R_actuator", "xi_L", "xi_R", "scale_mass", "scale_inertia", "scale_friction")
 REFERENCE_FIELDS = ("t", "x_ref", "y_ref")
+
+
+def _native_frames(codec: FrameCodec):
+    """(sim_frames, Sync layout, WheelFeedback layout) where the codec is the compiled one and
+    can.Message is the one sim_frames knows how to make; else (None, None, None)."""
+    if codec.path != "native" or set(can.Message.__slots__) - {"__weakref__"} != _MESSAGE_SLOTS:
+        return None, None, None
+    from hil import wire_native
+
+    frames = getattr(wire_native.module(), "sim_frames", None)
+    layouts = [getattr(codec.codecs.get(i), "layout", None) for i in (SYNC_ID, FEEDBACK_ID)]
+    if frames is None or None in layouts:
+        return None, None, None
+    return frames, layouts[0], layouts[1]
 
 
 def dict_rows(record: Record) -> Rows:
@@ -92,6 +111,12 @@ class SimSide:
         self.trajectory = make_trajectory(traj["kind"], {k: v for k, v in traj.items() if k != "kind"})
         self._sample_xy = self.trajectory.sample_xy
         self._sigma_v, self._sigma_w = scenario.noise["sigma_v"], scenario.noise["sigma_w"]
+        self._noisy = self._sigma_v > 0 or self._sigma_w > 0
+        self._noise_block: list[tuple[float, float]] = []
+        self._noise_at = 0
+        # the step's Sync and WheelFeedback in one C call (hil/wire_native.c sim_frames) where the
+        # codec is the compiled one (DDMR_HIL_NATIVE: auto, on), else None: the Python twin
+        self._sim_frames, self._sync_layout, self._feedback_layout = _native_frames(self.codec)
         self._out = self.plant.outputs()
         self._out_fresh = True  # _out is the plant's outputs now (as step() returned them)
         self._xi = 0.0
@@ -135,17 +160,48 @@ class SimSide:
             self._out = self.plant.outputs()
             self._out_fresh = True
         o = self._out
-        sv, sw = self._sigma_v, self._sigma_w
-        v_m = o.v + (self.rng.normal(0.0, sv) if sv > 0 else 0.0)
-        w_m = o.w + (self.rng.normal(0.0, sw) if sw > 0 else 0.0)
+        noise_v, noise_w = self._noise() if self._noisy else (0.0, 0.0)
+        f_timeout, f_disabled, f_bad, f_saturated = self.drives.feedback_bits()
+        frames = self._sim_frames
+        if frames is not None:
+            made = frames(self._sync_layout, self._feedback_layout, can.Message, k, t, o.v, o.w, noise_v, noise_w,
+                          self.d, self.r, COUNTER_MODULO, f_timeout, f_disabled, f_bad, f_saturated)
+            if made is not None:
+                return StepOut(k, t, made[1], made[0], Pose(t, o.x, o.y, o.psi, o.v, o.w))
+        # the twin of the compiled sim_frames (hil/wire_native.c): the same doubles, frames and bytes
+        v_m = o.v + noise_v
+        w_m = o.w + noise_w
         # the wheel encoders see the noisy body velocities through the true geometry
         omega_L, omega_R = (v_m - self.d * w_m) / self.r, (v_m + self.d * w_m) / self.r
-        f_timeout, f_disabled, f_bad, f_saturated = self.drives.feedback_bits()
         sync = self.codec.sync(k, t)
         fb = self.codec.wheel_feedback(omega_L, omega_R, counter=k, fault_timeout=f_timeout,
                                        fault_disabled=f_disabled, fault_bad_command=f_bad,
                                        fault_saturated=f_saturated)
         return StepOut(k, t, sync, fb, Pose(t, o.x, o.y, o.psi, o.v, o.w))
+
+    def _noise(self) -> tuple[float, float]:
+        """This step's sensor noise on the measured (v, w): 0.0 where its sigma is 0.
+
+        numpy's stream as one rng.normal(0.0, sigma) a step for v, then one for w (only those
+        whose sigma > 0), drawn NOISE_BLOCK steps at a time: an array draw with the per-element
+        scales gives the same doubles in the same order (tests/test_sim_native.py)."""
+        block = self._noise_block
+        i = self._noise_at
+        if i >= len(block):
+            self._noise_block = block = self._draw_noise()
+            i = 0
+        self._noise_at = i + 1
+        return block[i]
+
+    def _draw_noise(self) -> list[tuple[float, float]]:
+        sv, sw = self._sigma_v, self._sigma_w
+        n = NOISE_BLOCK
+        if sv > 0 and sw > 0:
+            z = self.rng.normal(0.0, np.tile(np.array([sv, sw]), n)).tolist()
+            return list(zip(z[0::2], z[1::2]))
+        if sv > 0:
+            return [(x, 0.0) for x in self.rng.normal(0.0, sv, n).tolist()]
+        return [(0.0, x) for x in self.rng.normal(0.0, sw, n).tolist()]
 
     def incoming(self, k: int, frames: list[can.Message],
                  decode: Callable[[can.Message], Decoded | None] | None = None) -> None:

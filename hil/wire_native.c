@@ -1310,6 +1310,120 @@ static PyObject *py_frame_rows(PyObject *mod, PyObject *const *args, Py_ssize_t 
 
 /* ------------------------------------------------------------------ module */
 
+/* ------------------------------------------------------------------ the sim side's step frames */
+
+/* sim_frames(sync, feedback, cls, k, t, v, w, noise_v, noise_w, d, r, counter_modulo,
+ *            fault_timeout, fault_disabled, fault_bad_command, fault_saturated) -> (feedback, sync):
+ * hil.sim.SimSide.outgoing's frames in one call (its Python twin: outgoing's arithmetic, then
+ * FrameCodec.wheel_feedback and FrameCodec.sync). sync, feedback: their FrameLayouts; cls:
+ * can.Message, made as its __init__(check=False) makes it (the same slots, the same values).
+ * The wheel encoders see the noisy body velocities through the true geometry:
+ *   v_m = v + noise_v, w_m = w + noise_w, omega_L = (v_m - d w_m) / r, omega_R = (v_m + d w_m) / r
+ * (the same double operations, in the same order); the Sync carries round(t * 1e6) mod 2^32
+ * (round half even, as Python's round) and the feedback counter k mod counter_modulo. An
+ * encode error (NaN) is the layout's, as on the twin's path; a value of another type (not an exact
+ * float, int or bool) or a sim time beyond +-2^53 us: None, and the twin makes the frames. */
+static PyObject *sim_message(PyTypeObject *cls, unsigned arb, PyObject *bytes)
+{
+    if (!bytes)
+        return NULL;
+    PyObject *obj = cls->tp_alloc(cls, 0);
+    if (!obj) {
+        Py_DECREF(bytes);
+        return NULL;
+    }
+    Py_ssize_t n = PyBytes_GET_SIZE(bytes);
+    PyObject *data = PyByteArray_FromStringAndSize(PyBytes_AS_STRING(bytes), n);
+    Py_DECREF(bytes);
+    if (set_steal(obj, s_timestamp, PyFloat_FromDouble(0.0)) < 0
+        || set_steal(obj, s_arbitration_id, PyLong_FromUnsignedLong(arb)) < 0
+        || PyObject_SetAttr(obj, s_is_extended_id, Py_False) < 0
+        || PyObject_SetAttr(obj, s_is_remote_frame, Py_False) < 0
+        || PyObject_SetAttr(obj, s_is_error_frame, Py_False) < 0
+        || PyObject_SetAttr(obj, s_channel, Py_None) < 0
+        || PyObject_SetAttr(obj, s_is_fd, Py_False) < 0
+        || PyObject_SetAttr(obj, s_is_rx, Py_True) < 0
+        || PyObject_SetAttr(obj, s_bitrate_switch, Py_False) < 0
+        || PyObject_SetAttr(obj, s_error_state_indicator, Py_False) < 0
+        || set_steal(obj, s_data, data) < 0
+        || set_steal(obj, s_dlc, PyLong_FromSsize_t(n)) < 0) {
+        Py_DECREF(obj);
+        return NULL;
+    }
+    return obj;
+}
+
+static PyObject *py_sim_frames(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)mod;
+    if (nargs != 16) {
+        PyErr_SetString(PyExc_TypeError, "sim_frames(sync, feedback, cls, k, t, v, w, noise_v, noise_w, d, r, "
+                                         "counter_modulo, fault_timeout, fault_disabled, fault_bad_command, "
+                                         "fault_saturated)");
+        return NULL;
+    }
+    if (!PyObject_TypeCheck(args[0], &FrameLayoutType) || !PyObject_TypeCheck(args[1], &FrameLayoutType)
+        || !PyType_Check(args[2])) {
+        PyErr_SetString(PyExc_TypeError, "sim_frames: sync and feedback must be FrameLayouts and cls a type");
+        return NULL;
+    }
+    FrameLayout *sync = (FrameLayout *)args[0], *feedback = (FrameLayout *)args[1];
+    PyTypeObject *cls = (PyTypeObject *)args[2];
+    /* anything but exact floats, bools and ints in range: None, and the twin takes the step */
+    if (!PyLong_CheckExact(args[3]) || !PyLong_CheckExact(args[11]))
+        Py_RETURN_NONE;
+    int ovf;
+    long long k = PyLong_AsLongLongAndOverflow(args[3], &ovf);
+    if (ovf || k < 0 || k > (1LL << 53))
+        Py_RETURN_NONE;
+    long long modulo = PyLong_AsLongLongAndOverflow(args[11], &ovf);
+    if (ovf || modulo <= 0)
+        Py_RETURN_NONE;
+    double x[7];
+    for (int i = 0; i < 7; i++) {
+        if (!PyFloat_CheckExact(args[4 + i]))
+            Py_RETURN_NONE;
+        x[i] = PyFloat_AS_DOUBLE(args[4 + i]);
+    }
+    for (int i = 12; i < 16; i++)
+        if (!PyBool_Check(args[i]))
+            Py_RETURN_NONE;
+    double t = x[0], v = x[1], w = x[2], nv = x[3], nw = x[4], d = x[5], r = x[6];
+    double us = t * 1e6;
+    if (!isfinite(us) || fabs(us) > TWO53)
+        Py_RETURN_NONE;
+    double v_m = v + nv, w_m = w + nw;
+    double omega_L = (v_m - d * w_m) / r, omega_R = (v_m + d * w_m) / r;
+    long long t_us = (long long)nearbyint(us) % (1LL << 32), counter = k % modulo;
+    if (t_us < 0) t_us += 1LL << 32; /* Python's %: never negative */
+    if (counter < 0) counter += modulo;
+    PyObject *fb_args[7] = {PyFloat_FromDouble(omega_L), PyFloat_FromDouble(omega_R), PyLong_FromLongLong(counter),
+                            NULL, NULL, NULL, NULL};
+    PyObject *fb = NULL, *sy = NULL, *out = NULL;
+    for (int i = 0; i < 4; i++)
+        fb_args[3 + i] = PyLong_FromLong(args[12 + i] == Py_True);
+    for (int i = 0; i < 7; i++)
+        if (!fb_args[i])
+            goto done;
+    fb = sim_message(cls, feedback->frame_id, layout_encode(feedback, fb_args, 7));
+    if (!fb)
+        goto done;
+    PyObject *sync_args[2] = {args[3], PyLong_FromLongLong(t_us)};
+    if (!sync_args[1])
+        goto done;
+    sy = sim_message(cls, sync->frame_id, layout_encode(sync, sync_args, 2));
+    Py_DECREF(sync_args[1]);
+    if (!sy)
+        goto done;
+    out = PyTuple_Pack(2, fb, sy);
+done:
+    for (int i = 0; i < 7; i++)
+        Py_XDECREF(fb_args[i]);
+    Py_XDECREF(fb);
+    Py_XDECREF(sy);
+    return out;
+}
+
 static PyMethodDef module_methods[] = {
     {"pose_pack", (PyCFunction)(void (*)(void))py_pose_pack, METH_FASTCALL,
      "pose_pack(wire, seq, sysid, compid, t, x, y, psi, v, w, frame_id, child_frame_id, estimator_type, quality)"},
@@ -1324,6 +1438,9 @@ static PyMethodDef module_methods[] = {
     {"frame_rows", (PyCFunction)(void (*)(void))py_frame_rows, METH_FASTCALL,
      "frame_rows(frames, start, t, wall, sender, direction, label, raw_row, decoded, memo, make) -> index: "
      "the frame log's rows"},
+    {"sim_frames", (PyCFunction)(void (*)(void))py_sim_frames, METH_FASTCALL,
+     "sim_frames(sync, feedback, cls, k, t, v, w, noise_v, noise_w, d, r, counter_modulo, fault_timeout, "
+     "fault_disabled, fault_bad_command, fault_saturated) -> (feedback, sync): the sim side's step frames"},
     {"crc8", py_crc8, METH_VARARGS, "crc8(frame_id, data): CRC-8/SAE-J1850 over the id (2 bytes LE) and data[:7]"},
     {NULL, NULL, 0, NULL}
 };
