@@ -59,6 +59,12 @@ def _native_frames(codec: FrameCodec):
     return frames, layouts[0], layouts[1]
 
 
+def _native_rows():
+    from hil import wire_native
+
+    return getattr(wire_native.module(), "sim_rows", None)
+
+
 def dict_rows(record: Record) -> Rows:
     """Rows for a plain record function: each row becomes the dict it stands for."""
     def rows(topic: str, names: Sequence[str], kinds: Sequence[type]) -> Callable[..., None]:
@@ -117,6 +123,8 @@ class SimSide:
         # the step's Sync and WheelFeedback in one C call (hil/wire_native.c sim_frames) where the
         # codec is the compiled one (DDMR_HIL_NATIVE: auto, on), else None: the Python twin
         self._sim_frames, self._sync_layout, self._feedback_layout = _native_frames(self.codec)
+        # advance's three rows in one C call (sim_rows), where sim_frames is compiled
+        self._sim_rows = _native_rows() if self._sim_frames is not None else None
         self._out = self.plant.outputs()
         self._out_fresh = True  # _out is the plant's outputs now (as step() returned them)
         self._xi = 0.0
@@ -221,6 +229,14 @@ class SimSide:
         o = self._out
         tau_max = self.tau_max
         scales = self._scales
+        rows = self._sim_rows
+        if rows is not None and rows(self._plant_row, self._reference_row, self._drive_row, self._sample_xy,
+                                     self.drives.status.values, self.guard.count_values, o, t, tau_L, tau_R, xi,
+                                     tau_max, scales["scale_mass"], scales["scale_inertia"],
+                                     scales["scale_friction"]) is None:
+            self._out = self.plant.step(self.dt, tau_L, tau_R, xi_L=xi, xi_R=xi)
+            return
+        # the twin of the compiled sim_rows (hil/wire_native.c): the same rows, values and order
         # in PLANT_STATE_FIELDS order. tau_*: what the drives put into the actuators over
         # [t_k, t_k+1), after the actuator's saturation; tau_*_actuator: the FMU's acting
         # torque at t_k (lag). The saturation as min(max(tau, -tau_max), tau_max) gives, NaN too,

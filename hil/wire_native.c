@@ -1424,6 +1424,140 @@ done:
     return out;
 }
 
+/* sim_rows(plant_row, reference_row, drive_row, sample_xy, status_values, count_values, o, t, tau_L,
+ *          tau_R, xi, tau_max, scale_mass, scale_inertia, scale_friction) -> None: the per-step rows of
+ * hil.sim.SimSide.advance in one call (its Python twin: advance's lines between the drives' torques
+ * and the plant step), each writer called with the values the twin passes, in the twin's order:
+ *   plant_row(t, t, o.x, o.y, o.psi, o.v, o.w, o.omega_L, o.omega_R, sat_L, sat_R, o.tau_L_applied,
+ *             o.tau_R_applied, xi, xi, scale_mass, scale_inertia, scale_friction)
+ *   (x_ref, y_ref), _, _ = sample_xy(t); reference_row(t, t, x_ref, y_ref)
+ *   drive_row(t, *status_values(t), *count_values())
+ * sat_*: tau_* saturated at +-tau_max as the twin's comparisons give it (NaN passes). tau_L, tau_R
+ * or tau_max not an exact float: False, nothing written, and the caller takes the twin. */
+static PyObject *s_x, *s_y, *s_psi, *s_v, *s_w, *s_omega_L, *s_omega_R, *s_tau_L_applied, *s_tau_R_applied;
+
+static PyObject *saturated(PyObject *tau, PyObject *tau_max)
+{
+    double v = PyFloat_AS_DOUBLE(tau), m = PyFloat_AS_DOUBLE(tau_max);
+    if (v > m) {
+        Py_INCREF(tau_max);
+        return tau_max;
+    }
+    if (v < -m)
+        return PyFloat_FromDouble(-m);
+    Py_INCREF(tau);
+    return tau;
+}
+
+static PyObject *call_row(PyObject *row, PyObject *const *args, Py_ssize_t n)
+{
+    PyObject *r = PyObject_Vectorcall(row, args, (size_t)n, NULL);
+    if (!r)
+        return NULL;
+    Py_DECREF(r);
+    return Py_None;
+}
+
+static PyObject *py_sim_rows(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)mod;
+    if (nargs != 15) {
+        PyErr_SetString(PyExc_TypeError, "sim_rows(plant_row, reference_row, drive_row, sample_xy, status_values, "
+                                         "count_values, o, t, tau_L, tau_R, xi, tau_max, scale_mass, "
+                                         "scale_inertia, scale_friction)");
+        return NULL;
+    }
+    PyObject *o = args[6], *t = args[7], *xi = args[10], *tau_max = args[11];
+    if (!PyFloat_CheckExact(args[8]) || !PyFloat_CheckExact(args[9]) || !PyFloat_CheckExact(tau_max))
+        Py_RETURN_FALSE; /* nothing written: the twin writes the rows */
+    if (!s_x) {
+#define INTERN(v) if (!(s_##v = PyUnicode_InternFromString(#v))) return NULL
+        INTERN(x); INTERN(y); INTERN(psi); INTERN(v); INTERN(w); INTERN(omega_L); INTERN(omega_R);
+        INTERN(tau_L_applied); INTERN(tau_R_applied);
+#undef INTERN
+    }
+    PyObject *names[9] = {s_x, s_y, s_psi, s_v, s_w, s_omega_L, s_omega_R, s_tau_L_applied, s_tau_R_applied};
+    PyObject *row[18] = {NULL};
+    PyObject *res = NULL, *sample = NULL, *seq = NULL, *xy = NULL, *vals = NULL, *counts = NULL;
+    PyObject **drive = NULL;
+    /* the values the twin reads, in its order: o's fields, then the saturation */
+    for (int i = 0; i < 7; i++)
+        if (!(row[2 + i] = PyObject_GetAttr(o, names[i])))
+            goto done;
+    if (!(row[9] = saturated(args[8], tau_max)) || !(row[10] = saturated(args[9], tau_max)))
+        goto done;
+    for (int i = 0; i < 2; i++)
+        if (!(row[11 + i] = PyObject_GetAttr(o, names[7 + i])))
+            goto done;
+    PyObject *shared[7] = {t, t, xi, xi, args[12], args[13], args[14]};
+    int at[7] = {0, 1, 13, 14, 15, 16, 17};
+    for (int i = 0; i < 7; i++) {
+        Py_INCREF(shared[i]);
+        row[at[i]] = shared[i];
+    }
+    if (!call_row(args[0], row, 18))
+        goto done;
+    /* (x_ref, y_ref), _, _ = sample_xy(t) */
+    if (!(sample = PyObject_Vectorcall(args[3], &t, 1, NULL)))
+        goto done;
+    if (!(seq = PySequence_Fast(sample, "cannot unpack non-iterable object")))
+        goto done;
+    if (PySequence_Fast_GET_SIZE(seq) != 3) {
+        Py_ssize_t got = PySequence_Fast_GET_SIZE(seq);
+        if (got > 3)
+            PyErr_SetString(PyExc_ValueError, "too many values to unpack (expected 3)");
+        else
+            PyErr_Format(PyExc_ValueError, "not enough values to unpack (expected 3, got %zd)", got);
+        goto done;
+    }
+    if (!(xy = PySequence_Fast(PySequence_Fast_GET_ITEM(seq, 0), "cannot unpack non-iterable object")))
+        goto done;
+    if (PySequence_Fast_GET_SIZE(xy) != 2) {
+        Py_ssize_t got = PySequence_Fast_GET_SIZE(xy);
+        if (got > 2)
+            PyErr_SetString(PyExc_ValueError, "too many values to unpack (expected 2)");
+        else
+            PyErr_Format(PyExc_ValueError, "not enough values to unpack (expected 2, got %zd)", got);
+        goto done;
+    }
+    PyObject *ref[4] = {t, t, PySequence_Fast_GET_ITEM(xy, 0), PySequence_Fast_GET_ITEM(xy, 1)};
+    if (!call_row(args[1], ref, 4))
+        goto done;
+    /* drive_row(t, *status_values(t), *count_values()) */
+    if (!(vals = PyObject_Vectorcall(args[4], &t, 1, NULL)) || !(counts = PyObject_CallNoArgs(args[5])))
+        goto done;
+    Py_SETREF(vals, PySequence_Fast(vals, "status values must be a sequence"));
+    if (!vals)
+        goto done;
+    Py_SETREF(counts, PySequence_Fast(counts, "count values must be a sequence"));
+    if (!counts)
+        goto done;
+    Py_ssize_t nv = PySequence_Fast_GET_SIZE(vals), nc = PySequence_Fast_GET_SIZE(counts);
+    if (!(drive = PyMem_Malloc(sizeof(PyObject *) * (size_t)(1 + nv + nc)))) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    drive[0] = t;
+    for (Py_ssize_t i = 0; i < nv; i++)
+        drive[1 + i] = PySequence_Fast_GET_ITEM(vals, i);
+    for (Py_ssize_t i = 0; i < nc; i++)
+        drive[1 + nv + i] = PySequence_Fast_GET_ITEM(counts, i);
+    if (!call_row(args[2], drive, 1 + nv + nc))
+        goto done;
+    res = Py_None;
+    Py_INCREF(res);
+done:
+    for (int i = 0; i < 18; i++)
+        Py_XDECREF(row[i]);
+    Py_XDECREF(sample);
+    Py_XDECREF(seq);
+    Py_XDECREF(xy);
+    Py_XDECREF(vals);
+    Py_XDECREF(counts);
+    PyMem_Free(drive);
+    return res;
+}
+
 static PyMethodDef module_methods[] = {
     {"pose_pack", (PyCFunction)(void (*)(void))py_pose_pack, METH_FASTCALL,
      "pose_pack(wire, seq, sysid, compid, t, x, y, psi, v, w, frame_id, child_frame_id, estimator_type, quality)"},
@@ -1441,6 +1575,9 @@ static PyMethodDef module_methods[] = {
     {"sim_frames", (PyCFunction)(void (*)(void))py_sim_frames, METH_FASTCALL,
      "sim_frames(sync, feedback, cls, k, t, v, w, noise_v, noise_w, d, r, counter_modulo, fault_timeout, "
      "fault_disabled, fault_bad_command, fault_saturated) -> (feedback, sync): the sim side's step frames"},
+    {"sim_rows", (PyCFunction)(void (*)(void))py_sim_rows, METH_FASTCALL,
+     "sim_rows(plant_row, reference_row, drive_row, sample_xy, status_values, count_values, o, t, tau_L, tau_R, "
+     "xi, tau_max, scale_mass, scale_inertia, scale_friction): the sim side's per-step rows"},
     {"crc8", py_crc8, METH_VARARGS, "crc8(frame_id, data): CRC-8/SAE-J1850 over the id (2 bytes LE) and data[:7]"},
     {NULL, NULL, 0, NULL}
 };

@@ -1,4 +1,4 @@
-"""The sim side's compiled step frames (hil/wire_native.c sim_frames) against their Python twin.
+"""The sim side's compiled step (hil/wire_native.c sim_frames, sim_rows) against its Python twin.
 
 Two SimSides on the same scenario (sensor noise, a parameter change, the disturbance switched
 on) are stepped through the same TorqueCommands (good ones, a bad CRC, a repeat, a disabled
@@ -66,8 +66,8 @@ def _step_both(steps: int, sigma_v: float = 0.02, sigma_w: float = 0.03):
         log = rows[name]
         sims[name] = SimSide(_scenario(sigma_v, sigma_w), lambda topic, t, msg, log=log: log.append((topic, t, msg)),
                              codec=_native_codec())
-    sims["python"]._sim_frames = None  # the Python twin
-    assert sims["native"]._sim_frames is not None
+    sims["python"]._sim_frames = sims["python"]._sim_rows = None  # the Python twin
+    assert sims["native"]._sim_frames is not None and sims["native"]._sim_rows is not None
     answers = _native_codec()
     try:
         for k in range(steps):
@@ -114,12 +114,36 @@ def test_noise_blocks_are_numpys_stream_of_one_draw_a_step(sigma_v, sigma_w):
     assert all(type(x) is float for pair in got for x in pair)
 
 
+def _fail_row(*args):
+    raise AssertionError(f"a row written: {args}")
+
+
+def test_a_writers_error_goes_up_from_the_c_rows():
+    sim = SimSide(_scenario(), codec=_native_codec())
+    try:
+        def bad_row(*args):
+            raise KeyError("the writer's own error")
+        with pytest.raises(KeyError, match="the writer's own error"):
+            sim._sim_rows(sim._plant_row, bad_row, sim._drive_row, sim._sample_xy, sim.drives.status.values,
+                          sim.guard.count_values, sim._out, 0.0, 1.0, -1.0, 0.0, sim.tau_max, 1.0, 1.0, 1.0)
+        with pytest.raises(ValueError, match="not enough values to unpack"):
+            sim._sim_rows(sim._plant_row, sim._reference_row, sim._drive_row, lambda t: ((1.0, 2.0), 0.0),
+                          sim.drives.status.values, sim.guard.count_values, sim._out, 0.0, 1.0, -1.0, 0.0,
+                          sim.tau_max, 1.0, 1.0, 1.0)
+    finally:
+        sim.close()
+
+
 def test_what_the_c_path_does_not_take_goes_to_the_twin():
     """A value not an exact float (a numpy scalar) gives None (the twin codes it); NaN is the
     same ValueError on both paths."""
     codec = _native_codec()
     sim = SimSide(_scenario(), codec=codec)
     try:
+        o = sim._out
+        # sim_rows: a torque not a float writes nothing (False) and the twin writes the rows
+        assert sim._sim_rows(*(_fail_row,) * 4, sim.drives.status.values, sim.guard.count_values, o, 0.0, 0, 0.0,
+                             0.0, sim.tau_max, 1.0, 1.0, 1.0) is False
         f = sim._sim_frames
         args = (sim._sync_layout, sim._feedback_layout, can.Message, 3, 0.03)
         tail = (0.0, 0.0, sim.d, sim.r, 16, False, False, False, False)
