@@ -11,6 +11,12 @@ Each control step k at sim time t_k = k * control_period:
    disturbance xi(t), and steps the FMU by one control period.
 
 Nothing here reads a clock: the same scenario gives the same numbers.
+
+Where the frame codec is the compiled one (DDMR_HIL_NATIVE: auto, on), step 1's frames and
+step 3's rows are one C call each (hil/wire_native.c sim_frames, sim_rows); the Python lines
+beside each call are their twin, taken with DDMR_HIL_NATIVE=off or for a value the C path
+does not take (tests/test_sim_native.py steps both). The sensor noise is numpy's stream,
+drawn NOISE_BLOCK steps at a time.
 """
 from __future__ import annotations
 

@@ -13,6 +13,9 @@ UDP datagram in one recvmmsg call (twin: ``hil.mavlink.transport.recv_datagrams`
 the runner's step: ``frame_rows`` writes the CAN frame log's raw and DBC-decoded rows of a
 step's frames to the log's row writers (twin: ``hil.runner._FrameLog._rows_py``, which also
 takes each frame it leaves: a frame id first seen, data that is neither bytes nor bytearray).
+Two of the sim side's step (hil/sim.py, each with its Python twin there; tests/test_sim_native.py):
+``sim_frames`` makes the step's WheelFeedback and Sync (encoders, both encodes, both
+can.Message), ``sim_rows`` writes advance's /plant/state, /reference and /drive/status rows.
 
 ``DDMR_HIL_NATIVE`` selects (read by ddmr_build): ``auto`` (default) the compiled codecs
 if built, else the pure-Python ones; ``on`` compiles them if needed and fails without a
