@@ -13,7 +13,7 @@ Each control step k at sim time t_k = k * control_period:
 Nothing here reads a clock: the same scenario gives the same numbers.
 
 Where the frame codec is the compiled one (DDMR_HIL_NATIVE: auto, on), step 1's frames and
-step 3's rows are one C call each (hil/wire_native.c sim_frames, sim_rows); the Python lines
+step 3's rows are one C call each (hil/wire_native.c sim_outgoing, sim_rows); the Python lines
 beside each call are their twin, taken with DDMR_HIL_NATIVE=off or for a value the C path
 does not take (tests/test_sim_native.py steps both). The sensor noise is numpy's stream,
 drawn NOISE_BLOCK steps at a time.
@@ -65,10 +65,22 @@ def _native_frames(codec: FrameCodec):
     return frames, layouts[0], layouts[1]
 
 
-def _native_rows():
+def _native_fn(name: str):
     from hil import wire_native
 
-    return getattr(wire_native.module(), "sim_rows", None)
+    return getattr(wire_native.module(), name, None)
+
+
+def _plain_dataclass(cls, names: tuple[str, ...]) -> bool:
+    """cls is a dataclass of these fields whose __init__ only sets them, in order, with object's
+    __new__ and __setattr__: sim_outgoing makes it as that __init__ does."""
+    import dataclasses
+
+    if not dataclasses.is_dataclass(cls) or "__slots__" in vars(cls) or hasattr(cls, "__post_init__"):
+        return False
+    fs = dataclasses.fields(cls)
+    return (tuple(f.name for f in fs) == names and all(f.init for f in fs) and cls.__new__ is object.__new__
+            and cls.__setattr__ is object.__setattr__ and not cls.__dataclass_params__.frozen)
 
 
 def dict_rows(record: Record) -> Rows:
@@ -89,6 +101,11 @@ class StepOut:
     sync: can.Message
     feedback: can.Message
     pose: Pose
+
+
+_STEP_OUT_FIELDS = ("step", "t", "sync", "feedback", "pose")
+_POSE_FIELDS = ("t", "x", "y", "psi", "v", "w")
+_PLAIN = _plain_dataclass(StepOut, _STEP_OUT_FIELDS) and _plain_dataclass(Pose, _POSE_FIELDS)
 
 
 class SimSide:
@@ -129,8 +146,10 @@ class SimSide:
         # the step's Sync and WheelFeedback in one C call (hil/wire_native.c sim_frames) where the
         # codec is the compiled one (DDMR_HIL_NATIVE: auto, on), else None: the Python twin
         self._sim_frames, self._sync_layout, self._feedback_layout = _native_frames(self.codec)
-        # advance's three rows in one C call (sim_rows), where sim_frames is compiled
-        self._sim_rows = _native_rows() if self._sim_frames is not None else None
+        # outgoing's StepOut (frames and pose) in one C call (sim_outgoing, sim_frames' and the two
+        # dataclasses'), and advance's three rows in another (sim_rows), where sim_frames is compiled
+        self._sim_outgoing = _native_fn("sim_outgoing") if self._sim_frames is not None and _PLAIN else None
+        self._sim_rows = _native_fn("sim_rows") if self._sim_frames is not None else None
         self._out = self.plant.outputs()
         self._out_fresh = True  # _out is the plant's outputs now (as step() returned them)
         self._xi = 0.0
@@ -176,12 +195,13 @@ class SimSide:
         o = self._out
         noise_v, noise_w = self._noise() if self._noisy else (0.0, 0.0)
         f_timeout, f_disabled, f_bad, f_saturated = self.drives.feedback_bits()
-        frames = self._sim_frames
-        if frames is not None:
-            made = frames(self._sync_layout, self._feedback_layout, can.Message, k, t, o.v, o.w, noise_v, noise_w,
-                          self.d, self.r, COUNTER_MODULO, f_timeout, f_disabled, f_bad, f_saturated)
-            if made is not None:
-                return StepOut(k, t, made[1], made[0], Pose(t, o.x, o.y, o.psi, o.v, o.w))
+        step_out = self._sim_outgoing
+        if step_out is not None:
+            so = step_out(self._sync_layout, self._feedback_layout, can.Message, k, t, o.v, o.w, noise_v, noise_w,
+                          self.d, self.r, COUNTER_MODULO, f_timeout, f_disabled, f_bad, f_saturated, o.x, o.y, o.psi,
+                          StepOut, _STEP_OUT_FIELDS, Pose, _POSE_FIELDS)
+            if so is not None:
+                return so
         # the twin of the compiled sim_frames (hil/wire_native.c): the same doubles, frames and bytes
         v_m = o.v + noise_v
         w_m = o.w + noise_w

@@ -1424,6 +1424,56 @@ done:
     return out;
 }
 
+/* cls made as a plain dataclass __init__ makes it: object.__new__(cls), then each field set in
+ * order (hil/sim.py checks that cls is such a class and passes its field names). */
+static PyObject *plain_instance(PyObject *cls, PyObject *fields, PyObject *const *values)
+{
+    static PyObject *empty;
+    if (!empty && !(empty = PyTuple_New(0)))
+        return NULL;
+    PyObject *obj = PyBaseObject_Type.tp_new((PyTypeObject *)cls, empty, NULL);
+    if (!obj)
+        return NULL;
+    for (Py_ssize_t i = 0; i < PyTuple_GET_SIZE(fields); i++)
+        if (PyObject_GenericSetAttr(obj, PyTuple_GET_ITEM(fields, i), values[i]) < 0) {
+            Py_DECREF(obj);
+            return NULL;
+        }
+    return obj;
+}
+
+/* sim_outgoing(<sim_frames' 16 arguments>, x, y, psi, step_out, step_out_fields, pose, pose_fields)
+ * -> step_out(k, t, sync, feedback, pose(t, x, y, psi, v, w)), or None where sim_frames says None:
+ * hil.sim.SimSide.outgoing's return in one call (its twin: the same lines in Python). step_out and
+ * pose: plain dataclasses (hil/sim.py checks), with their field names in order. */
+static PyObject *py_sim_outgoing(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 23) {
+        PyErr_SetString(PyExc_TypeError, "sim_outgoing(<sim_frames' 16 arguments>, x, y, psi, step_out, "
+                                         "step_out_fields, pose, pose_fields)");
+        return NULL;
+    }
+    PyObject *const *more = args + 16;
+    if (!PyType_Check(more[3]) || !PyTuple_CheckExact(more[4]) || PyTuple_GET_SIZE(more[4]) != 5
+        || !PyType_Check(more[5]) || !PyTuple_CheckExact(more[6]) || PyTuple_GET_SIZE(more[6]) != 6) {
+        PyErr_SetString(PyExc_TypeError, "sim_outgoing: step_out and pose must be classes, with 5 and 6 field names");
+        return NULL;
+    }
+    PyObject *frames = py_sim_frames(mod, args, 16);
+    if (!frames || frames == Py_None)
+        return frames;
+    PyObject *out = NULL;
+    PyObject *pose_values[6] = {args[4], more[0], more[1], more[2], args[5], args[6]}; /* t, x, y, psi, v, w */
+    PyObject *pose = plain_instance(more[5], more[6], pose_values);
+    if (pose) {
+        PyObject *so_values[5] = {args[3], args[4], PyTuple_GET_ITEM(frames, 1), PyTuple_GET_ITEM(frames, 0), pose};
+        out = plain_instance(more[3], more[4], so_values);
+        Py_DECREF(pose);
+    }
+    Py_DECREF(frames);
+    return out;
+}
+
 /* sim_rows(plant_row, reference_row, drive_row, sample_xy, status_values, count_values, o, t, tau_L,
  *          tau_R, xi, tau_max, scale_mass, scale_inertia, scale_friction) -> None: the per-step rows of
  * hil.sim.SimSide.advance in one call (its Python twin: advance's lines between the drives' torques
@@ -1575,6 +1625,9 @@ static PyMethodDef module_methods[] = {
     {"sim_frames", (PyCFunction)(void (*)(void))py_sim_frames, METH_FASTCALL,
      "sim_frames(sync, feedback, cls, k, t, v, w, noise_v, noise_w, d, r, counter_modulo, fault_timeout, "
      "fault_disabled, fault_bad_command, fault_saturated) -> (feedback, sync): the sim side's step frames"},
+    {"sim_outgoing", (PyCFunction)(void (*)(void))py_sim_outgoing, METH_FASTCALL,
+     "sim_outgoing(<sim_frames' 16 arguments>, x, y, psi, step_out, step_out_fields, pose, pose_fields) -> "
+     "step_out | None: the sim side's outgoing step"},
     {"sim_rows", (PyCFunction)(void (*)(void))py_sim_rows, METH_FASTCALL,
      "sim_rows(plant_row, reference_row, drive_row, sample_xy, status_values, count_values, o, t, tau_L, tau_R, "
      "xi, tau_max, scale_mass, scale_inertia, scale_friction): the sim side's per-step rows"},

@@ -15,7 +15,8 @@ step's frames to the log's row writers (twin: ``hil.runner._FrameLog._rows_py``,
 takes each frame it leaves: a frame id first seen, data that is neither bytes nor bytearray).
 Two of the sim side's step (hil/sim.py, each with its Python twin there; tests/test_sim_native.py):
 ``sim_frames`` makes the step's WheelFeedback and Sync (encoders, both encodes, both
-can.Message), ``sim_rows`` writes advance's /plant/state, /reference and /drive/status rows.
+can.Message), ``sim_outgoing`` the step's StepOut around them (its Pose too), ``sim_rows``
+writes advance's /plant/state, /reference and /drive/status rows.
 
 ``DDMR_HIL_NATIVE`` selects (read by ddmr_build): ``auto`` (default) the compiled codecs
 if built, else the pure-Python ones; ``on`` compiles them if needed and fails without a

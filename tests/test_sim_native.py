@@ -1,4 +1,4 @@
-"""The sim side's compiled step (hil/wire_native.c sim_frames, sim_rows) against its Python twin.
+"""The sim side's compiled step (hil/wire_native.c sim_outgoing, sim_frames, sim_rows) against its Python twin.
 
 Two SimSides on the same scenario (sensor noise, a parameter change, the disturbance switched
 on) are stepped through the same TorqueCommands (good ones, a bad CRC, a repeat, a disabled
@@ -66,14 +66,19 @@ def _step_both(steps: int, sigma_v: float = 0.02, sigma_w: float = 0.03):
         log = rows[name]
         sims[name] = SimSide(_scenario(sigma_v, sigma_w), lambda topic, t, msg, log=log: log.append((topic, t, msg)),
                              codec=_native_codec())
-    sims["python"]._sim_frames = sims["python"]._sim_rows = None  # the Python twin
-    assert sims["native"]._sim_frames is not None and sims["native"]._sim_rows is not None
+    sims["python"]._sim_outgoing = sims["python"]._sim_rows = None  # the Python twin
+    assert sims["native"]._sim_outgoing is not None and sims["native"]._sim_rows is not None
     answers = _native_codec()
     try:
         for k in range(steps):
             outs = {name: sim.outgoing(k) for name, sim in sims.items()}
             a, b = outs["native"], outs["python"]
             assert (a.step, a.t, a.pose) == (b.step, b.t, b.pose)
+            # made as their dataclass __init__ makes them: the same class, the same attributes in order
+            assert (type(a), type(a.pose), list(vars(a)), list(vars(a.pose))) == \
+                (type(b), type(b.pose), list(vars(b)), list(vars(b.pose)))
+            assert all(getattr(a.pose, f) is getattr(b.pose, f) or getattr(a.pose, f) == getattr(b.pose, f)
+                       for f in vars(b.pose))
             assert _slots(a.sync) == _slots(b.sync), k
             assert _slots(a.feedback) == _slots(b.feedback), k
             for name, sim in sims.items():
