@@ -1310,6 +1310,304 @@ static PyObject *py_frame_rows(PyObject *mod, PyObject *const *args, Py_ssize_t 
 
 /* ------------------------------------------------------------------ module */
 
+/* ------------------------------------------------------------------ the sim side's step frames */
+
+/* sim_frames(sync, feedback, cls, k, t, v, w, noise_v, noise_w, d, r, counter_modulo,
+ *            fault_timeout, fault_disabled, fault_bad_command, fault_saturated) -> (feedback, sync):
+ * hil.sim.SimSide.outgoing's frames in one call (its Python twin: outgoing's arithmetic, then
+ * FrameCodec.wheel_feedback and FrameCodec.sync). sync, feedback: their FrameLayouts; cls:
+ * can.Message, made as its __init__(check=False) makes it (the same slots, the same values).
+ * The wheel encoders see the noisy body velocities through the true geometry:
+ *   v_m = v + noise_v, w_m = w + noise_w, omega_L = (v_m - d w_m) / r, omega_R = (v_m + d w_m) / r
+ * (the same double operations, in the same order); the Sync carries round(t * 1e6) mod 2^32
+ * (round half even, as Python's round) and the feedback counter k mod counter_modulo. An
+ * encode error (NaN) is the layout's, as on the twin's path; a value of another type (not an exact
+ * float, int or bool) or a sim time beyond +-2^53 us: None, and the twin makes the frames. */
+static PyObject *sim_message(PyTypeObject *cls, unsigned arb, PyObject *bytes)
+{
+    if (!bytes)
+        return NULL;
+    PyObject *obj = cls->tp_alloc(cls, 0);
+    if (!obj) {
+        Py_DECREF(bytes);
+        return NULL;
+    }
+    Py_ssize_t n = PyBytes_GET_SIZE(bytes);
+    PyObject *data = PyByteArray_FromStringAndSize(PyBytes_AS_STRING(bytes), n);
+    Py_DECREF(bytes);
+    if (set_steal(obj, s_timestamp, PyFloat_FromDouble(0.0)) < 0
+        || set_steal(obj, s_arbitration_id, PyLong_FromUnsignedLong(arb)) < 0
+        || PyObject_SetAttr(obj, s_is_extended_id, Py_False) < 0
+        || PyObject_SetAttr(obj, s_is_remote_frame, Py_False) < 0
+        || PyObject_SetAttr(obj, s_is_error_frame, Py_False) < 0
+        || PyObject_SetAttr(obj, s_channel, Py_None) < 0
+        || PyObject_SetAttr(obj, s_is_fd, Py_False) < 0
+        || PyObject_SetAttr(obj, s_is_rx, Py_True) < 0
+        || PyObject_SetAttr(obj, s_bitrate_switch, Py_False) < 0
+        || PyObject_SetAttr(obj, s_error_state_indicator, Py_False) < 0
+        || set_steal(obj, s_data, data) < 0
+        || set_steal(obj, s_dlc, PyLong_FromSsize_t(n)) < 0) {
+        Py_DECREF(obj);
+        return NULL;
+    }
+    return obj;
+}
+
+static PyObject *py_sim_frames(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)mod;
+    if (nargs != 16) {
+        PyErr_SetString(PyExc_TypeError, "sim_frames(sync, feedback, cls, k, t, v, w, noise_v, noise_w, d, r, "
+                                         "counter_modulo, fault_timeout, fault_disabled, fault_bad_command, "
+                                         "fault_saturated)");
+        return NULL;
+    }
+    if (!PyObject_TypeCheck(args[0], &FrameLayoutType) || !PyObject_TypeCheck(args[1], &FrameLayoutType)
+        || !PyType_Check(args[2])) {
+        PyErr_SetString(PyExc_TypeError, "sim_frames: sync and feedback must be FrameLayouts and cls a type");
+        return NULL;
+    }
+    FrameLayout *sync = (FrameLayout *)args[0], *feedback = (FrameLayout *)args[1];
+    PyTypeObject *cls = (PyTypeObject *)args[2];
+    /* anything but exact floats, bools and ints in range: None, and the twin takes the step */
+    if (!PyLong_CheckExact(args[3]) || !PyLong_CheckExact(args[11]))
+        Py_RETURN_NONE;
+    int ovf;
+    long long k = PyLong_AsLongLongAndOverflow(args[3], &ovf);
+    if (ovf || k < 0 || k > (1LL << 53))
+        Py_RETURN_NONE;
+    long long modulo = PyLong_AsLongLongAndOverflow(args[11], &ovf);
+    if (ovf || modulo <= 0)
+        Py_RETURN_NONE;
+    double x[7];
+    for (int i = 0; i < 7; i++) {
+        if (!PyFloat_CheckExact(args[4 + i]))
+            Py_RETURN_NONE;
+        x[i] = PyFloat_AS_DOUBLE(args[4 + i]);
+    }
+    for (int i = 12; i < 16; i++)
+        if (!PyBool_Check(args[i]))
+            Py_RETURN_NONE;
+    double t = x[0], v = x[1], w = x[2], nv = x[3], nw = x[4], d = x[5], r = x[6];
+    double us = t * 1e6;
+    if (!isfinite(us) || fabs(us) > TWO53)
+        Py_RETURN_NONE;
+    double v_m = v + nv, w_m = w + nw;
+    double omega_L = (v_m - d * w_m) / r, omega_R = (v_m + d * w_m) / r;
+    long long t_us = (long long)nearbyint(us) % (1LL << 32), counter = k % modulo;
+    if (t_us < 0) t_us += 1LL << 32; /* Python's %: never negative */
+    if (counter < 0) counter += modulo;
+    PyObject *fb_args[7] = {PyFloat_FromDouble(omega_L), PyFloat_FromDouble(omega_R), PyLong_FromLongLong(counter),
+                            NULL, NULL, NULL, NULL};
+    PyObject *fb = NULL, *sy = NULL, *out = NULL;
+    for (int i = 0; i < 4; i++)
+        fb_args[3 + i] = PyLong_FromLong(args[12 + i] == Py_True);
+    for (int i = 0; i < 7; i++)
+        if (!fb_args[i])
+            goto done;
+    fb = sim_message(cls, feedback->frame_id, layout_encode(feedback, fb_args, 7));
+    if (!fb)
+        goto done;
+    PyObject *sync_args[2] = {args[3], PyLong_FromLongLong(t_us)};
+    if (!sync_args[1])
+        goto done;
+    sy = sim_message(cls, sync->frame_id, layout_encode(sync, sync_args, 2));
+    Py_DECREF(sync_args[1]);
+    if (!sy)
+        goto done;
+    out = PyTuple_Pack(2, fb, sy);
+done:
+    for (int i = 0; i < 7; i++)
+        Py_XDECREF(fb_args[i]);
+    Py_XDECREF(fb);
+    Py_XDECREF(sy);
+    return out;
+}
+
+/* cls made as a plain dataclass __init__ makes it: object.__new__(cls), then each field set in
+ * order (hil/sim.py checks that cls is such a class and passes its field names). */
+static PyObject *plain_instance(PyObject *cls, PyObject *fields, PyObject *const *values)
+{
+    static PyObject *empty;
+    if (!empty && !(empty = PyTuple_New(0)))
+        return NULL;
+    PyObject *obj = PyBaseObject_Type.tp_new((PyTypeObject *)cls, empty, NULL);
+    if (!obj)
+        return NULL;
+    for (Py_ssize_t i = 0; i < PyTuple_GET_SIZE(fields); i++)
+        if (PyObject_GenericSetAttr(obj, PyTuple_GET_ITEM(fields, i), values[i]) < 0) {
+            Py_DECREF(obj);
+            return NULL;
+        }
+    return obj;
+}
+
+/* sim_outgoing(<sim_frames' 16 arguments>, x, y, psi, step_out, step_out_fields, pose, pose_fields)
+ * -> step_out(k, t, sync, feedback, pose(t, x, y, psi, v, w)), or None where sim_frames says None:
+ * hil.sim.SimSide.outgoing's return in one call (its twin: the same lines in Python). step_out and
+ * pose: plain dataclasses (hil/sim.py checks), with their field names in order. */
+static PyObject *py_sim_outgoing(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 23) {
+        PyErr_SetString(PyExc_TypeError, "sim_outgoing(<sim_frames' 16 arguments>, x, y, psi, step_out, "
+                                         "step_out_fields, pose, pose_fields)");
+        return NULL;
+    }
+    PyObject *const *more = args + 16;
+    if (!PyType_Check(more[3]) || !PyTuple_CheckExact(more[4]) || PyTuple_GET_SIZE(more[4]) != 5
+        || !PyType_Check(more[5]) || !PyTuple_CheckExact(more[6]) || PyTuple_GET_SIZE(more[6]) != 6) {
+        PyErr_SetString(PyExc_TypeError, "sim_outgoing: step_out and pose must be classes, with 5 and 6 field names");
+        return NULL;
+    }
+    PyObject *frames = py_sim_frames(mod, args, 16);
+    if (!frames || frames == Py_None)
+        return frames;
+    PyObject *out = NULL;
+    PyObject *pose_values[6] = {args[4], more[0], more[1], more[2], args[5], args[6]}; /* t, x, y, psi, v, w */
+    PyObject *pose = plain_instance(more[5], more[6], pose_values);
+    if (pose) {
+        PyObject *so_values[5] = {args[3], args[4], PyTuple_GET_ITEM(frames, 1), PyTuple_GET_ITEM(frames, 0), pose};
+        out = plain_instance(more[3], more[4], so_values);
+        Py_DECREF(pose);
+    }
+    Py_DECREF(frames);
+    return out;
+}
+
+/* sim_rows(plant_row, reference_row, drive_row, sample_xy, status_values, count_values, o, t, tau_L,
+ *          tau_R, xi, tau_max, scale_mass, scale_inertia, scale_friction) -> None: the per-step rows of
+ * hil.sim.SimSide.advance in one call (its Python twin: advance's lines between the drives' torques
+ * and the plant step), each writer called with the values the twin passes, in the twin's order:
+ *   plant_row(t, t, o.x, o.y, o.psi, o.v, o.w, o.omega_L, o.omega_R, sat_L, sat_R, o.tau_L_applied,
+ *             o.tau_R_applied, xi, xi, scale_mass, scale_inertia, scale_friction)
+ *   (x_ref, y_ref), _, _ = sample_xy(t); reference_row(t, t, x_ref, y_ref)
+ *   drive_row(t, *status_values(t), *count_values())
+ * sat_*: tau_* saturated at +-tau_max as the twin's comparisons give it (NaN passes). tau_L, tau_R
+ * or tau_max not an exact float: False, nothing written, and the caller takes the twin. */
+static PyObject *s_x, *s_y, *s_psi, *s_v, *s_w, *s_omega_L, *s_omega_R, *s_tau_L_applied, *s_tau_R_applied;
+
+static PyObject *saturated(PyObject *tau, PyObject *tau_max)
+{
+    double v = PyFloat_AS_DOUBLE(tau), m = PyFloat_AS_DOUBLE(tau_max);
+    if (v > m) {
+        Py_INCREF(tau_max);
+        return tau_max;
+    }
+    if (v < -m)
+        return PyFloat_FromDouble(-m);
+    Py_INCREF(tau);
+    return tau;
+}
+
+static PyObject *call_row(PyObject *row, PyObject *const *args, Py_ssize_t n)
+{
+    PyObject *r = PyObject_Vectorcall(row, args, (size_t)n, NULL);
+    if (!r)
+        return NULL;
+    Py_DECREF(r);
+    return Py_None;
+}
+
+static PyObject *py_sim_rows(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)mod;
+    if (nargs != 15) {
+        PyErr_SetString(PyExc_TypeError, "sim_rows(plant_row, reference_row, drive_row, sample_xy, status_values, "
+                                         "count_values, o, t, tau_L, tau_R, xi, tau_max, scale_mass, "
+                                         "scale_inertia, scale_friction)");
+        return NULL;
+    }
+    PyObject *o = args[6], *t = args[7], *xi = args[10], *tau_max = args[11];
+    if (!PyFloat_CheckExact(args[8]) || !PyFloat_CheckExact(args[9]) || !PyFloat_CheckExact(tau_max))
+        Py_RETURN_FALSE; /* nothing written: the twin writes the rows */
+    if (!s_x) {
+#define INTERN(v) if (!(s_##v = PyUnicode_InternFromString(#v))) return NULL
+        INTERN(x); INTERN(y); INTERN(psi); INTERN(v); INTERN(w); INTERN(omega_L); INTERN(omega_R);
+        INTERN(tau_L_applied); INTERN(tau_R_applied);
+#undef INTERN
+    }
+    PyObject *names[9] = {s_x, s_y, s_psi, s_v, s_w, s_omega_L, s_omega_R, s_tau_L_applied, s_tau_R_applied};
+    PyObject *row[18] = {NULL};
+    PyObject *res = NULL, *sample = NULL, *seq = NULL, *xy = NULL, *vals = NULL, *counts = NULL;
+    PyObject **drive = NULL;
+    /* the values the twin reads, in its order: o's fields, then the saturation */
+    for (int i = 0; i < 7; i++)
+        if (!(row[2 + i] = PyObject_GetAttr(o, names[i])))
+            goto done;
+    if (!(row[9] = saturated(args[8], tau_max)) || !(row[10] = saturated(args[9], tau_max)))
+        goto done;
+    for (int i = 0; i < 2; i++)
+        if (!(row[11 + i] = PyObject_GetAttr(o, names[7 + i])))
+            goto done;
+    PyObject *shared[7] = {t, t, xi, xi, args[12], args[13], args[14]};
+    int at[7] = {0, 1, 13, 14, 15, 16, 17};
+    for (int i = 0; i < 7; i++) {
+        Py_INCREF(shared[i]);
+        row[at[i]] = shared[i];
+    }
+    if (!call_row(args[0], row, 18))
+        goto done;
+    /* (x_ref, y_ref), _, _ = sample_xy(t) */
+    if (!(sample = PyObject_Vectorcall(args[3], &t, 1, NULL)))
+        goto done;
+    if (!(seq = PySequence_Fast(sample, "cannot unpack non-iterable object")))
+        goto done;
+    if (PySequence_Fast_GET_SIZE(seq) != 3) {
+        Py_ssize_t got = PySequence_Fast_GET_SIZE(seq);
+        if (got > 3)
+            PyErr_SetString(PyExc_ValueError, "too many values to unpack (expected 3)");
+        else
+            PyErr_Format(PyExc_ValueError, "not enough values to unpack (expected 3, got %zd)", got);
+        goto done;
+    }
+    if (!(xy = PySequence_Fast(PySequence_Fast_GET_ITEM(seq, 0), "cannot unpack non-iterable object")))
+        goto done;
+    if (PySequence_Fast_GET_SIZE(xy) != 2) {
+        Py_ssize_t got = PySequence_Fast_GET_SIZE(xy);
+        if (got > 2)
+            PyErr_SetString(PyExc_ValueError, "too many values to unpack (expected 2)");
+        else
+            PyErr_Format(PyExc_ValueError, "not enough values to unpack (expected 2, got %zd)", got);
+        goto done;
+    }
+    PyObject *ref[4] = {t, t, PySequence_Fast_GET_ITEM(xy, 0), PySequence_Fast_GET_ITEM(xy, 1)};
+    if (!call_row(args[1], ref, 4))
+        goto done;
+    /* drive_row(t, *status_values(t), *count_values()) */
+    if (!(vals = PyObject_Vectorcall(args[4], &t, 1, NULL)) || !(counts = PyObject_CallNoArgs(args[5])))
+        goto done;
+    Py_SETREF(vals, PySequence_Fast(vals, "status values must be a sequence"));
+    if (!vals)
+        goto done;
+    Py_SETREF(counts, PySequence_Fast(counts, "count values must be a sequence"));
+    if (!counts)
+        goto done;
+    Py_ssize_t nv = PySequence_Fast_GET_SIZE(vals), nc = PySequence_Fast_GET_SIZE(counts);
+    if (!(drive = PyMem_Malloc(sizeof(PyObject *) * (size_t)(1 + nv + nc)))) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    drive[0] = t;
+    for (Py_ssize_t i = 0; i < nv; i++)
+        drive[1 + i] = PySequence_Fast_GET_ITEM(vals, i);
+    for (Py_ssize_t i = 0; i < nc; i++)
+        drive[1 + nv + i] = PySequence_Fast_GET_ITEM(counts, i);
+    if (!call_row(args[2], drive, 1 + nv + nc))
+        goto done;
+    res = Py_None;
+    Py_INCREF(res);
+done:
+    for (int i = 0; i < 18; i++)
+        Py_XDECREF(row[i]);
+    Py_XDECREF(sample);
+    Py_XDECREF(seq);
+    Py_XDECREF(xy);
+    Py_XDECREF(vals);
+    Py_XDECREF(counts);
+    PyMem_Free(drive);
+    return res;
+}
+
 static PyMethodDef module_methods[] = {
     {"pose_pack", (PyCFunction)(void (*)(void))py_pose_pack, METH_FASTCALL,
      "pose_pack(wire, seq, sysid, compid, t, x, y, psi, v, w, frame_id, child_frame_id, estimator_type, quality)"},
@@ -1324,6 +1622,15 @@ static PyMethodDef module_methods[] = {
     {"frame_rows", (PyCFunction)(void (*)(void))py_frame_rows, METH_FASTCALL,
      "frame_rows(frames, start, t, wall, sender, direction, label, raw_row, decoded, memo, make) -> index: "
      "the frame log's rows"},
+    {"sim_frames", (PyCFunction)(void (*)(void))py_sim_frames, METH_FASTCALL,
+     "sim_frames(sync, feedback, cls, k, t, v, w, noise_v, noise_w, d, r, counter_modulo, fault_timeout, "
+     "fault_disabled, fault_bad_command, fault_saturated) -> (feedback, sync): the sim side's step frames"},
+    {"sim_outgoing", (PyCFunction)(void (*)(void))py_sim_outgoing, METH_FASTCALL,
+     "sim_outgoing(<sim_frames' 16 arguments>, x, y, psi, step_out, step_out_fields, pose, pose_fields) -> "
+     "step_out | None: the sim side's outgoing step"},
+    {"sim_rows", (PyCFunction)(void (*)(void))py_sim_rows, METH_FASTCALL,
+     "sim_rows(plant_row, reference_row, drive_row, sample_xy, status_values, count_values, o, t, tau_L, tau_R, "
+     "xi, tau_max, scale_mass, scale_inertia, scale_friction): the sim side's per-step rows"},
     {"crc8", py_crc8, METH_VARARGS, "crc8(frame_id, data): CRC-8/SAE-J1850 over the id (2 bytes LE) and data[:7]"},
     {NULL, NULL, 0, NULL}
 };
