@@ -19,14 +19,15 @@ WheelFeedback  0x120   DRIVES       omega_L, omega_R (rad/s, 1e-4), counter, fau
 from __future__ import annotations
 
 import hashlib
+import json
 import keyword
 import os
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 import can
-import cantools
 
 from ddmr_errors import FileKeyError
 
@@ -45,8 +46,155 @@ def load_dbc(dbc_path: Path = DBC_PATH):
     key = (str(dbc_path), st.st_mtime_ns, st.st_size)
     db = _DATABASES.get(key)
     if db is None:
+        import cantools  # here, not at import: a process whose DBC layout is cached never loads it (~20 ms)
+
         db = _DATABASES[key] = cantools.database.load_file(str(dbc_path))
     return db
+
+
+# --------------------------------------------------------------------------
+# The DBC's layouts, cached
+#
+# What the codecs below read of a message (id, length, cycle time, attributes; each signal's
+# start, length, byte order, sign, conversion, range) is written, once per DBC content, as JSON
+# to the per-user build cache (ddmr_build's, in dbc-layouts/, named by the DBC's sha256), and
+# read from there by every later process instead of importing cantools and parsing the DBC
+# (~25 ms of every controller process's start). The layout is cantools' own reading of the
+# DBC, copied attribute for attribute (JSON keeps ints and floats apart and floats exact), and
+# only when every signal is a plain integer one the generated codecs write (identity or linear
+# conversion, no choices, no multiplexing): otherwise the cantools database is used as before.
+# tests/test_frames.py checks the cached layouts against cantools' (the same generated codec
+# source, the same bytes). A cache that cannot be read or written is no error.
+
+LAYOUT_FAMILY = "dbc-layouts"
+_LAYOUT_FORMAT = 1  # the JSON's shape: a change to it is a new format, older files are not read
+_SIGNAL_KEYS = ("name", "start", "length", "byte_order", "is_signed", "minimum", "maximum")
+
+
+class _CachedConversion:
+    __slots__ = ("kind", "scale", "offset")
+    is_float = False
+
+    def __init__(self, kind: str, scale: float, offset: float):
+        self.kind, self.scale, self.offset = kind, scale, offset  # kind: "identity" or "linear"
+
+
+class _CachedSignal:
+    """The attributes of a cantools Signal the codecs read, of a plain integer signal."""
+
+    is_float = False
+    is_multiplexer = False
+    multiplexer_ids = None
+
+    def __init__(self, d: dict[str, Any]):
+        for k in _SIGNAL_KEYS:
+            setattr(self, k, d[k])
+        self.conversion = _CachedConversion(*d["conversion"])
+
+
+class _CachedMessage:
+    """The attributes of a cantools Message the codecs read (signals as _CachedSignal)."""
+
+    def __init__(self, d: dict[str, Any]):
+        self.name, self.frame_id, self.length, self.cycle_time = d["name"], d["frame_id"], d["length"], d["cycle_time"]
+        self.attributes: dict[str, Any] = d["attributes"]
+        self.signals = [_CachedSignal(s) for s in d["signals"]]
+
+    def get_signal_by_name(self, name: str) -> _CachedSignal:
+        for s in self.signals:
+            if s.name == name:
+                return s
+        raise KeyError(name)
+
+
+class _CachedDatabase:
+    def __init__(self, messages: list[dict[str, Any]]):
+        self.messages = [_CachedMessage(m) for m in messages]
+
+    def get_message_by_frame_id(self, frame_id: int) -> _CachedMessage:
+        for m in self.messages:
+            if m.frame_id == frame_id:
+                return m
+        raise KeyError(frame_id)
+
+
+def _attributes(m) -> dict[str, Any]:
+    """A message's DBC attributes by name (a cantools Message's, or a cached one's)."""
+    if isinstance(m, _CachedMessage):
+        return m.attributes
+    return {k: a.value for k, a in (m.dbc.attributes.items() if m.dbc else ())}
+
+
+def _conversion_kind(conv) -> str:
+    """"identity", "linear" or "linear_int" (cantools' conversion classes), else "other"."""
+    if isinstance(conv, _CachedConversion):
+        return conv.kind
+    from cantools.database.conversion import IdentityConversion, LinearConversion, LinearIntegerConversion
+
+    return {IdentityConversion: "identity", LinearConversion: "linear",
+            LinearIntegerConversion: "linear_int"}.get(type(conv), "other")
+
+
+def _describe(db) -> list[dict[str, Any]] | None:
+    """The cantools database's messages as the layout cache keeps them; None if a signal is
+    not one the cache describes (then the cantools database is used)."""
+    out = []
+    for m in db.messages:
+        signals = []
+        for s in m.signals:
+            conv = s.conversion
+            kind = _conversion_kind(conv)
+            if (kind not in ("identity", "linear") or conv.is_float or s.is_float or s.choices
+                    or s.multiplexer_ids or s.is_multiplexer):
+                return None
+            signals.append({**{k: getattr(s, k) for k in _SIGNAL_KEYS}, "conversion": [kind, conv.scale, conv.offset]})
+        out.append({"name": m.name, "frame_id": m.frame_id, "length": m.length, "cycle_time": m.cycle_time,
+                    "attributes": _attributes(m), "signals": signals})
+    return out
+
+
+_LAYOUTS: dict[tuple[str, str], Any] = {}
+
+
+def dbc_layout(dbc_path: Path = DBC_PATH, *, cache_root: Path | None = None):
+    """The DBC's messages as the generated codecs read them: from the layout cache (no cantools),
+    else the cantools database (load_dbc), whose layouts are then cached for the next process."""
+    data = Path(dbc_path).read_bytes()
+    digest = hashlib.sha256(data).hexdigest()
+    memo = (str(dbc_path), digest)
+    if memo in _LAYOUTS:
+        return _LAYOUTS[memo]
+    from ddmr_build import default_cache_root
+
+    folder = (cache_root if cache_root is not None else default_cache_root()) / LAYOUT_FAMILY
+    path = folder / f"{digest[:32]}.json"
+    layout = None
+    try:
+        doc = json.loads(path.read_bytes())
+        if doc["format"] == _LAYOUT_FORMAT and doc["sha256"] == digest:
+            layout = _CachedDatabase(doc["messages"])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):  # absent, torn, another shape: anew
+        layout = None
+    if layout is None:
+        layout = load_dbc(dbc_path)
+        messages = _describe(layout)
+        if messages is not None:
+            _save_layout(folder, path, {"format": _LAYOUT_FORMAT, "sha256": digest, "messages": messages})
+    _LAYOUTS[memo] = layout
+    return layout
+
+
+def _save_layout(folder: Path, path: Path, doc: dict[str, Any]) -> None:
+    tmp = None
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            json.dump(doc, f)
+        os.replace(tmp, path)  # whole or not at all: another process may read it now
+    except OSError:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
 
 
 # --------------------------------------------------------------------------
@@ -77,7 +225,7 @@ def dbc_timing_and_e2e(db, dbc_path: Path = DBC_PATH) -> tuple[dict[int, float],
     """
     cycle_times, e2e = {}, {}
     for m in db.messages:
-        attrs = {k: a.value for k, a in (m.dbc.attributes.items() if m.dbc else ())}
+        attrs = _attributes(m)
         if m.cycle_time:
             cycle_times[m.frame_id] = m.cycle_time / 1000
         profile = attrs.get("E2EProfile") or ""
@@ -114,7 +262,7 @@ class WireConstants:
 def wire_constants(dbc_path: Path = DBC_PATH) -> WireConstants:
     """The frame ids by name, the counters' moduli and the CRC's byte, from the DBC's
     messages and E2E attributes (see dbc_timing_and_e2e), so the DBC is their one source."""
-    db = load_dbc(dbc_path)
+    db = dbc_layout(dbc_path)
     by_name = {m.name: m for m in db.messages}
     for name in (SYNC_NAME, TORQUE_NAME, FEEDBACK_NAME):
         if name not in by_name:
@@ -222,12 +370,11 @@ def _shift_of(sig, nbytes: int) -> int:
 
 def _conversion_source(sig, var: str, env: dict[str, Any], n: int) -> tuple[str, str]:
     """(scaled -> raw, raw r -> scaled) expressions of the signal's cantools conversion."""
-    from cantools.database.conversion import IdentityConversion, LinearConversion
-
     conv = sig.conversion
-    if type(conv) is IdentityConversion and not conv.is_float:
+    kind = _conversion_kind(conv)
+    if kind == "identity" and not conv.is_float:
         return f"round({var})", "r"
-    if type(conv) is LinearConversion and not conv.is_float:
+    if kind == "linear" and not conv.is_float:
         return (f"round(({var} - {conv.offset!r}) / {conv.scale!r})",
                 f"r * {conv.scale!r} + {conv.offset!r}")
     # any other conversion (integer scale, choices): cantools' own methods
@@ -318,19 +465,18 @@ def _native_layout(native, m, crc: str | None):
     """The compiled codec (hil/wire_native.c's FrameLayout) of a message the generator writes,
     from the same DBC layout; None for a conversion or range it does not code exactly (then
     the generated Python codec runs). Call after _GeneratedCodec accepted m."""
-    from cantools.database.conversion import IdentityConversion, LinearConversion, LinearIntegerConversion
-
     sigs = []
     for sig in m.signals:
         conv, is_crc = sig.conversion, sig.name == crc
+        kind = _conversion_kind(conv)
         # linear: 0 identity; 1 a float value; 2 cantools' integer scale and offset, an int value. Its
         # scaled_to_raw (divmod, then a division) is round((value - offset) / scale) on doubles
         # wherever the C side takes the layout (|value - offset| <= 2^53)
-        if type(conv) is IdentityConversion and not conv.is_float:
+        if kind == "identity" and not conv.is_float:
             linear, scale, offset = 0, 1.0, 0.0
-        elif type(conv) is LinearConversion and not conv.is_float:
+        elif kind == "linear" and not conv.is_float:
             linear, scale, offset = 1, float(conv.scale), float(conv.offset)
-        elif type(conv) is LinearIntegerConversion and conv.scale:
+        elif kind == "linear_int" and conv.scale:
             linear, scale, offset = 2, float(conv.scale), float(conv.offset)
         else:
             return None
@@ -423,18 +569,18 @@ class FrameCodec:
         native = None if reference or native is False else wire_native.required() if native else wire_native.module()
         #: "cantools", "native" (hil/wire_native.c) or "generated" (Python): the frame codec that runs
         self.path = "cantools" if reference else "generated" if native is None else "native"
-        self.db = load_dbc(dbc_path)
-        self.sync_msg = self.db.get_message_by_frame_id(SYNC_ID)
-        self.torque_msg = self.db.get_message_by_frame_id(TORQUE_ID)
-        self.feedback_msg = self.db.get_message_by_frame_id(FEEDBACK_ID)
+        self._dbc_path = dbc_path
+        # the cantools database codes the reference path; the generated codecs are written from the
+        # cached layouts (dbc_layout), which spare a process cantools' import and the DBC's parse
+        layouts = self.db if reference else dbc_layout(dbc_path)
         self.codecs: dict[int, _GeneratedCodec | _CantoolsCodec] = {}
         # frame id -> (name, length, decode(data) -> (signals, crc_ok))
         self._decoders: dict[int, tuple[str, int, Callable[[bytes], tuple[dict, bool]]]] = {}
         #: TorqueCommand's step echo wraps at this (from its DBC length: 4096)
-        self.step_modulo = 1 << self.torque_msg.get_signal_by_name("step").length
-        self.cycle_times, self.e2e = dbc_timing_and_e2e(self.db)  # from the DBC's attributes
+        self.step_modulo = 1 << layouts.get_message_by_frame_id(TORQUE_ID).get_signal_by_name("step").length
+        self.cycle_times, self.e2e = dbc_timing_and_e2e(layouts, dbc_path)  # from the DBC's attributes
         self._crc_names: dict[int, str] = {}  # frame id -> its E2E CRC signal
-        for m in self.db.messages:
+        for m in layouts.messages:
             crc = self.e2e[m.frame_id].crc if m.frame_id in self.e2e else None
             if crc is not None:
                 self._crc_names[m.frame_id] = crc
@@ -442,7 +588,7 @@ class FrameCodec:
             try:
                 c = _CantoolsCodec(m, crc=crc) if reference else _GeneratedCodec(m, crc=crc)
             except ValueError:  # a layout the generator does not write: cantools
-                c = _CantoolsCodec(m, crc=crc)
+                c = _CantoolsCodec(self.db.get_message_by_frame_id(m.frame_id), crc=crc)
             if native is not None and isinstance(c, _GeneratedCodec):
                 layout = _native_layout(native, m, crc)
                 if layout is not None:
@@ -460,6 +606,23 @@ class FrameCodec:
                 (TORQUE_ID, ("tau_L", "tau_R", "enable", "ctrl_fault", "step")),
                 (FEEDBACK_ID, ("omega_L", "omega_R", "counter", "fault_timeout", "fault_disabled",
                                "fault_bad_command", "fault_saturated"))))
+
+    @property
+    def db(self):
+        """The DBC's cantools database (loaded on first use: the generated codecs do not need it)."""
+        return load_dbc(self._dbc_path)
+
+    @property
+    def sync_msg(self):
+        return self.db.get_message_by_frame_id(SYNC_ID)
+
+    @property
+    def torque_msg(self):
+        return self.db.get_message_by_frame_id(TORQUE_ID)
+
+    @property
+    def feedback_msg(self):
+        return self.db.get_message_by_frame_id(FEEDBACK_ID)
 
     def _positional(self, frame_id: int, order: tuple[str, ...]):
         c = self.codecs[frame_id]
