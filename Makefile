@@ -23,6 +23,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m hil.canbus.broker_build
 	# the compiled hot paths (cached; the pure-Python paths run without a compiler or with DDMR_HIL_NATIVE=off)
 	$(PY) -m hil.wire_native
+	# the controller node's step on received frames in C (cached; its Python twin runs without it)
+	$(PY) -m hil.node_native
 	$(PY) -m plant_fmu.fmi_native
 	# the recorder's hot path in C (cached; the Recorder falls back to its Python twin without it)
 	$(PY) -m logs.rowwriter

@@ -205,40 +205,44 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
                     gcs.send_heartbeat()
                     last_heartbeat_wall = time.monotonic()
                 continue
-            if frame is None:
-                frame = codec.decode(msg) if msg.arbitration_id in (FEEDBACK_ID, SYNC_ID) else None
-            if frame is None:
-                continue
-            rest = []
-            if frame.name == "Sync" and realtime:
-                # After a stall (the process stopped, the machine busy) Syncs have piled up:
-                # answer only the newest, never the backlog, whose answers would all be stale
-                # (older than the drive timeout). A shorter lag is answered frame by frame.
-                queued = [*backlog, *_queued_frames(bus, codec)]
-                backlog.clear()
-                last = max((i for i, f in enumerate(queued) if f.name == "Sync"), default=None)
-                span = node.peek_time(queued[last]) - node.peek_time(frame) if last is not None else 0.0
-                if not span > node.stale_after:  # a step or two behind (or a Sync from the past): answer each
-                    backlog.extend(queued)
-                    queued = []
-                elif last is not None:
-                    skipped = [frame] + [f for f in queued[:last] if f.name == "Sync"]
-                    for f in queued[:last]:
-                        if f.name == "WheelFeedback":
-                            node.on_frame(f, pose_for)  # the newest feedback before the newest Sync wins
-                    frame, rest = queued[last], queued[last + 1:]
-                    steps = [int(f.signals["step"]) for f in skipped]
-                    if max(steps) < int(frame.signals["step"]):  # not just repeats of one step
-                        t_now = node.peek_time(frame)
-                        telemetry.emit(EVENTS, t_now, {
-                            "t": t_now, "kind": "stall",
-                            "detail": f"{len(skipped)} Syncs (steps {min(steps)}..{max(steps)}) were queued: "
-                                      f"answered only the newest, step {int(frame.signals['step'])}"})
-                else:
-                    rest = queued
-            cmd = node.on_frame(frame, pose_for)
-            for f in rest:  # what came after the newest Sync: the next step's feedback, at most
-                node.on_frame(f, pose_for)
+            if frame is None and not realtime:
+                # lockstep: each frame as it came, nothing queued (on_message: the step compiled, or its twin)
+                cmd = node.on_message(msg, pose_for)
+            else:
+                if frame is None:
+                    frame = codec.decode(msg) if msg.arbitration_id in (FEEDBACK_ID, SYNC_ID) else None
+                if frame is None:
+                    continue
+                rest = []
+                if frame.name == "Sync" and realtime:
+                    # After a stall (the process stopped, the machine busy) Syncs have piled up:
+                    # answer only the newest, never the backlog, whose answers would all be stale
+                    # (older than the drive timeout). A shorter lag is answered frame by frame.
+                    queued = [*backlog, *_queued_frames(bus, codec)]
+                    backlog.clear()
+                    last = max((i for i, f in enumerate(queued) if f.name == "Sync"), default=None)
+                    span = node.peek_time(queued[last]) - node.peek_time(frame) if last is not None else 0.0
+                    if not span > node.stale_after:  # a step or two behind (or a Sync from the past): answer each
+                        backlog.extend(queued)
+                        queued = []
+                    elif last is not None:
+                        skipped = [frame] + [f for f in queued[:last] if f.name == "Sync"]
+                        for f in queued[:last]:
+                            if f.name == "WheelFeedback":
+                                node.on_frame(f, pose_for)  # the newest feedback before the newest Sync wins
+                        frame, rest = queued[last], queued[last + 1:]
+                        steps = [int(f.signals["step"]) for f in skipped]
+                        if max(steps) < int(frame.signals["step"]):  # not just repeats of one step
+                            t_now = node.peek_time(frame)
+                            telemetry.emit(EVENTS, t_now, {
+                                "t": t_now, "kind": "stall",
+                                "detail": f"{len(skipped)} Syncs (steps {min(steps)}..{max(steps)}) were queued: "
+                                          f"answered only the newest, step {int(frame.signals['step'])}"})
+                    else:
+                        rest = queued
+                cmd = node.on_frame(frame, pose_for)
+                for f in rest:  # what came after the newest Sync: the next step's feedback, at most
+                    node.on_frame(f, pose_for)
             if cmd is None:
                 continue
             t = node.t

@@ -5,7 +5,9 @@ pose (decoded from MAVLink), turns wheel speeds into (v, w) with the
 controller's own nominal r and d, steps the control law, and returns the
 TorqueCommand frame. The process shell (``hil.controller_process``) feeds it
 from the real bus; the runner's in-process mode calls it directly with the
-same frames, so both give bit-identical torques.
+same frames, so both give bit-identical torques. The process takes frames as they came off
+the bus through ``on_message``: compiled (hil/node_native.c) for a step's ordinary frames,
+else its Python twin ``_on_message_py`` (decode, then ``on_frame``), the same commands and state.
 
 Safety: it commands torque (enable bit on) only while armed and while both
 feedback and pose are fresh; stale inputs (older than ``stale_after`` seconds
@@ -20,7 +22,7 @@ from typing import Any, Callable
 import can
 
 from controller import make_controller, make_trajectory, wheel_to_body
-from hil.frames import COUNTER_MODULO, Decoded, FrameCodec
+from hil.frames import COUNTER_MODULO, FEEDBACK_ID, SYNC_ID, Decoded, FrameCodec
 
 
 @dataclass
@@ -76,6 +78,38 @@ class ControllerNode:
         self._line_keys: tuple[str, ...] | None = None
         self._line_fields: tuple[str, ...] = ()
         self._line_at = (0, 0, 0)  # indices of t, armed, stale in _line_fields
+        #: on_message(msg, pose_for): the step on a received frame, compiled (hil/node_native.c) when
+        #: DDMR_HIL_NATIVE selects it and the codec's layouts are ones it codes, else _on_message_py
+        self.on_message = self._native_core() or self._on_message_py
+
+    def _native_core(self):
+        from hil import node_native
+
+        mod = node_native.module()
+        codec = self.codec
+        sync, fb = codec.codecs[SYNC_ID], codec.codecs[FEEDBACK_ID]
+        fb_layout, sync_layout = getattr(fb, "layout", None), getattr(sync, "layout", None)
+        if mod is None or fb_layout is None or sync_layout is None:
+            return None  # the Python codecs (DDMR_HIL_NATIVE=off, cantools): the twin
+        names = tuple(fb_layout.names)
+        layout = _sync_layout(codec)
+        if layout is None or not {"omega_L", "omega_R", "counter"} <= set(names):
+            return None
+        try:
+            core = mod.StepCore(self, self._on_message_py, fb_layout.decode_values, wheel_to_body, Decoded,
+                                SYNC_ID, FEEDBACK_ID, 8, 8, COUNTER_MODULO, *layout,
+                                (names.index("omega_L"), names.index("omega_R"), names.index("counter")))
+        except ValueError:  # a layout the C side does not take
+            return None
+        return core.on_message
+
+    def _on_message_py(self, msg, pose_for: Callable[[float], Pose | None]) -> can.Message | None:
+        """on_frame of a frame as it came off the bus: a Sync or WheelFeedback decoded, anything else
+        (or a frame the codec does not decode) None. The Python twin of StepCore.on_message."""
+        if msg.arbitration_id not in (FEEDBACK_ID, SYNC_ID):
+            return None
+        frame = self.codec.decode(msg)
+        return None if frame is None else self.on_frame(frame, pose_for)
 
     @property
     def last_pose(self) -> Pose | None:
@@ -143,6 +177,8 @@ class ControllerNode:
         k = int(frame.signals["step"])
         fb = self._pending_fb
         self._pending_fb = None
+        if fb is not None and fb.__class__ is not Decoded:  # a frame on_message held as it came
+            fb = self.codec.decode(fb)
         us = int(frame.signals["sim_time_us"])
         last = self._last_answer
         if last is not None and last[0] == k and last[1] % (1 << 32) == us:
@@ -224,3 +260,22 @@ class ControllerNode:
         values[i_armed] = int(self.armed)
         values[i_stale] = int(self.health.stale)
         return self._line_fields, values
+
+
+def _sync_layout(codec: FrameCodec):
+    """((step's shift, bits), (sim_time_us's shift, bits)) of the Sync in the DBC, for the compiled
+    step, if both are unsigned identity signals of an 8-byte little-endian frame (else None)."""
+    from hil.frames import _conversion_kind, dbc_layout
+
+    try:
+        m = dbc_layout(codec._dbc_path).get_message_by_frame_id(SYNC_ID)
+        out = []
+        for name in ("step", "sim_time_us"):
+            sig = m.get_signal_by_name(name)
+            if (sig.byte_order != "little_endian" or sig.is_signed or _conversion_kind(sig.conversion) != "identity"
+                    or sig.conversion.is_float or m.length != 8):
+                return None
+            out.append((sig.start, sig.length))
+        return tuple(out)
+    except KeyError:
+        return None

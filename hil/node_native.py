@@ -1,0 +1,35 @@
+"""The controller node's step on received frames compiled: ``StepCore`` in hil/node_native.c.
+
+    python -m hil.node_native      # build (``make setup`` does); prints which path is active
+
+ControllerNode.on_message (hil/node.py) runs ``StepCore.on_message`` when DDMR_HIL_NATIVE
+selects it (``auto``: if built; ``on``: compiled if needed; ``off``: never), else its Python
+twin ``ControllerNode._on_message_py`` (the frame decoded, then ``on_frame``), to which the C
+side also hands every frame but a step's ordinary ones. Both give the same commands and leave
+the node in the same state (tests/test_node_native.py runs both on the same frames).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from types import ModuleType
+
+import ddmr_build
+
+SOURCE = Path(__file__).resolve().with_name("node_native.c")
+MODULE = "hil._node_native"
+
+
+def module(*, build: bool = False) -> ModuleType | None:
+    """hil._node_native as DDMR_HIL_NATIVE selects it, or None for the Python twin."""
+    return ddmr_build.native_module(MODULE, [SOURCE], build=build)
+
+
+def main() -> int:
+    mod = module(build=True)
+    print(f"controller node step: {'native (' + mod.__file__ + ')' if mod is not None else 'python'} "
+          f"(DDMR_HIL_NATIVE={ddmr_build.native_mode()})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
