@@ -66,6 +66,10 @@ static int core_init(StepCore *self, PyObject *args, PyObject *kwds)
                           &self->counter_modulo, &self->step_shift, &self->step_bits, &self->us_shift,
                           &self->us_bits, &self->i_omega_l, &self->i_omega_r, &self->i_counter))
         return -1;
+    if (kwds && PyDict_GET_SIZE(kwds)) {
+        PyErr_SetString(PyExc_TypeError, "StepCore takes no keyword arguments");
+        return -1;
+    }
     if (self->sync_len != 8 || self->feedback_len != 8 || self->counter_modulo <= 0
         || self->step_shift < 0 || self->us_shift < 0 || self->step_bits <= 0 || self->us_bits <= 0
         || self->step_shift + self->step_bits > 64 || self->us_shift + self->us_bits > 64
