@@ -99,7 +99,7 @@ def test_a_layout_the_cache_does_not_describe_stays_cantools(cache, tmp_path):
 
 
 def test_the_controller_process_imports_no_cantools_with_the_cache_warm(tmp_path):
-    env = {**os.environ, "DDMR_HIL_CACHE": str(tmp_path / "cache")}
+    env = {**{k: v for k, v in os.environ.items() if k != frames.CODEC_ENV}, "DDMR_HIL_CACHE": str(tmp_path / "cache")}
     code = ("import sys; import hil.controller_process, hil.scenario, hil.node; from hil.mavlink import PoseReceiver; "
             "from hil.frames import FrameCodec; FrameCodec(); print('cantools' in sys.modules)")
     runs = [subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
