@@ -80,7 +80,10 @@ class ControllerNode:
         self._line_at = (0, 0, 0)  # indices of t, armed, stale in _line_fields
         #: on_message(msg, pose_for): the step on a received frame, compiled (hil/node_native.c) when
         #: DDMR_HIL_NATIVE selects it and the codec's layouts are ones it codes, else _on_message_py
-        self.on_message = self._native_core() or self._on_message_py
+        #: state_values(): the same, compiled with on_message, else _state_values_py
+        core = self._native_core()
+        self.on_message = core.on_message if core is not None else self._on_message_py
+        self.state_values = core.state_values if core is not None else self._state_values_py
 
     def _native_core(self):
         from hil import node_native
@@ -96,12 +99,13 @@ class ControllerNode:
         if layout is None or not {"omega_L", "omega_R", "counter"} <= set(names):
             return None
         try:
-            core = mod.StepCore(self, self._on_message_py, fb_layout.decode_values, wheel_to_body, Decoded,
+            core = mod.StepCore(self, self._on_message_py, self._state_values_py, fb_layout.decode_values,
+                                wheel_to_body, Decoded,
                                 SYNC_ID, FEEDBACK_ID, 8, 8, COUNTER_MODULO, *layout,
                                 (names.index("omega_L"), names.index("omega_R"), names.index("counter")))
         except ValueError:  # a layout the C side does not take
             return None
-        return core.on_message
+        return core
 
     def _on_message_py(self, msg, pose_for: Callable[[float], Pose | None]) -> can.Message | None:
         """on_frame of a frame as it came off the bus: a Sync or WheelFeedback decoded, anything else
@@ -241,9 +245,10 @@ class ControllerNode:
         rec["stale"] = int(self.health.stale)
         return rec
 
-    def state_values(self) -> tuple[tuple[str, ...], list]:
+    def _state_values_py(self) -> tuple[tuple[str, ...], list]:
         """state_record() as (its field names, its values in their order), without the dict:
-        the controller process writes a step's state as a line of values only."""
+        the controller process writes a step's state as a line of values only. (The Python
+        twin of StepCore.state_values, which ``state_values`` is when on_message is compiled.)"""
         state = self._state if self._state is not None else self.controller.state()
         keys = tuple(state)
         if keys != self._line_keys:  # where t, armed and stale go among the fields (as state_record puts them)
@@ -260,6 +265,8 @@ class ControllerNode:
         values[i_armed] = int(self.armed)
         values[i_stale] = int(self.health.stale)
         return self._line_fields, values
+
+    state_values = _state_values_py  # a node with the compiled step has the compiled one (__init__)
 
 
 def _sync_layout(codec: FrameCodec):

@@ -20,12 +20,13 @@ static PyObject *s_arbitration_id, *s_is_extended_id, *s_data, *s_pending_fb, *s
     *s_wraps, *s_last_us, *s_stepped, *s_state, *s_t, *s_health, *s_last_fb, *s_bad_feedback, *s_last_pose,
     *s_feedback_age, *s_pose_age, *s_stale, *s_was_stale, *s_on_state_change, *s_controller, *s_r, *s_d,
     *s_x, *s_y, *s_psi, *s_step, *s_codec, *s_torque_command, *s_armed, *s_fault, *s_kwnames,
-    *s_msg_stale, *s_msg_fresh, *s_stale_after, *s_state_fn, *one;
+    *s_msg_stale, *s_msg_fresh, *s_stale_after, *s_state_fn, *s_line_keys, *s_line_fields, *s_line_at, *one;
 
 typedef struct {
     PyObject_HEAD
     PyObject *node;
     PyObject *fallback;       /* node._on_message_py */
+    PyObject *state_fallback; /* node._state_values_py */
     PyObject *fb_decode;      /* the WheelFeedback layout's decode_values */
     PyObject *wheel_to_body;
     PyObject *decoded_type;   /* hil.frames.Decoded: a held feedback of that type goes to Python */
@@ -36,14 +37,14 @@ typedef struct {
 
 static int core_traverse(StepCore *self, visitproc visit, void *arg)
 {
-    Py_VISIT(self->node); Py_VISIT(self->fallback); Py_VISIT(self->fb_decode);
+    Py_VISIT(self->node); Py_VISIT(self->fallback); Py_VISIT(self->state_fallback); Py_VISIT(self->fb_decode);
     Py_VISIT(self->wheel_to_body); Py_VISIT(self->decoded_type);
     return 0;
 }
 
 static int core_clear(StepCore *self)
 {
-    Py_CLEAR(self->node); Py_CLEAR(self->fallback); Py_CLEAR(self->fb_decode);
+    Py_CLEAR(self->node); Py_CLEAR(self->fallback); Py_CLEAR(self->state_fallback); Py_CLEAR(self->fb_decode);
     Py_CLEAR(self->wheel_to_body); Py_CLEAR(self->decoded_type);
     return 0;
 }
@@ -55,13 +56,13 @@ static void core_dealloc(StepCore *self)
     Py_TYPE(self)->tp_free((PyObject *)self);
 }
 
-/* StepCore(node, fallback, fb_decode, wheel_to_body, decoded_type, sync_id, feedback_id, sync_len,
+/* StepCore(node, fallback, state_fallback, fb_decode, wheel_to_body, decoded_type, sync_id, feedback_id, sync_len,
  *          feedback_len, counter_modulo, (step_shift, step_bits), (us_shift, us_bits),
  *          (i_omega_L, i_omega_R, i_counter)) */
 static int core_init(StepCore *self, PyObject *args, PyObject *kwds)
 {
-    PyObject *node, *fallback, *fb_decode, *w2b, *dtype;
-    if (!PyArg_ParseTuple(args, "OOOOOlllll(ii)(ii)(nnn)", &node, &fallback, &fb_decode, &w2b, &dtype,
+    PyObject *node, *fallback, *state_fallback, *fb_decode, *w2b, *dtype;
+    if (!PyArg_ParseTuple(args, "OOOOOOlllll(ii)(ii)(nnn)", &node, &fallback, &state_fallback, &fb_decode, &w2b, &dtype,
                           &self->sync_id, &self->feedback_id, &self->sync_len, &self->feedback_len,
                           &self->counter_modulo, &self->step_shift, &self->step_bits, &self->us_shift,
                           &self->us_bits, &self->i_omega_l, &self->i_omega_r, &self->i_counter))
@@ -79,6 +80,7 @@ static int core_init(StepCore *self, PyObject *args, PyObject *kwds)
     }
     Py_INCREF(node); Py_XSETREF(self->node, node);
     Py_INCREF(fallback); Py_XSETREF(self->fallback, fallback);
+    Py_INCREF(state_fallback); Py_XSETREF(self->state_fallback, state_fallback);
     Py_INCREF(fb_decode); Py_XSETREF(self->fb_decode, fb_decode);
     Py_INCREF(w2b); Py_XSETREF(self->wheel_to_body, w2b);
     Py_INCREF(dtype); Py_XSETREF(self->decoded_type, dtype);
@@ -477,7 +479,78 @@ done:
     return ret;
 }
 
+/* state_values() -> (fields, values): ControllerNode._state_values_py for a state whose keys are the
+ * last line's (the controller's state dict after a step), else that twin itself */
+static PyObject *core_state_values(StepCore *self, PyObject *Py_UNUSED(ignored))
+{
+    PyObject *node = self->node, *state = NULL, *keys = NULL, *fields = NULL, *at = NULL, *values = NULL, *ret = NULL;
+    int fallback = 1;
+    if (!(state = PyObject_GetAttr(node, s_state)) || !(keys = PyObject_GetAttr(node, s_line_keys))
+        || !(fields = PyObject_GetAttr(node, s_line_fields)) || !(at = PyObject_GetAttr(node, s_line_at)))
+        goto done;
+    if (!PyDict_CheckExact(state) || !PyTuple_CheckExact(keys) || !PyTuple_CheckExact(fields) || !PyTuple_CheckExact(at)
+        || PyTuple_GET_SIZE(at) != 3 || PyDict_GET_SIZE(state) != PyTuple_GET_SIZE(keys)
+        || PyTuple_GET_SIZE(fields) < PyTuple_GET_SIZE(keys))
+        goto done;
+    Py_ssize_t nf = PyTuple_GET_SIZE(fields), idx[3];
+    for (int j = 0; j < 3; j++) {
+        idx[j] = PyLong_CheckExact(PyTuple_GET_ITEM(at, j)) ? PyLong_AsSsize_t(PyTuple_GET_ITEM(at, j)) : -1;
+        if (idx[j] == -1 && PyErr_Occurred())
+            goto done;
+        if (idx[j] < 0 || idx[j] >= nf)
+            goto done;
+    }
+    Py_ssize_t pos = 0, i = 0;
+    PyObject *k, *v;
+    while (PyDict_Next(state, &pos, &k, &v)) {  /* tuple(state) == node._line_keys */
+        PyObject *want = PyTuple_GET_ITEM(keys, i++);
+        int eq = k == want ? 1 : PyObject_RichCompareBool(k, want, Py_EQ);
+        if (eq < 0)
+            goto done;
+        if (!eq)
+            goto done;
+    }
+    fallback = 0;
+    if (!(values = PyList_New(nf)))
+        goto done;
+    pos = 0, i = 0;
+    while (PyDict_Next(state, &pos, &k, &v)) {  /* list(map(float, state.values())) */
+        PyObject *f = PyNumber_Float(v);
+        if (!f)
+            goto done;
+        PyList_SET_ITEM(values, i++, f);
+    }
+    for (; i < nf; i++)
+        PyList_SET_ITEM(values, i, Py_NewRef(Py_None));
+    PyObject *t = PyObject_GetAttr(node, s_t);
+    if (!t)
+        goto done;
+    PyList_SetItem(values, idx[0], t);  /* steals t */
+    PyObject *armed = PyObject_GetAttr(node, s_armed);
+    PyObject *ia = armed ? PyNumber_Long(armed) : NULL;
+    Py_XDECREF(armed);
+    if (!ia)
+        goto done;
+    PyList_SetItem(values, idx[1], ia);
+    PyObject *health = PyObject_GetAttr(node, s_health);
+    PyObject *st = health ? PyObject_GetAttr(health, s_stale) : NULL;
+    Py_XDECREF(health);
+    PyObject *is = st ? PyNumber_Long(st) : NULL;
+    Py_XDECREF(st);
+    if (!is)
+        goto done;
+    PyList_SetItem(values, idx[2], is);
+    ret = PyTuple_Pack(2, fields, values);
+done:
+    Py_XDECREF(state); Py_XDECREF(keys); Py_XDECREF(fields); Py_XDECREF(at); Py_XDECREF(values);
+    if (fallback && !PyErr_Occurred())
+        return PyObject_CallNoArgs(self->state_fallback);
+    return ret;
+}
+
 static PyMethodDef core_methods[] = {
+    {"state_values", (PyCFunction)core_state_values, METH_NOARGS,
+     "state_values() -> (fields, values) (ControllerNode._state_values_py)"},
     {"on_message", (PyCFunction)(void (*)(void))core_on_message, METH_FASTCALL,
      "on_message(msg, pose_for) -> the TorqueCommand answering a Sync, else None (ControllerNode._on_message_py)"},
     {NULL, NULL, 0, NULL}
@@ -516,6 +589,7 @@ PyMODINIT_FUNC PyInit__node_native(void)
     INTERN(s_codec, "codec"); INTERN(s_torque_command, "torque_command"); INTERN(s_armed, "armed");
     INTERN(s_fault, "fault"); INTERN(s_msg_stale, "stale inputs: torque disabled");
     INTERN(s_msg_fresh, "inputs fresh again"); INTERN(s_stale_after, "stale_after"); INTERN(s_state_fn, "state");
+    INTERN(s_line_keys, "_line_keys"); INTERN(s_line_fields, "_line_fields"); INTERN(s_line_at, "_line_at");
     if (!(one = PyLong_FromLong(1)))
         return NULL;
 #undef INTERN

@@ -34,7 +34,7 @@ def _node(sc, events, fallbacks=None):
     ctrl = build_controller(sc.controller_name, sc.controller_settings, sc.trajectory, sc.control_period)
     node = ControllerNode(ctrl, armed=True, stale_after=sc.drive_timeout, on_state_change=events.append)
     if fallbacks is None:
-        node.on_message = node._on_message_py  # the twin alone
+        node.on_message, node.state_values = node._on_message_py, node._state_values_py  # the twin alone
     else:  # count what the compiled side hands to the twin
         py = node._on_message_py
 
@@ -43,7 +43,8 @@ def _node(sc, events, fallbacks=None):
             return py(msg, pose_for)
 
         node._on_message_py = counted
-        node.on_message = node._native_core()
+        core = node._native_core()
+        node.on_message, node.state_values = core.on_message, core.state_values
     return node
 
 
@@ -128,6 +129,8 @@ def test_the_compiled_step_is_the_python_one(native, seed):
     ev_py, ev_c, fallbacks = [], [], []
     py, c = _node(sc, ev_py), _node(sc, ev_c, fallbacks)
     assert py.on_message == py._on_message_py and type(c.on_message).__name__ == "builtin_function_or_method"
+    assert type(c.state_values).__name__ == "builtin_function_or_method"
+    assert _line(py) == _line(c)  # before any step: the controller's initial state
     a, b = _run(py, frames, 250), _run(c, frames, 250)
     for i, (x, y) in enumerate(zip(a, b)):
         assert x == y, f"frame {i}: {frames[i][0]}"
