@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import can
 
-from hil.frames import TORQUE_ID, FrameCodec, answered_step
+from hil.frames import TORQUE_ID, FrameCodec, answered_step, dbc_layout
 
 FOREIGN_SENDER, CONFLICTING_COMMAND, FOREIGN_SYNC = "foreign_sender", "conflicting_command", "foreign_sync"
 COUNT_NAMES = {FOREIGN_SENDER: "foreign_frames", CONFLICTING_COMMAND: "conflicting_commands",
@@ -59,7 +59,7 @@ class BusGuard:
         #: how a received frame is decoded: the runner sets its per-step decode here, so that
         #: each frame is decoded once for the guard, the frame log and the drives
         self.decode = codec.decode
-        dbc = codec.db
+        dbc = dbc_layout(codec._dbc_path)  # the cached layout: no cantools import in the runner
         self.controller_ids = frozenset(m.frame_id for m in dbc.messages if "CONTROLLER" in m.senders)
         self.sim_ids = frozenset(m.frame_id for m in dbc.messages if {"SIM", "DRIVES"} & set(m.senders))
         self.controller_pid: int | None = None

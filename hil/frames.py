@@ -55,7 +55,7 @@ def load_dbc(dbc_path: Path = DBC_PATH):
 # --------------------------------------------------------------------------
 # The DBC's layouts, cached
 #
-# What the codecs below read of a message (id, length, cycle time, attributes; each signal's
+# What the codecs below read of a message (id, length, cycle time, senders, attributes; each signal's
 # start, length, byte order, sign, conversion, range) is written, once per DBC content, as JSON
 # to the per-user build cache (ddmr_build's, in dbc-layouts/, named by the DBC's sha256), and
 # read from there by every later process instead of importing cantools and parsing the DBC
@@ -67,7 +67,7 @@ def load_dbc(dbc_path: Path = DBC_PATH):
 # source, the same bytes). A cache that cannot be read or written is no error.
 
 LAYOUT_FAMILY = "dbc-layouts"
-_LAYOUT_FORMAT = 1  # the JSON's shape: a change to it is a new format, older files are not read
+_LAYOUT_FORMAT = 2  # the JSON's shape: a change to it is a new format, older files are not read
 _SIGNAL_KEYS = ("name", "start", "length", "byte_order", "is_signed", "minimum", "maximum")
 
 
@@ -97,6 +97,7 @@ class _CachedMessage:
 
     def __init__(self, d: dict[str, Any]):
         self.name, self.frame_id, self.length, self.cycle_time = d["name"], d["frame_id"], d["length"], d["cycle_time"]
+        self.senders: list[str] = d["senders"]
         self.attributes: dict[str, Any] = d["attributes"]
         self.signals = [_CachedSignal(s) for s in d["signals"]]
 
@@ -149,7 +150,7 @@ def _describe(db) -> list[dict[str, Any]] | None:
                 return None
             signals.append({**{k: getattr(s, k) for k in _SIGNAL_KEYS}, "conversion": [kind, conv.scale, conv.offset]})
         out.append({"name": m.name, "frame_id": m.frame_id, "length": m.length, "cycle_time": m.cycle_time,
-                    "attributes": _attributes(m), "signals": signals})
+                    "senders": list(m.senders), "attributes": _attributes(m), "signals": signals})
     return out
 
 

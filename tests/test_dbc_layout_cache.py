@@ -43,6 +43,7 @@ def test_the_cached_layouts_write_the_codecs_cantools_layouts_write(cache):
     for m in db.messages:
         c = cached.get_message_by_frame_id(m.frame_id)
         assert (c.name, c.frame_id, c.length, c.cycle_time) == (m.name, m.frame_id, m.length, m.cycle_time)
+        assert c.senders == m.senders  # the bus guard's node ids come from them
         crc = e2e[m.frame_id].crc if m.frame_id in e2e else None
         # the generated source holds every constant of the layout (shifts, masks, range, scale) by repr
         assert _GeneratedCodec(c, crc=crc).source == _GeneratedCodec(m, crc=crc).source
@@ -105,3 +106,18 @@ def test_the_controller_process_imports_no_cantools_with_the_cache_warm(tmp_path
     runs = [subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
                            check=True).stdout.strip() for _ in range(2)]
     assert runs == ["True", "False"]  # the first process wrote the cache, the second read it
+
+
+def test_the_bus_guard_takes_the_dbc_senders_from_the_cache_without_cantools(tmp_path):
+    """The runner's guard reads which ids are the controller's and the sim side's from the cached
+    layout: a warm process builds it without importing cantools, with the ids cantools gives."""
+    env = {**{k: v for k, v in os.environ.items() if k != frames.CODEC_ENV}, "DDMR_HIL_CACHE": str(tmp_path / "cache")}
+    code = ("import sys; from hil.frames import FrameCodec; from hil.bus_guard import BusGuard; "
+            "g = BusGuard(FrameCodec()); print(sorted(g.controller_ids), sorted(g.sim_ids), 'cantools' in sys.modules)")
+    runs = [subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
+                           check=True).stdout.strip() for _ in range(2)]
+    db = cantools.database.load_file(str(DBC_PATH))
+    want_ctl = sorted(m.frame_id for m in db.messages if "CONTROLLER" in m.senders)
+    want_sim = sorted(m.frame_id for m in db.messages if {"SIM", "DRIVES"} & set(m.senders))
+    assert want_ctl and want_sim
+    assert runs == [f"{want_ctl} {want_sim} True", f"{want_ctl} {want_sim} False"]
