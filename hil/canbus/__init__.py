@@ -3,6 +3,8 @@
 - :mod:`hil.canbus.unix_socket`: :class:`UnixSocketBus`, python-can interface ``ddmr_socket``.
 - :mod:`hil.canbus.shm`: :class:`ShmBus`, python-can interface ``ddmr_shm`` (``shm:NAME``): the same
   promises with no broker on the frame path (a shared-memory ring per channel, C: ``shm_native.c``).
+- :mod:`hil.canbus.mesh`: :class:`MeshBus`, python-can interface ``ddmr_mesh`` (``mesh:NAME``): no broker
+  on the frame path and senders vouched for by the kernel (a full mesh of Unix sockets, pure Python).
 - :mod:`hil.canbus.spec`: :func:`parse_bus_spec`, :func:`open_bus`, :data:`STANDALONE_BUS`.
 - :mod:`hil.canbus.broker`: the broker process of a ``ddmr_socket`` channel (stdlib-only Python),
   and ``broker.c``, the same broker in C that nodes start by default (:mod:`hil.canbus.broker_build`

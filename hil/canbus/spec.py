@@ -22,6 +22,13 @@ spec                                   when to use it
                                        ~2x a raw socket round trip. Not the default: a sender's
                                        identity is the one it wrote, so a same-user forger can pose
                                        as the controller (foreign-sender detection is advisory here).
+``mesh:NAME``, ``mesh:/dir/PATH``      The same promises as ``socket:`` with no broker on the frame
+                                       path and the kernel's senders: every node connected to every
+                                       other by a Unix socket (``NAME.mesh`` and a socket per node
+                                       in the same 0700 directory); a sender writes to each receiver
+                                       itself, under the channel's flock (one order). Pure Python;
+                                       python-can interface ``ddmr_mesh``. A separate channel from
+                                       ``socket:`` of one name.
 ``socketcan:vcan0``, ``socketcan:can0`` Linux SocketCAN: ``vcan0`` to test against the kernel's
                                        virtual CAN, ``can0`` to face a real robot or ECU through a
                                        CAN adapter. Needs a kernel with AF_CAN (and root to create
@@ -73,6 +80,7 @@ __all__ = ["BusSpec", "BusSpecError", "STANDALONE_BUS", "SCHEMES", "parse_bus_sp
 SCHEMES = {
     "socket": "ddmr_socket",
     "shm": "ddmr_shm",
+    "mesh": "ddmr_mesh",
     "socketcan": "socketcan",
     "remote": "remote",
     "udp_multicast": "udp_multicast",
@@ -185,6 +193,7 @@ def parse_bus_spec(spec: str) -> BusSpec:
 _EXAMPLES = {
     "socket": "give a channel name (socket:ddmr0) or a path (socket:/run/user/1000/ddmr/can0)",
     "shm": "give a channel name (shm:ddmr0) or a path (shm:/run/user/1000/ddmr/can0)",
+    "mesh": "give a channel name (mesh:ddmr0) or a path (mesh:/run/user/1000/ddmr/can0)",
     "socketcan": "give a network interface (socketcan:vcan0, socketcan:can0)",
     "remote": "give the hub's URL (remote:ws://127.0.0.1:54701)",
     "udp_multicast": "give a multicast group (udp_multicast:239.74.163.2 or udp_multicast:239.74.163.2:43113)",
@@ -193,7 +202,7 @@ _EXAMPLES = {
 
 
 def _parse_unix_channel(scheme: str):
-    """The parser of a bus whose channel is a name or a path in the per-user directory (socket:, shm:)."""
+    """The parser of a bus whose channel is a name or a path in the per-user directory (socket:, shm:, mesh:)."""
     def parse(spec: str, rest: str) -> BusSpec:
         if "\0" in rest:
             raise _err(spec, "the channel contains a NUL byte")
@@ -259,6 +268,7 @@ def _parse_virtual(spec: str, rest: str) -> BusSpec:
 _PARSERS = {
     "socket": _parse_unix_channel("socket"),
     "shm": _parse_unix_channel("shm"),
+    "mesh": _parse_unix_channel("mesh"),
     "socketcan": _parse_socketcan,
     "remote": _parse_remote,
     "udp_multicast": _parse_udp_multicast,
@@ -277,9 +287,11 @@ def open_bus(spec: str, *, receive_own_messages: bool = False, send_only: bool =
     other buses cannot tell senders apart and ignore both.
     """
     parsed = parse_bus_spec(spec)
-    if parsed.scheme in ("socket", "shm"):  # the project's own buses: one set of keywords
+    if parsed.scheme in ("socket", "shm", "mesh"):  # the project's own buses: one set of keywords
         if parsed.scheme == "socket":
             from hil.canbus.unix_socket import UnixSocketBus as bus_class
+        elif parsed.scheme == "mesh":
+            from hil.canbus.mesh import MeshBus as bus_class
         else:
             from hil.canbus.shm import ShmBus as bus_class
 

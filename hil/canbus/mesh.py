@@ -1,0 +1,770 @@
+"""``ddmr_mesh``: a CAN bus with no broker on the frame path and kernel-verified senders.
+
+    bus = can.Bus(interface="ddmr_mesh", channel="can0")     # in the default directory
+    bus = open_bus("mesh:can0")                               # the same, by bus spec
+
+Why. ``socket:`` sends every frame through a broker process (two wake-ups a hop);
+``shm:`` has none but its senders are what they wrote in shared memory. Here every
+node is connected to every other by a SOCK_SEQPACKET Unix socket: a sender writes
+each frame straight to its receivers (one wake-up a hop), and a receiver knows
+who sent a frame by the connection it came on, whose pid the kernel gives
+(SO_PEERCRED): ``Frame.sender.pid`` cannot be forged. Pure Python, stdlib only.
+
+Design. A channel ``NAME`` is the file ``NAME.mesh`` (the member table and the
+channel's sequence counter, mapped by every node) and one listening socket per
+node, ``NAME.mesh.<node id>``, in the same 0700 per-user directory as the socket
+bus (:func:`hil.canbus.unix_socket.default_socket_dir`).
+
+- Joining, under the directory's flock (as on the socket bus) and the send lock:
+  the node connects to every member in the table (one that refuses is dead: its
+  entry and socket file are removed), takes the kernel's pid of each (another
+  uid is refused), sends each its hello (node id, name, flags), then enters its
+  own entry and bumps the table's generation. A claimed name held by a live
+  member refuses the joiner (:class:`ChannelBusyError`, the holder's pid).
+  Members accept the joiner's connection when they next send (the generation
+  changed) or read (the listening socket is readable); its hello gives the node
+  id and name, SO_PEERCRED its pid.
+- One total order: the send lock is an flock on ``NAME.mesh`` (released by the
+  kernel if its holder dies). Under it a sender takes the next sequence number
+  and the bus time (``time.time()``) and writes the frames, stamped, to every
+  receiver. A receiver delivers in sequence order: a frame with sequence t was
+  numbered only after every lower one had been written to all its receivers, so
+  when one arrives out of turn, one pass over all its connections brings every
+  lower one still missing (one that does not come was lost with a sender that
+  died mid-write, and is skipped). Each frame's origin is overwritten by the
+  receiver with the node id of its connection: the peer table (``peers``,
+  ``Frame.sender``) comes from the connections alone.
+- Back-pressure, no loss: a write to a full socket waits (holding the lock),
+  so a slow receiver slows every sender; a node waiting for the lock drains its
+  own connections into memory meanwhile (``lock_waits`` counts those waits), so
+  the holder blocked on writing to it cannot deadlock against it.
+- A node that dies: its connections close, every node drops it; its entry is
+  removed by the next node that joins or leaves. The last node to leave removes
+  the channel's files. ``fileno()`` is an epoll descriptor of the node's sockets,
+  readable while frames may be unread.
+"""
+from __future__ import annotations
+
+import collections
+import errno
+import fcntl
+import heapq
+import logging
+import mmap
+import os
+import select
+import socket
+import stat
+import struct
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+import can
+from can import CanProtocol, Message
+
+from hil.canbus import broker as _wire
+from hil.canbus.unix_socket import (
+    BusClosedError,
+    ChannelBusyError,
+    ChannelPathError,
+    Frame,
+    NodeInfo,
+    UnixSocketBus,
+    _DirLock,
+    _ensure_private_dir,
+    _native_can_frames,
+    _SUN_PATH_MAX,
+    channel_path,
+    default_socket_dir,
+)
+
+__all__ = ["MeshBus", "mesh_file"]
+
+SUFFIX = ".mesh"
+FRAME_SIZE = _wire.FRAME_SIZE
+MAX_FRAMES = _wire.MAX_FRAMES_PER_RECORD
+SEQ = struct.Struct("<Q")  # a record: its sequence number, then 1..64 frames (the socket bus's layout)
+STAMP = _wire.STAMP  # timestamp, origin: the first two fields of a frame
+ORIGIN = struct.Struct("<H")
+MAGIC = b"DDMRMSH1"
+# the member table: magic, sequence counter, generation (bumped by each join), next node id
+HEADER = struct.Struct("<8sQQH6x")
+SLOT = struct.Struct("<HHI32s")  # node id (0: free), flags, pid (the node's word; the kernel's is used), name
+SLOTS = 256
+TABLE_SIZE = HEADER.size + SLOTS * SLOT.size
+# a connection's first record, from the node that connected: magic, node id, flags, name
+HELLO = struct.Struct("<8sHH32s")
+F_SEND_ONLY = _wire.HELLO_SEND_ONLY
+F_CLAIM = _wire.HELLO_CLAIM
+SOCKET_BUFFER = _wire.SOCKET_BUFFER
+LEAVE_TIMEOUT_S = 2.0
+_RCVTIMEO_MIN_S = 0.1  # waits shorter than this go through select (epoll rounds up to ms)
+_LOCK_SPIN_S = 0.0002  # a node waiting for the send lock drains, then looks again this soon
+_DONTWAIT = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
+_CAN_LOG = logging.getLogger("can.bus")
+_PEERCRED = struct.Struct("3i")
+_BUF = SEQ.size + FRAME_SIZE * MAX_FRAMES + 1  # +1: a longer record is seen as one
+
+
+def mesh_file(channel: Any) -> Path:
+    """The member table of a channel: ``<channel path>.mesh`` (a bare name in the default directory)."""
+    path = channel_path(channel)
+    return path.with_name(path.name + SUFFIX)
+
+
+def _peercred(sock: socket.socket) -> tuple[int, int]:
+    pid, uid, _gid = _PEERCRED.unpack(sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _PEERCRED.size))
+    return pid, uid
+
+
+def _unlink_socket(path: str) -> None:
+    """A member's socket file, if it is one (anything else is not ours to remove)."""
+    try:
+        if stat.S_ISSOCK(os.lstat(path).st_mode):
+            os.unlink(path)
+    except OSError:
+        pass
+
+
+class _Peer:
+    __slots__ = ("sock", "fd", "node_id", "pid", "name", "receiver", "info")
+
+    def __init__(self, sock: socket.socket, pid: int) -> None:
+        self.sock = sock
+        self.fd = sock.fileno()
+        self.pid = pid
+        self.node_id = 0  # 0 until its hello (an accepted connection)
+        self.name = ""
+        self.receiver = False
+        self.info: Optional[NodeInfo] = None
+
+
+class MeshBus(can.BusABC):
+    """One node on a ``mesh:`` CAN channel (classic CAN and CAN FD); the keywords of
+    :class:`hil.canbus.unix_socket.UnixSocketBus` (``senders`` is accepted: the sender is always known).
+
+    :param channel: a bare name in the default directory, or a path whose directory has mode 0700.
+    :param can_filters: python-can filters (applied in this node).
+    :param receive_own_messages: also receive this node's own frames (``is_rx=False``) in their place.
+    :param fd: accept CAN FD frames on send (default True).
+    :param send_only: this node only sends: nobody writes to it, so it never holds the bus.
+    :param node_name: the name other nodes see (``Frame.sender.name``, at most 32 bytes of UTF-8).
+    :param claim: the name is exclusive on the channel (:class:`ChannelBusyError` if a live node holds it).
+    :param connect_timeout: seconds to wait for the send lock while joining (a stopped reader holds it).
+    """
+
+    def __init__(self, channel: Any, can_filters: Optional[can.typechecking.CanFilters] = None,
+                 receive_own_messages: bool = False, fd: bool = True, send_only: bool = False,
+                 node_name: str = "", claim: bool = False, senders: Optional[bool] = None,
+                 connect_timeout: float = 10.0, **kwargs: object) -> None:
+        if send_only and receive_own_messages:
+            raise ValueError("send_only and receive_own_messages exclude each other: a send-only node receives nothing")
+        path = mesh_file(channel)
+        longest = len(os.fsencode(str(path))) + 6  # ".65535"
+        if longest > _SUN_PATH_MAX:
+            raise ChannelPathError(f"CAN channel path {path} is too long for its node sockets ({longest} bytes; a "
+                                   f"Unix socket path holds at most {_SUN_PATH_MAX}): use a shorter path or a bare name")
+        _ensure_private_dir(path.parent, str(channel))
+        self.path = path
+        self.channel = str(channel)
+        self.channel_info = f"ddmr_mesh {path}"
+        self.receive_own_messages = bool(receive_own_messages)
+        self.send_only = bool(send_only)
+        self.node_name = str(node_name)
+        self._name_bytes = self.node_name.encode()[:32]
+        self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+        self._fd_allowed = bool(fd)
+        self._rx_queue: collections.deque[Message] = collections.deque()
+        self._rx_lock = threading.Lock()  # one blocking reader at a time
+        self._io_lock = threading.RLock()  # the sockets' reads, the peer table, the reorder heap
+        self._tx_lock = threading.Lock()  # one sender of this process at a time (then the flock)
+        self._lost: Optional[str] = None
+        self._closed = False
+        self.peers: dict[int, NodeInfo] = {}
+        self._conns: dict[int, _Peer] = {}  # by fd
+        self._receivers: tuple[_Peer, ...] = ()
+        self._heap: list[tuple[int, int, list]] = []  # (seq, tiebreak, frames or None for an own record)
+        self._tie = 0
+        self._buf = bytearray(_BUF)
+        self._view = memoryview(self._buf)
+        self._can_frames = _native_can_frames()
+        self.lock_waits = 0  # sends that found the lock taken and drained while waiting
+        self.skipped = 0  # sequence numbers lost with a sender that died mid-write
+        self._ep = select.epoll()
+        self._wake_r = self._wake_w = -1  # fileno()'s "frames queued" flag, made on first use
+        self._fd = -1  # the table's file: its flock is the send lock
+        self._listener: Optional[socket.socket] = None
+        try:
+            with _DirLock(path.parent):
+                self._join(claim, connect_timeout)
+        except BaseException:
+            self._closed = True
+            self._close_sockets()
+            self._close_table()
+            raise
+        super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
+
+    # -- joining -----------------------------------------------------------
+    def _open_table(self) -> None:
+        path = self.path
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CLOEXEC | os.O_NOFOLLOW)
+        except FileNotFoundError:
+            tmp_fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", dir=path.parent)
+            try:
+                os.write(tmp_fd, HEADER.pack(MAGIC, 0, 0, 1) + bytes(SLOTS * SLOT.size))
+                os.rename(tmp, path)  # complete before anyone sees it
+            except BaseException:
+                os.close(tmp_fd)
+                os.unlink(tmp)
+                raise
+            fd = tmp_fd
+        except OSError as e:
+            raise ChannelPathError(f"cannot open {path} (mesh CAN channel {self.channel!r}): {e.strerror}") from None
+        try:
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode) or st.st_size != TABLE_SIZE:
+                raise ChannelPathError(f"{path} (mesh CAN channel {self.channel!r}) is not the {TABLE_SIZE} bytes of "
+                                       "a mesh channel's table; remove it if no node uses it, or pick another channel")
+            self._map = mmap.mmap(fd, TABLE_SIZE)
+            if self._map[:8] != MAGIC:
+                self._map.close()
+                raise ChannelPathError(f"{path} (mesh CAN channel {self.channel!r}) is not a mesh channel's table "
+                                       "(bad magic); remove it if no node uses it, or pick another channel")
+        except BaseException:
+            os.close(fd)
+            raise
+        self._fd = fd
+
+    def _slots(self) -> list[tuple[int, int, int, int, bytes]]:
+        """(index, node id, flags, pid, name) of each used slot."""
+        out = []
+        for i in range(SLOTS):
+            nid, flags, pid, name = SLOT.unpack_from(self._map, HEADER.size + i * SLOT.size)
+            if nid:
+                out.append((i, nid, flags, pid, name))
+        return out
+
+    def _clear_slot(self, index: int) -> None:
+        SLOT.pack_into(self._map, HEADER.size + index * SLOT.size, 0, 0, 0, b"")
+
+    def _sock_path(self, node_id: int) -> str:
+        return f"{self.path}.{node_id}"
+
+    def _join(self, claim: bool, timeout: float) -> None:
+        self._open_table()
+        self._lock_send(time.monotonic() + timeout, joining=True)
+        try:
+            me = os.geteuid()
+            live: list[tuple[_Peer, int]] = []
+            hello_to: list[socket.socket] = []
+            try:
+                for index, nid, flags, _pid, name in self._slots():
+                    sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+                    try:
+                        sock.settimeout(timeout)
+                        sock.connect(self._sock_path(nid))
+                        pid, uid = _peercred(sock)
+                    except (FileNotFoundError, ConnectionRefusedError):  # it died: its entry goes
+                        sock.close()
+                        self._clear_slot(index)
+                        _unlink_socket(self._sock_path(nid))
+                        continue
+                    except OSError:
+                        sock.close()
+                        continue
+                    if uid != me or any(p.node_id == nid for p, _ in live):  # not one of ours
+                        sock.close()
+                        continue
+                    hello_to.append(sock)
+                    peer = _Peer(sock, pid)
+                    peer.node_id, peer.name = nid, name.rstrip(b"\0").decode(errors="replace")
+                    peer.receiver = not flags & F_SEND_ONLY
+                    live.append((peer, flags))
+                holder = next((p for p, f in live if claim and f & F_CLAIM
+                               and p.name.encode()[:32] == self._name_bytes), None)
+                if holder is not None:
+                    raise ChannelBusyError(f"CAN channel {self.path} already has a {self.node_name!r} node "
+                                           f"(pid {holder.pid}): one per channel; use another channel")
+                _, seq, gen, next_id = HEADER.unpack_from(self._map)[0:4]
+                used = {nid for _, nid, _, _, _ in self._slots()}
+                while next_id in used or next_id == 0:
+                    next_id = (next_id + 1) & 0xFFFF
+                self._node_id = next_id
+                free = next(i for i in range(SLOTS) if i not in {s[0] for s in self._slots()})
+                listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+                _unlink_socket(self._sock_path(next_id))
+                listener.bind(self._sock_path(next_id))
+                listener.listen(128)
+                listener.setblocking(False)
+                self._listener = listener
+                self._ep.register(listener.fileno(), select.EPOLLIN)
+                flags = (F_SEND_ONLY if self.send_only else 0) | (F_CLAIM if claim else 0)
+                hello = HELLO.pack(MAGIC, next_id, flags, self._name_bytes)
+                for peer, _ in live:
+                    try:
+                        peer.sock.send(hello, socket.MSG_NOSIGNAL)
+                    except OSError:  # it died just now: as if it had been gone
+                        peer.sock.close()
+                        continue
+                    self._add(peer)
+                SLOT.pack_into(self._map, HEADER.size + free * SLOT.size, next_id, flags, os.getpid(), self._name_bytes)
+                HEADER.pack_into(self._map, 0, MAGIC, seq, gen + 1, (next_id + 1) & 0xFFFF)
+                self._gen = gen + 1
+                self._expected = seq + 1  # the first sequence number this node is sent
+            except BaseException:
+                for sock in hello_to:
+                    sock.close()
+                raise
+        finally:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+        self.peers[self._node_id] = self._me = NodeInfo(self._node_id, os.getpid(), self.node_name)
+
+    def _add(self, peer: _Peer) -> None:
+        """A connection whose peer is known (io lock held)."""
+        try:
+            peer.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER)
+        except OSError:
+            pass
+        peer.sock.setblocking(False)
+        peer.info = NodeInfo(peer.node_id, peer.pid, peer.name)
+        self.peers[peer.node_id] = peer.info
+        self._conns[peer.fd] = peer
+        if not self.send_only:
+            self._ep.register(peer.fd, select.EPOLLIN)
+        self._rebuild()
+
+    def _rebuild(self) -> None:
+        self._receivers = tuple(p for p in self._conns.values() if p.receiver and p.node_id)
+
+    def _drop(self, peer: _Peer) -> None:
+        if self._conns.pop(peer.fd, None) is None:
+            return
+        try:
+            self._ep.unregister(peer.fd)
+        except (OSError, ValueError):
+            pass
+        peer.sock.close()
+        self._rebuild()
+
+    def _accept(self) -> None:
+        """Take the connections of nodes that joined (io lock held)."""
+        me = os.geteuid()
+        while True:
+            try:
+                sock, _ = self._listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            try:
+                pid, uid = _peercred(sock)
+            except OSError:
+                sock.close()
+                continue
+            if uid != me:
+                sock.close()
+                continue
+            peer = _Peer(sock, pid)
+            sock.setblocking(False)
+            self._conns[peer.fd] = peer
+            self._ep.register(peer.fd, select.EPOLLIN)  # its hello, then (unless send_only here) its frames
+            self._hello(peer)
+
+    def _hello(self, peer: _Peer) -> None:
+        """Read an accepted connection's hello if it is there (io lock held)."""
+        try:
+            rec = peer.sock.recv(_BUF, _DONTWAIT)
+        except BlockingIOError:
+            return
+        except OSError:
+            self._drop(peer)
+            return
+        if len(rec) != HELLO.size:
+            self._drop(peer)
+            return
+        magic, nid, flags, name = HELLO.unpack(rec)
+        if magic != MAGIC or not nid or any(p.node_id == nid for p in self._conns.values()) or nid == self._node_id:
+            self._drop(peer)  # not our protocol, or a node id taken: refused rather than trusted
+            return
+        del self._conns[peer.fd]
+        try:
+            self._ep.unregister(peer.fd)
+        except (OSError, ValueError):
+            pass
+        peer.node_id, peer.name = nid, name.rstrip(b"\0").decode(errors="replace")
+        peer.receiver = not flags & F_SEND_ONLY
+        self._add(peer)
+
+    @property
+    def node_id(self) -> int:
+        """This node's id on the channel (unique among the nodes present)."""
+        return self._node_id
+
+    def fileno(self) -> int:
+        """An epoll descriptor of this node's sockets: readable while frames may be unread."""
+        with self._io_lock:
+            if self._wake_r < 0:
+                self._wake_r, self._wake_w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
+                self._ep.register(self._wake_r, select.EPOLLIN)
+                self._flag_queue()
+        return self._ep.fileno()
+
+    def _flag_queue(self) -> None:
+        """fileno()'s readiness follows the queue: a byte in the pipe while it holds frames."""
+        if self._wake_r < 0:
+            return
+        try:
+            if self._rx_queue:
+                os.write(self._wake_w, b"x")
+            else:
+                while os.read(self._wake_r, 64):
+                    pass
+        except (BlockingIOError, OSError):
+            pass
+
+    # -- sending -----------------------------------------------------------
+    _encode = UnixSocketBus._encode  # the same frame layout and checks
+
+    def send(self, msg: Message, timeout: Optional[float] = None) -> None:
+        """Put ``msg`` on the bus; blocks while a receiver is back-pressured (``timeout`` s at most)."""
+        self._send_frames(self._encode(msg), 1, timeout)
+
+    def send_many(self, msgs: list[Message], timeout: Optional[float] = None) -> None:
+        """Several frames back to back, in order, with nothing of another node's in between."""
+        if not msgs:
+            return
+        if len(msgs) > MAX_FRAMES:
+            raise can.CanOperationError(f"send_many takes at most {MAX_FRAMES} frames, got {len(msgs)}")
+        self._send_frames(b"".join(self._encode(m) for m in msgs), len(msgs), timeout)
+
+    def _lock_send(self, deadline: Optional[float], joining: bool = False) -> None:
+        """The channel's send lock (an flock). While another node holds it, drain this node's
+        connections: the holder may be waiting for room in them."""
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return
+        except BlockingIOError:
+            pass
+        if not joining:
+            self.lock_waits += 1
+        while True:
+            if not joining and not self.send_only:
+                with self._io_lock:
+                    self._drain()
+                    self._deliver()
+                select.select((), (), (), _LOCK_SPIN_S)
+            else:
+                time.sleep(_LOCK_SPIN_S)
+            try:
+                fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return
+            except BlockingIOError:
+                pass
+            if deadline is not None and time.monotonic() >= deadline:
+                if joining:
+                    raise ChannelPathError(f"CAN channel {self.path}: no turn to join within the timeout (a node "
+                                           "that does not read its frames holds the whole bus, by design)")
+                raise can.CanTimeoutError(f"send on CAN channel {self.path} timed out: the bus is back-pressured "
+                                          "by a node that does not read")
+
+    def _send_frames(self, frames: bytes, n: int, timeout: Optional[float]) -> None:
+        if self._lost:
+            raise self._unusable()
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._tx_lock:
+            self._lock_send(deadline)
+            try:
+                mp = self._map
+                if HEADER.unpack_from(mp)[2] != self._gen:  # a node joined: take its connection first
+                    with self._io_lock:
+                        self._gen = HEADER.unpack_from(mp)[2]
+                        self._accept()
+                        for p in [p for p in self._conns.values() if not p.node_id]:
+                            self._hello(p)
+                seq = SEQ.unpack_from(mp, 8)[0] + 1
+                SEQ.pack_into(mp, 8, seq)
+                record = bytearray(SEQ.pack(seq))
+                record += frames
+                now = time.time()
+                nid = self._node_id
+                for off in range(SEQ.size, SEQ.size + n * FRAME_SIZE, FRAME_SIZE):
+                    STAMP.pack_into(record, off, now, nid)
+                for peer in self._receivers:
+                    try:
+                        peer.sock.send(record, _DONTWAIT)
+                    except BlockingIOError:
+                        self._send_blocked(peer, record, deadline)
+                    except OSError:
+                        with self._io_lock:
+                            self._drop(peer)  # it died or left: dropped, the others go on
+                with self._io_lock:
+                    if self.receive_own_messages:
+                        own = bytes(record[SEQ.size:])
+                        heapq.heappush(self._heap, (seq, self._next_tie(), own))
+                        self._deliver()  # in its place: after what came before it
+                    elif not self.send_only:
+                        if seq == self._expected and not self._heap:
+                            self._expected = seq + 1
+                        else:
+                            heapq.heappush(self._heap, (seq, self._next_tie(), None))
+            finally:
+                fcntl.flock(self._fd, fcntl.LOCK_UN)
+
+    def _next_tie(self) -> int:
+        self._tie += 1
+        return self._tie
+
+    def _send_blocked(self, peer: _Peer, record: bytearray, deadline: Optional[float]) -> None:
+        """The receiver's socket is full: wait for room, holding the lock (back-pressure)."""
+        poller = select.poll()
+        poller.register(peer.fd, select.POLLOUT)
+        while True:
+            wait_ms = 50
+            if deadline is not None:
+                wait_ms = max(0, min(wait_ms, int((deadline - time.monotonic()) * 1000)))
+            poller.poll(wait_ms)
+            try:
+                peer.sock.send(record, _DONTWAIT)
+                return
+            except BlockingIOError:
+                pass
+            except OSError:
+                with self._io_lock:
+                    self._drop(peer)
+                return
+            if deadline is not None and time.monotonic() >= deadline:
+                # it has the first receivers' copies but not this one's: the frame would be half sent;
+                # wait on instead of tearing the order (the timeout is the caller's: it gets it once sent)
+                raise can.CanTimeoutError(
+                    f"send on CAN channel {self.path} timed out: the bus is back-pressured by "
+                    f"{peer.info} that does not read (the frame reached only some nodes)")
+
+    # -- receiving ---------------------------------------------------------
+    def _read_one(self, peer: _Peer) -> Optional[int]:
+        """One record of ``peer`` into the heap: its sequence number, or None if there was none (io lock held)."""
+        if not peer.node_id:
+            self._hello(peer)
+            return None
+        try:
+            n = peer.sock.recv_into(self._buf, _BUF, _DONTWAIT)
+        except BlockingIOError:
+            return None
+        except OSError:
+            self._drop(peer)
+            return None
+        if n == 0:
+            self._drop(peer)  # it left, or died
+            return None
+        if n <= SEQ.size or (n - SEQ.size) % FRAME_SIZE or n >= _BUF:
+            self._drop(peer)  # not our protocol: refused rather than corrupt the bus
+            return None
+        buf = self._buf
+        nid = peer.node_id
+        for off in range(SEQ.size + 8, n, FRAME_SIZE):  # the origin is the connection's, not the sender's word
+            ORIGIN.pack_into(buf, off, nid)
+        seq = SEQ.unpack_from(buf)[0]
+        if seq > SEQ.unpack_from(self._map, 8)[0]:  # a number the channel never gave out: forged
+            self._drop(peer)
+            return None
+        self._tie += 1
+        heapq.heappush(self._heap, (seq, self._tie, bytes(self._view[SEQ.size:n])))
+        return seq
+
+    def _drain(self) -> None:
+        """Every record already waiting on every connection, and every pending connection (io lock held)."""
+        self._accept()
+        for peer in list(self._conns.values()):
+            while peer.fd in self._conns and self._read_one(peer) is not None:
+                pass
+
+    def _deliver(self) -> None:
+        """Move the frames that are next in the bus's order from the heap to the queue (io lock held)."""
+        heap = self._heap
+        while heap:
+            seq = heap[0][0]
+            if seq > self._expected:
+                top = heap[-1][0] if len(heap) == 1 else max(h[0] for h in heap)
+                self._drain()  # every frame below `top` is on its way no longer: it is here now
+                while heap and heap[0][0] <= top:
+                    self._pop()
+                if heap and heap[0][0] > self._expected:
+                    break
+                continue
+            self._pop()
+        if self._wake_r >= 0 and self._rx_queue:
+            self._flag_queue()
+
+    def _pop(self) -> None:
+        seq, _, frames = heapq.heappop(self._heap)
+        if seq > self._expected:
+            self.skipped += seq - self._expected
+        self._expected = max(self._expected, seq + 1)
+        if frames is not None:
+            self._rx_queue.extend(self._frames(frames))
+
+    def _frames(self, frames: bytes) -> list[Message]:
+        if self._can_frames is not None:
+            return self._can_frames(frames, Frame, self.channel, self._node_id, self.peers)
+        return [self._decode(frames, off) for off in range(0, len(frames), FRAME_SIZE)]
+
+    _decode = UnixSocketBus._decode
+
+    def recv(self, timeout: Optional[float] = None) -> Optional[Message]:
+        """BusABC.recv, without its timing and filter layers while no filter is set (as UnixSocketBus)."""
+        if self._filters is not None:
+            return super().recv(timeout)
+        msg, _ = self._recv_internal(timeout)
+        if msg is not None and _CAN_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
+            _CAN_LOG.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+        return msg
+
+    def _pop_queue(self) -> Message:
+        msg = self._rx_queue.popleft()
+        if self._wake_r >= 0 and not self._rx_queue:
+            with self._io_lock:
+                self._flag_queue()
+        return msg
+
+    def _recv_internal(self, timeout: Optional[float]) -> tuple[Optional[Message], bool]:
+        if self._rx_queue:
+            return self._pop_queue(), False
+        if self._lost:
+            raise self._unusable()
+        if self.send_only:
+            raise can.CanOperationError(f"recv on CAN channel {self.path}: this node was opened send_only")
+        deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
+        if not self._rx_lock.acquire(timeout=-1 if timeout is None else max(0.0, timeout)):
+            return None, False
+        try:
+            ep = self._ep
+            wait = timeout
+            while True:
+                if self._rx_queue:
+                    return self._pop_queue(), False
+                if self._lost:
+                    raise self._unusable()
+                if self._heap:  # a sender's drain or own frame left something to place
+                    with self._io_lock:
+                        self._deliver()
+                    if self._rx_queue:
+                        return self._pop_queue(), False
+                if wait is not None and wait <= 0:
+                    events = ep.poll(0)
+                elif wait is not None and wait < _RCVTIMEO_MIN_S:
+                    # a short wait by select, whose timer is exact (epoll's rounds up to a millisecond)
+                    events = ep.poll(0) if select.select((ep,), (), (), wait)[0] else []
+                else:
+                    events = ep.poll(-1 if wait is None else wait)
+                if events:
+                    with self._io_lock:
+                        lfd = self._listener.fileno() if self._listener is not None else -1
+                        for fd, _ev in events:
+                            if fd == lfd:
+                                self._accept()
+                                continue
+                            peer = self._conns.get(fd)
+                            if peer is not None:
+                                self._read_one(peer)
+                        self._deliver()
+                if self._rx_queue:
+                    return self._pop_queue(), False
+                if deadline is not None:
+                    wait = deadline - time.monotonic()
+                    if wait <= 0:
+                        return None, False
+        finally:
+            self._rx_lock.release()
+
+    def _unusable(self) -> can.CanOperationError:
+        return BusClosedError(self._lost)
+
+    # -- leaving -----------------------------------------------------------
+    def shutdown(self) -> None:
+        """Leave the channel; safe to call again. The last node to leave removes the channel's files."""
+        was_open = not self._is_shutdown
+        super().shutdown()
+        if not was_open or self._closed:
+            return
+        self._closed = True
+        self._lost = f"CAN channel {self.path} is closed: this bus was shut down; open the channel again"
+        self._rx_queue.clear()
+        try:
+            with _DirLock(self.path.parent):
+                try:
+                    self._lock_send(time.monotonic() + LEAVE_TIMEOUT_S)
+                except (can.CanTimeoutError, OSError):
+                    pass  # leave anyway: the kernel closes our sockets
+                try:
+                    for index, nid, _flags, _pid, _name in self._slots():
+                        if nid == self._node_id:
+                            self._clear_slot(index)
+                        else:  # a dead node's entry: removed, so the last to leave can clean up
+                            probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+                            try:
+                                probe.connect(self._sock_path(nid))
+                            except (FileNotFoundError, ConnectionRefusedError):
+                                self._clear_slot(index)
+                                _unlink_socket(self._sock_path(nid))
+                            except OSError:
+                                pass
+                            finally:
+                                probe.close()
+                    with self._io_lock:
+                        self._drain()  # unread input would reset the connection: nothing of theirs is lost
+                        self._heap.clear()
+                    self._close_sockets()
+                    _unlink_socket(self._sock_path(self._node_id))
+                    if not self._slots():
+                        try:
+                            os.unlink(self.path)
+                        except OSError:
+                            pass
+                finally:
+                    fcntl.flock(self._fd, fcntl.LOCK_UN)
+        finally:
+            self._close_sockets()
+            self._rx_queue.clear()
+            self._close_table()
+
+    def _close_table(self) -> None:
+        try:
+            self._map.close()
+        except (AttributeError, ValueError, BufferError):
+            pass
+        if self._fd >= 0:
+            try:
+                os.close(self._fd)
+            except OSError:
+                pass
+            self._fd = -1
+
+    def _close_sockets(self) -> None:
+        for peer in list(self._conns.values()):
+            peer.sock.close()
+        self._conns.clear()
+        self._receivers = ()
+        listener = getattr(self, "_listener", None)
+        if listener is not None:
+            listener.close()
+        for fd in (self._wake_r, self._wake_w):
+            if fd >= 0:
+                os.close(fd)
+        self._wake_r = self._wake_w = -1
+        try:
+            self._ep.close()
+        except OSError:
+            pass
+
+    @staticmethod
+    def _detect_available_configs() -> list[dict[str, Any]]:
+        """The mesh channels in the default directory."""
+        try:
+            entries = list(os.scandir(default_socket_dir()))
+        except OSError:
+            return []
+        return [{"interface": "ddmr_mesh", "channel": e.path[: -len(SUFFIX)]} for e in entries
+                if e.name.endswith(SUFFIX) and e.is_file(follow_symlinks=False)]
