@@ -84,6 +84,7 @@ from hil.canbus.unix_socket import (
 __all__ = ["MeshBus", "mesh_file"]
 
 SUFFIX = ".mesh"
+FRAME = _wire.FRAME
 FRAME_SIZE = _wire.FRAME_SIZE
 MAX_FRAMES = _wire.MAX_FRAMES_PER_RECORD
 SEQ = struct.Struct("<Q")  # a record: its sequence number, then 1..64 frames (the socket bus's layout)
@@ -567,9 +568,6 @@ class MeshBus(can.BusABC):
         for off in range(SEQ.size + 8, n, FRAME_SIZE):  # the origin is the connection's, not the sender's word
             ORIGIN.pack_into(buf, off, nid)
         seq = SEQ.unpack_from(buf)[0]
-        if seq > SEQ.unpack_from(self._map, 8)[0]:  # a number the channel never gave out: forged
-            self._drop(peer)
-            return None
         self._tie += 1
         heapq.heappush(self._heap, (seq, self._tie, bytes(self._view[SEQ.size:n])))
         return seq

@@ -1,0 +1,723 @@
+"""The mesh: bus (python-can ``ddmr_mesh``): no broker on the frame path, and the kernel's senders.
+
+Delivery, one total order, lossless back-pressure (a stopped reader holds the senders),
+dead nodes dropped, a forged sender caught by its kernel pid, a claimed name refused,
+passive listeners (can.logger, Notifier), clear errors.
+
+Run as a script, this file is also the node process of the multi-process tests:
+    python tests/test_canbus_mesh.py sender CHANNEL INDEX N_FRAMES N_SENDERS OUT
+    python tests/test_canbus_mesh.py listener CHANNEL N_TOTAL OUT [SLEEP_EVERY_S]
+    python tests/test_canbus_mesh.py stream CHANNEL        (sends until killed)
+    python tests/test_canbus_mesh.py sleeper CHANNEL       (joins, never reads)
+    python tests/test_canbus_mesh.py forger CHANNEL        (a raw socket posing as another node)
+"""
+from __future__ import annotations
+
+import os
+import select
+import shutil
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from ddmr_errors import UserError  # noqa: E402
+from hil.canbus.spec import BusSpecError, open_bus, parse_bus_spec  # noqa: E402
+from hil.canbus.unix_socket import ChannelBusyError, ChannelPathError, FrameError  # noqa: E402
+from hil.canbus.mesh import MeshBus  # noqa: E402
+from hil.canbus import mesh as mesh_mod  # noqa: E402
+
+RING = 4096  # frames: more than a socket buffer of them (each ~1 KiB of the kernel's)
+BASE_ID = 0x100
+SEQ = struct.Struct("<I")
+
+
+@pytest.fixture
+def chan_dir(monkeypatch):
+    d = Path(tempfile.mkdtemp(prefix="ddmrm-", dir="/tmp"))
+    os.chmod(d, 0o700)
+    yield d
+    deadline = time.monotonic() + 10
+    while list(d.iterdir()) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    left = sorted(p.name for p in d.iterdir())
+    shutil.rmtree(d, ignore_errors=True)
+    assert not left, f"left behind once every node had left: {left}"
+
+
+def msg(arb: int, data: bytes = b"", **kw) -> can.Message:
+    return can.Message(arbitration_id=arb, data=data, is_extended_id=kw.pop("is_extended_id", False), **kw)
+
+
+def node_cmd(*args: object) -> list[str]:
+    return [sys.executable, str(Path(__file__).resolve()), *map(str, args)]
+
+
+def drain(buses, quiet: float = 1.0) -> list[list[int]]:
+    """Read every bus round-robin until none had a frame for ``quiet`` s; the stream numbers each got."""
+    seqs: list[list[int]] = [[] for _ in buses]
+    last = time.monotonic()
+    while time.monotonic() - last < quiet:
+        for bus, seq in zip(buses, seqs):
+            m = bus.recv(0.01)
+            while m is not None:
+                seq.append(SEQ.unpack(bytes(m.data[:4]))[0])
+                last = time.monotonic()
+                m = bus.recv(0)
+    return seqs
+
+
+# -- delivery, echo, frame contents ------------------------------------------
+def test_frame_reaches_every_other_node_with_its_sender_not_the_sender_itself(chan_dir):
+    path = str(chan_dir / "c")
+    with MeshBus(path, node_name="alpha") as a, MeshBus(path) as b, MeshBus(path) as c:
+        a.send(msg(0x10, b"\x01\x02"))
+        for rx in (b, c):
+            got = rx.recv(5)
+            assert (got.arbitration_id, bytes(got.data), got.is_rx) == (0x10, b"\x01\x02", True)
+            assert (got.sender.node_id, got.sender.pid, got.sender.name) == (a.node_id, os.getpid(), "alpha")
+            assert rx.recv(0) is None
+        assert a.recv(0.05) is None  # no echo unless asked
+
+
+def test_own_frames_echoed_in_bus_order_when_asked(chan_dir):
+    path = str(chan_dir / "c")
+    with MeshBus(path, receive_own_messages=True) as a, MeshBus(path) as b:
+        a.send(msg(0x1))
+        b.send(msg(0x2))
+        a.send(msg(0x3))
+        got = [a.recv(5) for _ in range(3)]
+        assert [(m.arbitration_id, m.is_rx) for m in got] == [(0x1, False), (0x2, True), (0x3, False)]
+        assert [m.arbitration_id for m in (b.recv(5), b.recv(5))] == [0x1, 0x3]
+
+
+FRAMES = [
+    msg(0x123, bytes([1, 2, 3])),
+    msg(0x1ABCDE01, bytes(range(8)), is_extended_id=True),
+    msg(0x7FF),
+    can.Message(arbitration_id=0x222, is_remote_frame=True, dlc=4, is_extended_id=False),
+    can.Message(arbitration_id=0x18FF0102, data=bytes(range(64)), is_extended_id=True, is_fd=True,
+                bitrate_switch=True, error_state_indicator=True),
+    can.Message(arbitration_id=0x333, data=bytes(range(12)), is_extended_id=False, is_fd=True),
+    can.Message(arbitration_id=0x0, is_error_frame=True, data=bytes(4), is_extended_id=False),
+]
+
+
+@pytest.mark.parametrize("frame", FRAMES, ids=lambda m: f"{m.arbitration_id:X}")
+def test_bytes_ids_flags_and_timestamps_round_trip(chan_dir, frame):
+    path = str(chan_dir / "c")
+    with MeshBus(path) as a, MeshBus(path) as b, MeshBus(path) as c:
+        before = time.time()
+        a.send(frame)
+        after = time.time()
+        got_b, got_c = b.recv(5), c.recv(5)
+    for got in (got_b, got_c):
+        assert got.equals(frame, timestamp_delta=None, check_channel=False, check_direction=False), f"{got} != {frame}"
+        assert bytes(got.data) == (b"" if frame.is_remote_frame else bytes(frame.data))
+        assert got.dlc == frame.dlc
+        assert (got.is_fd, got.bitrate_switch, got.error_state_indicator, got.is_error_frame) == (
+            frame.is_fd, frame.bitrate_switch, frame.error_state_indicator, frame.is_error_frame)
+        assert before <= got.timestamp <= after  # the bus time of the write
+    assert got_b.timestamp == got_c.timestamp  # one bus time for every receiver
+
+
+def test_timestamps_follow_the_total_order(chan_dir):
+    path = str(chan_dir / "c")
+    with MeshBus(path) as a, MeshBus(path) as b, MeshBus(path) as rx:
+        for i in range(300):
+            (a if i % 2 else b).send(msg(0x1, SEQ.pack(i)))
+        got = [rx.recv(5) for _ in range(300)]
+    assert [SEQ.unpack(bytes(m.data))[0] for m in got] == list(range(300))
+    stamps = [m.timestamp for m in got]
+    assert stamps == sorted(stamps)
+
+
+@pytest.mark.parametrize("frame, words", [
+    (msg(0x800), "0x800"),
+    (msg(0x20000000, is_extended_id=True), "0x20000000"),
+    (msg(0x1, bytes(9)), "9 data bytes"),
+    (can.Message(arbitration_id=0x1, data=bytes(13), is_fd=True, is_extended_id=False), "13 data bytes"),
+])
+def test_invalid_frames_are_refused_with_their_values(chan_dir, frame, words):
+    with MeshBus(str(chan_dir / "c")) as a:
+        with pytest.raises(FrameError, match=words):
+            a.send(frame)
+
+
+def test_send_many_comes_out_back_to_back_in_order(chan_dir):
+    path = str(chan_dir / "c")
+    with MeshBus(path) as a, MeshBus(path) as b, MeshBus(path) as c:
+        c.send(msg(0x7F0))
+        a.send_many([msg(0x100 + i, bytes([i] * i)) for i in range(5)])
+        c.send(msg(0x7F1))
+        ids = [b.recv(2).arbitration_id for _ in range(7)]
+    assert ids == [0x7F0, 0x100, 0x101, 0x102, 0x103, 0x104, 0x7F1]
+
+
+def test_filters_select_frames(chan_dir):
+    path = str(chan_dir / "c")
+    with MeshBus(path) as a, MeshBus(path, can_filters=[{"can_id": 0x200, "can_mask": 0x700}]) as b:
+        for arb in (0x100, 0x201, 0x300, 0x2FF):
+            a.send(msg(arb))
+        assert [m.arbitration_id for m in iter(lambda: b.recv(0.2), None)] == [0x201, 0x2FF]
+
+
+# -- fileno(): selectable -----------------------------------------------------
+def test_fileno_is_readable_while_frames_are_unread(chan_dir):
+    path = str(chan_dir / "c")
+    with MeshBus(path) as a, MeshBus(path) as b:
+        assert b.recv(0) is None
+        assert not select.select([b], [], [], 0.05)[0]
+
+        def later():
+            time.sleep(0.2)
+            for i in range(3):
+                a.send(msg(0x1, SEQ.pack(i)))
+
+        t = threading.Thread(target=later)
+        t.start()
+        t0 = time.monotonic()
+        assert select.select([b.fileno()], [], [], 5)[0], "a frame did not wake a select on fileno()"
+        assert time.monotonic() - t0 < 4
+        t.join()
+        got = []
+        while len(got) < 3:  # one frame a select: readable until every frame has been read
+            assert select.select([b], [], [], 2)[0], f"fileno() not readable with {3 - len(got)} frames unread"
+            m = b.recv(0)
+            if m is not None:
+                got.append(SEQ.unpack(bytes(m.data))[0])
+        assert got == [0, 1, 2]
+
+
+def test_a_recv_in_another_thread_is_woken_by_a_frame(chan_dir):
+    path = str(chan_dir / "c")
+    with MeshBus(path) as a, MeshBus(path) as b:
+        out = []
+        t = threading.Thread(target=lambda: out.append(b.recv(10)))
+        t.start()
+        time.sleep(0.2)
+        t0 = time.monotonic()
+        a.send(msg(0x55))
+        t.join(10)
+        assert out and out[0].arbitration_id == 0x55 and time.monotonic() - t0 < 5
+
+
+# -- back-pressure: lossless -------------------------------------------------
+def test_slow_reader_slows_the_sender_and_loses_nothing(chan_dir, tmp_path):
+    path = str(chan_dir / "slow")
+    n = 3 * RING
+    out = tmp_path / "slow"
+    reader = subprocess.Popen(node_cmd("listener", path, n, out, 0.0002), stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE)
+    try:
+        assert reader.stdout.readline().strip() == b"joined"
+        reader.stdin.write(b"go\n")
+        reader.stdin.flush()
+        with MeshBus(path) as a:
+            t0 = time.monotonic()
+            for i in range(n):
+                a.send(msg(BASE_ID, SEQ.pack(i)), timeout=60)
+            sent_in = time.monotonic() - t0
+        assert reader.wait(timeout=120) == 0
+    finally:
+        if reader.poll() is None:
+            reader.kill()
+            reader.wait()
+    order = [struct.unpack_from("<II", out.read_bytes(), off) for off in range(0, 8 * n, 8)]
+    assert order == [(0, i) for i in range(n)]
+    # the reader sleeps 0.2 ms every 64 frames: 3 rings cannot go out faster than 2 rings of sleeps
+    assert sent_in >= 2 * RING / 64 * 0.0002
+
+
+def test_a_node_that_does_not_read_holds_the_sender_and_loses_nothing(chan_dir):
+    path = str(chan_dir / "c")
+    with MeshBus(path) as a, MeshBus(path) as b:
+        with pytest.raises(can.CanTimeoutError, match="back-pressured"):
+            for i in range(100 * RING):  # b's socket buffer fills: a waits for it (no loss)
+                a.send(msg(0x1, SEQ.pack(i)), timeout=0.2)
+        sent = i
+        assert sent > 10
+        assert drain([b], quiet=0.2)[0] == list(range(sent))
+        a.send(msg(0x1), timeout=1)  # room again
+
+def test_two_nodes_sending_without_reading_do_not_deadlock(chan_dir):
+    path = str(chan_dir / "c")
+    n = 2 * RING + 100  # each sends two rings before it reads at all: both block, and drain while blocked
+    with MeshBus(path) as a, MeshBus(path) as b:
+        errors, got = [], {}
+
+        def blast(bus, arb):
+            try:
+                for i in range(n):
+                    bus.send(msg(arb, SEQ.pack(i)), timeout=30)
+                got[arb] = [SEQ.unpack(bytes(bus.recv(30).data))[0] for _ in range(n)]
+            except Exception as e:  # noqa: BLE001 (reported below)
+                errors.append(e)
+
+        threads = [threading.Thread(target=blast, args=(bus, arb)) for bus, arb in ((a, 0x1), (b, 0x2))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(90)
+        assert not errors and not any(t.is_alive() for t in threads)
+        assert a.recv(0.1) is None and b.recv(0) is None
+    assert got == {0x1: list(range(n)), 0x2: list(range(n))}
+
+
+def test_a_send_only_node_is_heard_and_never_holds_the_bus(chan_dir):
+    path = str(chan_dir / "c")
+    with MeshBus(path, send_only=True) as tx, MeshBus(path) as rx, MeshBus(path) as other:
+        for i in range(2 * RING):  # tx never reads: it must not count as a reader
+            other.send(msg(0x1, SEQ.pack(i)), timeout=5)
+            if i % 1000 == 999:
+                assert len(drain([rx], quiet=0.05)[0]) == 1000
+        assert len(drain([rx], quiet=0.05)[0]) == 2 * RING % 1000
+        tx.send(msg(0x2, b"tx"))
+        assert bytes(rx.recv(5).data) == b"tx"
+        with pytest.raises(can.CanOperationError, match="send_only"):
+            tx.recv(0)
+
+
+# -- many processes: one total order ------------------------------------------
+N_SENDERS = 3
+N_PER_SENDER = 5000  # 15 000 frames: more than three rings, so the senders block and drain
+
+
+def test_three_senders_and_a_listener_in_four_processes_see_one_total_order(chan_dir, tmp_path):
+    chan = chan_dir / "fan"
+    listener = subprocess.Popen(node_cmd("listener", chan, N_SENDERS * N_PER_SENDER, tmp_path / "listener"),
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    senders = [subprocess.Popen(node_cmd("sender", chan, i, N_PER_SENDER, N_SENDERS, tmp_path / f"sender{i}"),
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE) for i in range(N_SENDERS)]
+    procs = [listener, *senders]
+    try:
+        for p in procs:
+            assert p.stdout.readline().strip() == b"joined"
+        for p in procs:
+            p.stdin.write(b"go\n")
+            p.stdin.flush()
+        for p in procs:
+            assert p.wait(timeout=180) == 0
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+    def order(path):
+        raw = path.read_bytes()
+        return [struct.unpack_from("<II", raw, off) for off in range(0, len(raw), 8)]
+
+    total = order(tmp_path / "listener")
+    assert len(total) == N_SENDERS * N_PER_SENDER
+    for s in range(N_SENDERS):
+        assert [q for (k, q) in total if k == s] == list(range(N_PER_SENDER))
+    for s in range(N_SENDERS):
+        assert order(tmp_path / f"sender{s}") == [(k, q) for (k, q) in total if k != s]
+    assert sum(1 for x, y in zip(total, total[1:]) if x[0] != y[0]) > N_SENDERS  # really interleaved
+
+
+# -- dying nodes ------------------------------------------------------------
+def test_a_killed_reader_is_dropped_and_does_not_wedge_the_sender(chan_dir):
+    path = str(chan_dir / "c")
+    sleeper = subprocess.Popen(node_cmd("sleeper", path), stdout=subprocess.PIPE)
+    try:
+        assert sleeper.stdout.readline().strip() == b"joined"
+        with MeshBus(path) as a, MeshBus(path) as b:
+            i = 0
+            with pytest.raises(can.CanTimeoutError):  # alive, it holds the sender: lossless
+                while True:
+                    a.send(msg(0x1, SEQ.pack(i)), timeout=0.3)
+                    i += 1
+                    if i % 100 == 0:
+                        drain([b], quiet=0.001)
+            sleeper.kill()
+            sleeper.wait()
+            for j in range(i, i + 3 * RING):  # dead, it is dropped
+                a.send(msg(0x1, SEQ.pack(j)), timeout=10)
+                if j % 100 == 0:
+                    drain([b], quiet=0.001)
+            got = drain([b], quiet=0.2)[0]
+            assert got[-1] == i + 3 * RING - 1
+            assert {p.node_id for p in a._conns.values()} == {b.node_id}
+    finally:
+        if sleeper.poll() is None:
+            sleeper.kill()
+            sleeper.wait()
+
+
+def test_a_stopped_reader_holds_the_senders_and_loses_nothing_when_it_resumes(chan_dir, tmp_path):
+    path = str(chan_dir / "stop")
+    n = 3 * RING
+    out = tmp_path / "stopped"
+    reader = subprocess.Popen(node_cmd("listener", path, 2 * n, out), stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    try:
+        assert reader.stdout.readline().strip() == b"joined"
+        reader.stdin.write(b"go\n")
+        reader.stdin.flush()
+        with MeshBus(path) as a, MeshBus(path) as b:
+            os.kill(reader.pid, signal.SIGSTOP)
+            progress = {BASE_ID + 1: 0, BASE_ID + 2: 0}
+            errors = []
+
+            def blast(bus, arb):
+                try:
+                    for i in range(n):
+                        bus.send(msg(arb, SEQ.pack(i)), timeout=60)
+                        progress[arb] = i + 1
+                    while sum(progress.values()) < 2 * n:  # a node that stops reading would hold the other
+                        bus.recv(0.01)
+                except Exception as e:  # noqa: BLE001 (reported below)
+                    errors.append(e)
+
+            threads = [threading.Thread(target=blast, args=(bus, arb)) for bus, arb in ((a, BASE_ID + 1), (b, BASE_ID + 2))]
+            for t in threads:
+                t.start()
+            time.sleep(1.0)
+            held = dict(progress)
+            time.sleep(0.5)
+            assert progress == held and sum(held.values()) < 2 * n, "a stopped reader did not hold the senders"
+            os.kill(reader.pid, signal.SIGCONT)
+            for t in threads:
+                t.join(60)
+            assert not errors and progress == {BASE_ID + 1: n, BASE_ID + 2: n}
+            assert a.lock_waits + b.lock_waits > 0  # they met at the lock, and drained while waiting
+        assert reader.wait(timeout=60) == 0
+    finally:
+        if reader.poll() is None:
+            os.kill(reader.pid, signal.SIGCONT)
+            reader.kill()
+            reader.wait()
+    order = [struct.unpack_from("<II", out.read_bytes(), off) for off in range(0, 16 * n, 8)]
+    for k in (1, 2):
+        assert [q for (arb, q) in order if arb == k] == list(range(n))
+
+def test_a_killed_sender_leaves_the_channel_working(chan_dir):
+    path = str(chan_dir / "c")
+    with MeshBus(path) as a, MeshBus(path) as b:
+        streamer = subprocess.Popen(node_cmd("stream", path), stdout=subprocess.PIPE)
+        try:
+            assert streamer.stdout.readline().strip() == b"joined"
+            assert [SEQ.unpack(bytes(a.recv(10).data))[0] for _ in range(500)] == list(range(500))
+        finally:
+            streamer.kill()
+            streamer.wait()
+        rest_a, got_b = drain([a, b])
+        # what it published before dying reaches both, complete and in order
+        assert rest_a == list(range(500, 500 + len(rest_a)))
+        assert got_b == list(range(500 + len(rest_a)))
+        with MeshBus(path) as c:  # a node joins the slot table the dead one left
+            b.send(msg(0x42, b"after"))
+            assert bytes(a.recv(5).data) == b"after" and bytes(c.recv(5).data) == b"after"
+
+
+def test_a_node_killed_holding_the_send_lock_does_not_wedge_the_channel(chan_dir):
+    path = str(chan_dir / "c")
+    with MeshBus(path) as a, MeshBus(path) as b:
+        holder = subprocess.Popen(node_cmd("hold", path), stdout=subprocess.PIPE)
+        try:
+            assert holder.stdout.readline().strip() == b"holding"
+            done = []
+            t = threading.Thread(target=lambda: done.append(a.send(msg(0x1, b"x"), timeout=30)))
+            t.start()
+            t.join(0.3)
+            assert t.is_alive()  # the lock is held: the send waits for it
+        finally:
+            holder.kill()
+            holder.wait()
+        t.join(10)
+        assert done == [None]  # the kernel released the flock with its owner's death
+        assert bytes(b.recv(5).data) == b"x"
+        with MeshBus(path) as c:
+            a.send(msg(0x2))
+            assert c.recv(5).arbitration_id == 0x2
+
+def test_killed_nodes_leave_files_the_next_node_takes_over_and_the_last_removes(chan_dir):
+    path = str(chan_dir / "c")
+    procs = [subprocess.Popen(node_cmd("sleeper", path), stdout=subprocess.PIPE) for _ in range(2)]
+    for p in procs:
+        assert p.stdout.readline().strip() == b"joined"
+    for p in procs:
+        p.kill()
+        p.wait()
+    assert (chan_dir / "c.mesh").exists() and len(list(chan_dir.iterdir())) == 3
+    with MeshBus(path) as a, MeshBus(path) as b:
+        b.send(msg(0x6))  # a takes b's connection when it reads (or sends) next
+        assert a.recv(5).arbitration_id == 0x6
+        assert set(a.peers) == set(b.peers) == {a.node_id, b.node_id}  # the dead are gone
+        assert sorted(f.name for f in chan_dir.iterdir()) == ["c.mesh", f"c.mesh.{a.node_id}", f"c.mesh.{b.node_id}"]
+        a.send(msg(0x7))
+        assert b.recv(5).arbitration_id == 0x7
+    # chan_dir's fixture: nothing left behind
+
+def test_a_forged_sender_is_caught_by_its_kernel_pid(chan_dir):
+    """A raw socket that joins the mesh by hand (no flock, its own hello) and writes frames
+    whose origin field is the controller's node id: the receiver names the kernel's pid."""
+    path = str(chan_dir / "f")
+    with MeshBus(path, node_name="sim") as sim, MeshBus(path, node_name="controller") as ctl:
+        ctl.send(msg(0x110, b"real"))
+        real = sim.recv(5)
+        assert (real.sender.node_id, real.sender.pid, real.sender.name) == (ctl.node_id, os.getpid(), "controller")
+        for how in ("fresh", "same_id"):
+            forger = subprocess.Popen(node_cmd("forger", path, sim.node_id, ctl.node_id, how),
+                                      stdout=subprocess.PIPE, stdin=subprocess.PIPE)
+            try:
+                assert forger.stdout.readline().strip() == b"sent"
+                got = sim.recv(1)
+                if how == "fresh":  # a node of its own: named, but with its pid, not the controller's
+                    assert got is not None and bytes(got.data) == b"forged"
+                    assert got.sender.name == "controller" and got.sender.pid == forger.pid
+                    assert got.sender.node_id != ctl.node_id and sim.peers[ctl.node_id].pid == os.getpid()
+                else:  # posing as the controller's node id: refused, nothing delivered
+                    assert got is None
+            finally:
+                forger.stdin.close()
+                forger.wait(10)
+        ctl.send(msg(0x110, b"again"))
+        after = sim.recv(5)
+        assert bytes(after.data) == b"again" and after.sender.pid == os.getpid()
+
+
+def test_a_second_sim_is_refused_while_the_first_lives_in_another_process(chan_dir):
+    path = str(chan_dir / "sim")
+    code = ("import sys; sys.path.insert(0, sys.argv[2]); from hil.canbus.mesh import MeshBus; "
+            "b = MeshBus(sys.argv[1], node_name='sim', claim=True); print('joined', flush=True); sys.stdin.read()")
+    first = subprocess.Popen([sys.executable, "-c", code, path, str(ROOT)], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    try:
+        assert first.stdout.readline().strip() == b"joined"
+        with pytest.raises(ChannelBusyError, match=rf"already has a 'sim' node \(pid {first.pid}\)"):
+            MeshBus(path, node_name="sim", claim=True)
+        first.kill()
+        first.wait()
+        with MeshBus(path, node_name="sim", claim=True) as again:  # the dead holder's claim is gone
+            assert again.node_id
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+
+def test_a_claimed_name_is_exclusive_while_its_holder_lives(chan_dir):
+    path = str(chan_dir / "c")
+    with MeshBus(path, node_name="sim", claim=True):
+        with pytest.raises(ChannelBusyError, match="sim"):
+            MeshBus(path, node_name="sim", claim=True)
+        with MeshBus(path, node_name="sim"):  # a name alone is not a claim
+            pass
+    with MeshBus(path, node_name="sim", claim=True):  # free again once it left
+        pass
+
+
+# -- python-can's own tools: passive listeners ---------------------------------
+def test_can_logger_records_every_frame_as_a_passive_listener(chan_dir, tmp_path):
+    chan = str(chan_dir / "tools")
+    asc = tmp_path / "bus.asc"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)}
+    sent = FRAMES[:6] + [msg(0x400 + i, i.to_bytes(2, "little")) for i in range(300)]
+    with MeshBus(chan) as tx:
+        logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "ddmr_mesh", "-c", chan, "-f", str(asc)],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
+        try:
+            line = logger.stdout.readline()
+            assert line.startswith("Connected to MeshBus"), line + logger.stderr.read()
+            for m in sent:
+                tx.send(m)
+            time.sleep(2.0)  # its writer buffers: what it has is seen once it stops; 306 frames take ms to read
+        finally:
+            logger.send_signal(signal.SIGINT)
+            logger.wait(timeout=30)
+    logged = list(can.ASCReader(str(asc)))
+    assert len(logged) == len(sent)
+    for got, want in zip(logged, sent):
+        assert got.equals(want, timestamp_delta=None, check_channel=False, check_direction=False), f"{got} != {want}"
+
+
+def test_a_notifier_hears_every_frame(chan_dir):
+    path = str(chan_dir / "c")
+    with MeshBus(path) as tx, MeshBus(path) as rx:
+        reader = can.BufferedReader()
+        notifier = can.Notifier(rx, [reader], timeout=0.05)
+        try:
+            for i in range(2000):
+                tx.send(msg(0x300, SEQ.pack(i)))
+            got = []
+            deadline = time.monotonic() + 30
+            while len(got) < 2000 and time.monotonic() < deadline:
+                m = reader.get_message(0.5)
+                if m is not None:
+                    got.append(SEQ.unpack(bytes(m.data))[0])
+        finally:
+            notifier.stop()
+    assert got == list(range(2000))
+
+
+def test_can_bus_opens_it_by_interface_name(chan_dir):
+    path = str(chan_dir / "c")
+    with can.Bus(interface="ddmr_mesh", channel=path) as a, MeshBus(path) as b:
+        assert isinstance(a, MeshBus)
+        b.send(msg(0x9))
+        assert a.recv(5).arbitration_id == 0x9
+
+
+# -- bad input: clear errors -------------------------------------------------
+def test_spec_parses_and_opens(chan_dir):
+    spec = parse_bus_spec(f"mesh:{chan_dir}/x")
+    assert (spec.scheme, spec.interface, spec.channel) == ("mesh", "ddmr_mesh", f"{chan_dir}/x")
+    with open_bus(f"mesh:{chan_dir}/x", node_name="n") as a, open_bus(f"mesh:{chan_dir}/x") as b:
+        a.send(msg(0x5))
+        got = b.recv(5)
+        assert got.arbitration_id == 0x5 and got.sender.name == "n"
+    with pytest.raises(BusSpecError, match="give a channel name"):
+        parse_bus_spec("mesh:")
+
+
+def test_directory_others_can_enter_is_refused(chan_dir):
+    open_dir = chan_dir / "open"
+    open_dir.mkdir(mode=0o755)
+    os.chmod(open_dir, 0o755)
+    try:
+        with pytest.raises(ChannelPathError, match=r"has mode 0755") as e:
+            MeshBus(str(open_dir / "c"))
+        assert isinstance(e.value, UserError) and str(open_dir) in str(e.value)
+    finally:
+        open_dir.rmdir()
+
+
+def test_a_file_that_is_not_a_channel_is_refused_by_name(chan_dir):
+    (chan_dir / "junk.mesh").write_bytes(b"not a table")
+    (chan_dir / "dir.mesh").mkdir()
+    try:
+        with pytest.raises(ChannelPathError, match=r"junk\.mesh.*not the .* bytes of a mesh channel"):
+            MeshBus(str(chan_dir / "junk"))
+        with pytest.raises(ChannelPathError, match=r"dir\.mesh"):
+            MeshBus(str(chan_dir / "dir"))
+    finally:
+        (chan_dir / "junk.mesh").unlink()
+        (chan_dir / "dir.mesh").rmdir()
+
+
+def test_uncreatable_path_names_the_path(chan_dir):
+    blocker = chan_dir / "file"
+    blocker.write_text("x")
+    try:
+        with pytest.raises(ChannelPathError, match=str(blocker)):
+            MeshBus(str(blocker / "c"))
+    finally:
+        blocker.unlink()
+
+
+def test_the_python_and_compiled_frame_decoders_give_the_same_frames(chan_dir, monkeypatch):
+    path = str(chan_dir / "c")
+    got = {}
+    for mode in ("on", "off"):
+        monkeypatch.setenv("DDMR_HIL_NATIVE", mode)
+        with MeshBus(path, node_name="tx", receive_own_messages=True) as tx, MeshBus(path) as rx:
+            assert (rx._can_frames is None) == (mode == "off")
+            tx.send_many(FRAMES[:6])
+            frames = [rx.recv(5) for _ in range(6)] + [tx.recv(5) for _ in range(6)]
+            got[mode] = [(m.arbitration_id, bytes(m.data), m.dlc, m.is_rx, m.is_fd, m.is_remote_frame,
+                          m.is_extended_id, m.is_error_frame, m.bitrate_switch, m.error_state_indicator,
+                          m.sender.name, type(m).__name__) for m in frames]
+    assert got["on"] == got["off"] and len(got["on"]) == 12
+
+def test_a_closed_bus_says_so(chan_dir):
+    path = str(chan_dir / "c")
+    a = MeshBus(path)
+    a.shutdown()
+    with pytest.raises(can.CanOperationError, match="shut down"):
+        a.send(msg(0x1))
+    with pytest.raises(can.CanOperationError, match="shut down"):
+        a.recv(0)
+    a.shutdown()  # again: nothing
+
+
+# -- node processes ---------------------------------------------------------
+def _forge(chan: str, target: int, victim: int, how: str) -> int:
+    """Connect to node ``target`` by hand and send it a frame that says it comes from ``victim``."""
+    import mmap
+
+    table = mesh_mod.mesh_file(chan)
+    with open(table, "r+b") as f:
+        mp = mmap.mmap(f.fileno(), mesh_mod.TABLE_SIZE)
+    seq = mesh_mod.SEQ.unpack_from(mp, 8)[0]  # a number the channel gave out: the receiver cannot tell
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    sock.connect(f"{table}.{target}")
+    nid = victim if how == "same_id" else 4242
+    sock.send(mesh_mod.HELLO.pack(mesh_mod.MAGIC, nid, 0, b"controller"))
+    frame = mesh_mod.FRAME.pack(time.time(), victim, 0, 6, 0x110, b"forged".ljust(64, b"\0"))
+    try:
+        sock.send(mesh_mod.SEQ.pack(seq) + frame)
+    except OSError:
+        pass
+    print("sent", flush=True)
+    sys.stdin.read()
+    return 0
+
+
+def _node_main(argv: list[str]) -> int:
+    role, chan = argv[0], argv[1]
+    if role == "stream":
+        bus = MeshBus(chan)
+        print("joined", flush=True)
+        i = 0
+        while True:
+            bus.send(msg(BASE_ID, SEQ.pack(i)))
+            i += 1
+    if role == "hold":
+        bus = MeshBus(chan)
+        import fcntl
+
+        fcntl.flock(bus._fd, fcntl.LOCK_EX)
+        print("holding", flush=True)
+        time.sleep(600)
+        return 0
+    if role == "forger":
+        return _forge(chan, int(argv[2]), int(argv[3]), argv[4])
+    if role == "sleeper":
+        bus = MeshBus(chan)
+        print("joined", flush=True)
+        time.sleep(600)
+        return 0
+    sleep_s = 0.0
+    if role == "sender":
+        index, n, n_senders, out = int(argv[2]), int(argv[3]), int(argv[4]), argv[5]
+        expect = n * (n_senders - 1)
+    else:
+        index, n, out = -1, 0, argv[3]
+        expect = int(argv[2])
+        sleep_s = float(argv[4]) if len(argv) > 4 else 0.0
+    bus = MeshBus(chan)
+    print("joined", flush=True)
+    assert sys.stdin.readline().strip() == "go"
+    order = bytearray()
+    for i in range(n):  # everything first: receiving only by the drain of a blocked send
+        bus.send(msg(BASE_ID + index, SEQ.pack(i)), timeout=60)
+    while len(order) < 8 * expect:
+        m = bus.recv(30)
+        if m is None:
+            print(f"timed out after {len(order) // 8} of {expect} frames", file=sys.stderr)
+            return 1
+        order += struct.pack("<II", m.arbitration_id - BASE_ID, SEQ.unpack(bytes(m.data[:4]))[0])
+        if sleep_s and len(order) % (8 * 64) == 0:
+            time.sleep(sleep_s)
+    extra = bus.recv(0.2)
+    bus.shutdown()
+    Path(out).write_bytes(bytes(order))
+    if extra is not None:
+        print(f"duplicate or extra frame {extra}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_node_main(sys.argv[1:]))
