@@ -13,6 +13,9 @@ broker's own share. ``bus.broker_cpu.*`` is each broker's CPU time per record.
 ``bus.shm_rtt`` (and ``_1cpu``) is the ``shm:`` bus (hil.canbus.shm): no broker, the
 sender writes into a shared ring and wakes the receiver's FIFO: one wake-up a hop, as the
 raw socket, so its ratio to ``bus.raw_unix_rtt`` is python-can's and the ring's cost.
+``bus.mesh_rtt`` (and ``_1cpu``) is the ``mesh:`` bus (hil.canbus.mesh): no broker either, the
+sender writes to the receiver's own socket under the channel's flock: one wake-up a hop, with
+the kernel's pid of each sender.
 
 Placement matters more than code here: on this kind of VM a wakeup across vCPUs
 costs tens of microseconds, and where the scheduler puts a path's three
@@ -41,7 +44,7 @@ ROOT = Path(__file__).resolve().parent.parent
 ROUNDS = 20
 BLOCK = {"raw": 500, "relay": 500, "socket": 500, "socket_python": 500, "remote": 150,
          "broker_c_raw": 500, "broker_python_raw": 500, "raw_1cpu": 500, "socket_1cpu": 500, "socket_python_1cpu": 500,
-         "shm": 500, "shm_1cpu": 500}  # round trips per path per round
+         "shm": 500, "shm_1cpu": 500, "mesh": 500, "mesh_1cpu": 500}  # round trips per path per round
 WARMUP = 200
 PAYLOAD = bytes(range(8))
 STOP_ID = 0x7FF
@@ -335,6 +338,7 @@ def measure(rounds: int = ROUNDS) -> tuple[dict[str, list[int]], str | None, dic
         }
         if find_compiler() is not None:
             pings["shm"] = stack.enter_context(bus_path(f"shm:{d}/bench-shm"))
+        pings["mesh"] = stack.enter_context(bus_path(f"mesh:{d}/bench-mesh"))
         if find_compiler() is not None:
             pings["broker_c_raw"] = stack.enter_context(broker_raw_path(d, "c"))
         pings["broker_python_raw"] = stack.enter_context(broker_raw_path(d, "python"))
@@ -345,6 +349,7 @@ def measure(rounds: int = ROUNDS) -> tuple[dict[str, list[int]], str | None, dic
         }
         if find_compiler() is not None:
             pinned["shm_1cpu"] = stack.enter_context(bus_path(f"shm:{d}/bench-shm-1"))
+        pinned["mesh_1cpu"] = stack.enter_context(bus_path(f"mesh:{d}/bench-mesh-1"))
         for name, ping in pinned.items():
             for pid in ping.pids:
                 os.sched_setaffinity(pid, {one_cpu})
@@ -406,6 +411,10 @@ def run() -> list[dict]:
            if s["shm"] else [])
         + (_figures("bus.shm_rtt_1cpu", "shm: bus, 8-byte frame, the two processes on one CPU", s["shm_1cpu"],
                     "bus.raw_unix_rtt_1cpu") if s["shm_1cpu"] else [])
+        + _figures("bus.mesh_rtt", "mesh: bus (ddmr_mesh: a Unix socket between each two nodes, no broker, the "
+                   "kernel's senders; pure Python), 8-byte frame, two processes", s["mesh"], "bus.raw_unix_rtt")
+        + _figures("bus.mesh_rtt_1cpu", "mesh: bus, 8-byte frame, the two processes on one CPU", s["mesh_1cpu"],
+                   "bus.raw_unix_rtt_1cpu")
         + _figures("bus.remote_rtt", "python-can-remote (websocket hub, virtual bus), 8-byte frame, two processes",
                    s["remote"], "bus.raw_unix_rtt")
     )

@@ -104,9 +104,12 @@ SOCKET_BUFFER = _wire.SOCKET_BUFFER
 LEAVE_TIMEOUT_S = 2.0
 _RCVTIMEO_MIN_S = 0.1  # waits shorter than this go through select (epoll rounds up to ms)
 _LOCK_SPIN_S = 0.0002  # a node waiting for the send lock drains, then looks again this soon
+_LOCK_YIELDS = 200  # tries with a sched_yield between them before that (~0.1-0.3 ms)
 _DONTWAIT = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
 _CAN_LOG = logging.getLogger("can.bus")
 _PEERCRED = struct.Struct("3i")
+_GEN = struct.Struct("<Q")  # the table's generation, at offset 16
+_LOCK_NOW = fcntl.LOCK_EX | fcntl.LOCK_NB
 _BUF = SEQ.size + FRAME_SIZE * MAX_FRAMES + 1  # +1: a longer record is seen as one
 
 
@@ -131,7 +134,7 @@ def _unlink_socket(path: str) -> None:
 
 
 class _Peer:
-    __slots__ = ("sock", "fd", "node_id", "pid", "name", "receiver", "info")
+    __slots__ = ("sock", "fd", "node_id", "pid", "name", "receiver", "info", "origin")
 
     def __init__(self, sock: socket.socket, pid: int) -> None:
         self.sock = sock
@@ -189,10 +192,9 @@ class MeshBus(can.BusABC):
         self._receivers: tuple[_Peer, ...] = ()
         self._heap: list[tuple[int, int, list]] = []  # (seq, tiebreak, frames or None for an own record)
         self._tie = 0
-        self._buf = bytearray(_BUF)
-        self._view = memoryview(self._buf)
         self._can_frames = _native_can_frames()
-        self.lock_waits = 0  # sends that found the lock taken and drained while waiting
+        self.lock_yields = 0  # sends that found the send lock taken (its holder about to let go, mostly)
+        self.lock_waits = 0  # of those, the ones that found it still taken after yielding: drained while waiting
         self.skipped = 0  # sequence numbers lost with a sender that died mid-write
         self._ep = select.epoll()
         self._wake_r = self._wake_w = -1  # fileno()'s "frames queued" flag, made on first use
@@ -332,6 +334,7 @@ class MeshBus(can.BusABC):
             pass
         peer.sock.setblocking(False)
         peer.info = NodeInfo(peer.node_id, peer.pid, peer.name)
+        peer.origin = ORIGIN.pack(peer.node_id)
         self.peers[peer.node_id] = peer.info
         self._conns[peer.fd] = peer
         if not self.send_only:
@@ -446,10 +449,20 @@ class MeshBus(can.BusABC):
         """The channel's send lock (an flock). While another node holds it, drain this node's
         connections: the holder may be waiting for room in them."""
         try:
-            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(self._fd, _LOCK_NOW)
             return
         except BlockingIOError:
             pass
+        # the usual holder is a sender between its last write and its unlock (that write woke
+        # this node): it lets go within microseconds, so yield to it before sleeping
+        self.lock_yields += 1
+        for _ in range(_LOCK_YIELDS):
+            os.sched_yield()
+            try:
+                fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return
+            except BlockingIOError:
+                pass
         if not joining:
             self.lock_waits += 1
         while True:
@@ -477,12 +490,15 @@ class MeshBus(can.BusABC):
             raise self._unusable()
         deadline = None if timeout is None else time.monotonic() + timeout
         with self._tx_lock:
-            self._lock_send(deadline)
+            try:
+                fcntl.flock(self._fd, _LOCK_NOW)
+            except BlockingIOError:
+                self._lock_send(deadline)
             try:
                 mp = self._map
-                if HEADER.unpack_from(mp)[2] != self._gen:  # a node joined: take its connection first
+                if _GEN.unpack_from(mp, 16)[0] != self._gen:  # a node joined: take its connection first
                     with self._io_lock:
-                        self._gen = HEADER.unpack_from(mp)[2]
+                        self._gen = _GEN.unpack_from(mp, 16)[0]
                         self._accept()
                         for p in [p for p in self._conns.values() if not p.node_id]:
                             self._hello(p)
@@ -492,8 +508,11 @@ class MeshBus(can.BusABC):
                 record += frames
                 now = time.time()
                 nid = self._node_id
-                for off in range(SEQ.size, SEQ.size + n * FRAME_SIZE, FRAME_SIZE):
-                    STAMP.pack_into(record, off, now, nid)
+                if n == 1:
+                    STAMP.pack_into(record, SEQ.size, now, nid)
+                else:
+                    for off in range(SEQ.size, SEQ.size + n * FRAME_SIZE, FRAME_SIZE):
+                        STAMP.pack_into(record, off, now, nid)
                 for peer in self._receivers:
                     try:
                         peer.sock.send(record, _DONTWAIT)
@@ -502,16 +521,17 @@ class MeshBus(can.BusABC):
                     except OSError:
                         with self._io_lock:
                             self._drop(peer)  # it died or left: dropped, the others go on
-                with self._io_lock:
-                    if self.receive_own_messages:
-                        own = bytes(record[SEQ.size:])
-                        heapq.heappush(self._heap, (seq, self._next_tie(), own))
-                        self._deliver()  # in its place: after what came before it
-                    elif not self.send_only:
-                        if seq == self._expected and not self._heap:
+                if not self.send_only:
+                    with self._io_lock:
+                        if self.receive_own_messages:
+                            self._tie += 1
+                            heapq.heappush(self._heap, (seq, self._tie, bytes(record[SEQ.size:])))
+                            self._deliver()  # in its place: after what came before it
+                        elif seq == self._expected and not self._heap:
                             self._expected = seq + 1
                         else:
-                            heapq.heappush(self._heap, (seq, self._next_tie(), None))
+                            self._tie += 1
+                            heapq.heappush(self._heap, (seq, self._tie, None))
             finally:
                 fcntl.flock(self._fd, fcntl.LOCK_UN)
 
@@ -546,30 +566,42 @@ class MeshBus(can.BusABC):
 
     # -- receiving ---------------------------------------------------------
     def _read_one(self, peer: _Peer) -> Optional[int]:
-        """One record of ``peer`` into the heap: its sequence number, or None if there was none (io lock held)."""
+        """One record of ``peer``: queued at once if it is next in the bus's order, else into the
+        heap; its sequence number, or None if there was none (io lock held)."""
         if not peer.node_id:
             self._hello(peer)
             return None
         try:
-            n = peer.sock.recv_into(self._buf, _BUF, _DONTWAIT)
+            rec = peer.sock.recv(_BUF, _DONTWAIT)
         except BlockingIOError:
             return None
         except OSError:
             self._drop(peer)
             return None
-        if n == 0:
-            self._drop(peer)  # it left, or died
-            return None
+        n = len(rec)
         if n <= SEQ.size or (n - SEQ.size) % FRAME_SIZE or n >= _BUF:
-            self._drop(peer)  # not our protocol: refused rather than corrupt the bus
+            if n:
+                self._drop(peer)  # not our protocol: refused rather than corrupt the bus
+            else:
+                self._drop(peer)  # it left, or died
             return None
-        buf = self._buf
-        nid = peer.node_id
-        for off in range(SEQ.size + 8, n, FRAME_SIZE):  # the origin is the connection's, not the sender's word
-            ORIGIN.pack_into(buf, off, nid)
-        seq = SEQ.unpack_from(buf)[0]
+        origin = peer.origin
+        if n == SEQ.size + FRAME_SIZE:
+            if rec[16:18] != origin:  # the origin is the connection's, not the sender's word
+                rec = rec[:16] + origin + rec[18:]
+        elif any(rec[off:off + 2] != origin for off in range(SEQ.size + 8, n, FRAME_SIZE)):
+            fixed = bytearray(rec)
+            for off in range(SEQ.size + 8, n, FRAME_SIZE):
+                fixed[off:off + 2] = origin
+            rec = bytes(fixed)
+        seq = SEQ.unpack_from(rec)[0]
+        frames = memoryview(rec)[SEQ.size:]
+        if seq == self._expected and not self._heap:  # the usual case: next in order
+            self._expected = seq + 1
+            self._rx_queue.extend(self._frames(frames))
+            return seq
         self._tie += 1
-        heapq.heappush(self._heap, (seq, self._tie, bytes(self._view[SEQ.size:n])))
+        heapq.heappush(self._heap, (seq, self._tie, frames))
         return seq
 
     def _drain(self) -> None:
