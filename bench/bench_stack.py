@@ -418,23 +418,30 @@ def _top(parts: dict[str, float], n: int = 3, total: float | None = None) -> str
     return ", ".join(f"{k} {v:.0f} us ({100 * v / total:.0f}%)" for k, v in items)
 
 
+_BUS_VARIANTS = {
+    "shm": "the shm: bus (no broker: the sender writes the frame into shared memory and wakes the receiver itself)",
+    "mesh": "the mesh: bus (no broker: a Unix socket between each two nodes, the sender writes to each receiver "
+            "under the channel's flock; the kernel's senders)",
+}
+
+
 def _shm_figures(runs: dict[str, dict]) -> list[dict]:
-    """The full stack on the shm: bus against the same on the default socket: bus, both pinned."""
+    """The full stack on each broker-less bus (shm:, mesh:) against the same on the default socket: bus, all pinned."""
     figs = []
     for rate, (period, duration) in RATES.items():
-        sock, shm = runs.get(_key(rate, "socket", True)), runs.get(_key(rate, "shm", True))
-        if not (sock and shm and sock["ok"] and shm["ok"]):
-            continue
-        what = (f"full stack with recording at {round(1 / period)} Hz, {duration:g} s, on the shm: bus (no broker: "
-                "the sender writes the frame into shared memory and wakes the receiver itself); baseline: the "
-                "same on the default socket: bus")
-        figs.append({"name": f"{_key(rate, 'shm', True)}.rtf", "value": shm["rtf"], "unit": "x",
-                     "what": "real-time factor: " + what, "baseline": f"{_key(rate, 'socket', True)}.rtf"})
-        if sock["loop_cpu"] and shm["loop_cpu"]:
-            figs.append({"name": f"{_key(rate, 'shm', True)}.loop_us",
-                         "value": _per_step_us(shm["loop_cpu"]["wall"], shm["steps"]), "unit": "us/step",
-                         "what": f"wall per step of the loop (start-up excluded): {what}",
-                         "baseline": f"stack.{rate}.socket.rec.loop_us"})
+        for variant, how in _BUS_VARIANTS.items():
+            sock, other = runs.get(_key(rate, "socket", True)), runs.get(_key(rate, variant, True))
+            if not (sock and other and sock["ok"] and other["ok"]):
+                continue
+            what = (f"full stack with recording at {round(1 / period)} Hz, {duration:g} s, on {how}; baseline: the "
+                    "same on the default socket: bus")
+            figs.append({"name": f"{_key(rate, variant, True)}.rtf", "value": other["rtf"], "unit": "x",
+                         "what": "real-time factor: " + what, "baseline": f"{_key(rate, 'socket', True)}.rtf"})
+            if sock["loop_cpu"] and other["loop_cpu"]:
+                figs.append({"name": f"{_key(rate, variant, True)}.loop_us",
+                             "value": _per_step_us(other["loop_cpu"]["wall"], other["steps"]), "unit": "us/step",
+                             "what": f"wall per step of the loop (start-up excluded): {what}",
+                             "baseline": f"stack.{rate}.socket.rec.loop_us"})
     return figs
 
 
@@ -686,6 +693,9 @@ def run() -> list[dict]:
                 # and on the broker-less shm: bus (hil.canbus.shm): what the broker's hops cost a step
                 attempt(_key(rate, "shm", True), runs, rate=rate, transport="socket",
                         bus=f"shm:bench-stack-{os.getpid()}-{rate}", record=True)
+                # and on the mesh: bus (hil.canbus.mesh): no broker, and the kernel's senders
+                attempt(_key(rate, "mesh", True), runs, rate=rate, transport="socket",
+                        bus=f"mesh:bench-stack-{os.getpid()}-{rate}", record=True)
                 for label, transport in (("in_process", "in_process"), ("full", "socket")):
                     attempt(f"{rate}/{label}", probed[rate], rate=rate, transport=transport, bus="socket:",
                             record=True, probe=True, duration=PROBE_DURATION[rate])
