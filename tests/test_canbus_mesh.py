@@ -280,9 +280,9 @@ def test_a_send_only_node_is_heard_and_never_holds_the_bus(chan_dir):
     with MeshBus(path, send_only=True) as tx, MeshBus(path) as rx, MeshBus(path) as other:
         for i in range(2 * RING):  # tx never reads: it must not count as a reader
             other.send(msg(0x1, SEQ.pack(i)), timeout=5)
-            if i % 1000 == 999:
-                assert len(drain([rx], quiet=0.05)[0]) == 1000
-        assert len(drain([rx], quiet=0.05)[0]) == 2 * RING % 1000
+            if i % 500 == 499:  # a timed send waits for a quarter of a socket buffer's room (~600 frames)
+                assert len(drain([rx], quiet=0.05)[0]) == 500
+        assert len(drain([rx], quiet=0.05)[0]) == 2 * RING % 500
         tx.send(msg(0x2, b"tx"))
         assert bytes(rx.recv(5).data) == b"tx"
         with pytest.raises(can.CanOperationError, match="send_only"):
@@ -336,20 +336,21 @@ def test_a_killed_reader_is_dropped_and_does_not_wedge_the_sender(chan_dir):
         assert sleeper.stdout.readline().strip() == b"joined"
         with MeshBus(path) as a, MeshBus(path) as b:
             i = 0
-            with pytest.raises(can.CanTimeoutError):  # alive, it holds the sender: lossless
+            got = []
+            with pytest.raises(can.CanTimeoutError, match="nothing was sent"):  # alive, it holds the sender
                 while True:
                     a.send(msg(0x1, SEQ.pack(i)), timeout=0.3)
                     i += 1
                     if i % 100 == 0:
-                        drain([b], quiet=0.001)
+                        got += drain([b], quiet=0.001)[0]
             sleeper.kill()
             sleeper.wait()
             for j in range(i, i + 3 * RING):  # dead, it is dropped
                 a.send(msg(0x1, SEQ.pack(j)), timeout=10)
                 if j % 100 == 0:
-                    drain([b], quiet=0.001)
-            got = drain([b], quiet=0.2)[0]
-            assert got[-1] == i + 3 * RING - 1
+                    got += drain([b], quiet=0.001)[0]
+            got += drain([b], quiet=0.2)[0]
+            assert got == list(range(i + 3 * RING))  # b lost nothing, and the timed-out frame never went out
             assert {p.node_id for p in a._conns.values()} == {b.node_id}
     finally:
         if sleeper.poll() is None:
@@ -392,7 +393,7 @@ def test_a_stopped_reader_holds_the_senders_and_loses_nothing_when_it_resumes(ch
             for t in threads:
                 t.join(60)
             assert not errors and progress == {BASE_ID + 1: n, BASE_ID + 2: n}
-            assert a.lock_waits + b.lock_waits > 0  # they met at the lock, and drained while waiting
+            assert a.send_waits + b.send_waits > 0  # they waited for room, draining their own input meanwhile
         assert reader.wait(timeout=60) == 0
     finally:
         if reader.poll() is None:

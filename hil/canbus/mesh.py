@@ -95,7 +95,11 @@ MAGIC = b"DDMRMSH1"
 HEADER = struct.Struct("<8sQQH6x")
 SLOT = struct.Struct("<HHI32s")  # node id (0: free), flags, pid (the node's word; the kernel's is used), name
 SLOTS = 256
-TABLE_SIZE = HEADER.size + SLOTS * SLOT.size
+# who took each recent sequence number: (seq << 16) | node id, at OWNERS_AT + 8 * (seq % OWNERS)
+OWNERS = 16384
+OWNERS_AT = HEADER.size + SLOTS * SLOT.size
+OWNER = struct.Struct("<Q")
+TABLE_SIZE = OWNERS_AT + OWNERS * OWNER.size
 # a connection's first record, from the node that connected: magic, node id, flags, name
 HELLO = struct.Struct("<8sHH32s")
 F_SEND_ONLY = _wire.HELLO_SEND_ONLY
@@ -189,6 +193,8 @@ class MeshBus(can.BusABC):
         self._closed = False
         self.peers: dict[int, NodeInfo] = {}
         self._conns: dict[int, _Peer] = {}  # by fd
+        self._by_id: dict[int, _Peer] = {}  # the connections whose hello came, by node id
+        self.send_waits = 0  # writes that found a receiver's socket full (back-pressure)
         self._receivers: tuple[_Peer, ...] = ()
         self._heap: list[tuple[int, int, list]] = []  # (seq, tiebreak, frames or None for an own record)
         self._tie = 0
@@ -218,7 +224,7 @@ class MeshBus(can.BusABC):
         except FileNotFoundError:
             tmp_fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", dir=path.parent)
             try:
-                os.write(tmp_fd, HEADER.pack(MAGIC, 0, 0, 1) + bytes(SLOTS * SLOT.size))
+                os.write(tmp_fd, HEADER.pack(MAGIC, 0, 0, 1) + bytes(TABLE_SIZE - HEADER.size))
                 os.rename(tmp, path)  # complete before anyone sees it
             except BaseException:
                 os.close(tmp_fd)
@@ -337,6 +343,7 @@ class MeshBus(can.BusABC):
         peer.origin = ORIGIN.pack(peer.node_id)
         self.peers[peer.node_id] = peer.info
         self._conns[peer.fd] = peer
+        self._by_id[peer.node_id] = peer
         if not self.send_only:
             self._ep.register(peer.fd, select.EPOLLIN)
         self._rebuild()
@@ -347,6 +354,8 @@ class MeshBus(can.BusABC):
     def _drop(self, peer: _Peer) -> None:
         if self._conns.pop(peer.fd, None) is None:
             return
+        if self._by_id.get(peer.node_id) is peer:
+            del self._by_id[peer.node_id]
         try:
             self._ep.unregister(peer.fd)
         except (OSError, ValueError):
@@ -446,15 +455,14 @@ class MeshBus(can.BusABC):
         self._send_frames(b"".join(self._encode(m) for m in msgs), len(msgs), timeout)
 
     def _lock_send(self, deadline: Optional[float], joining: bool = False) -> None:
-        """The channel's send lock (an flock). While another node holds it, drain this node's
-        connections: the holder may be waiting for room in them."""
+        """The channel's send lock (an flock), held by a sender only while it takes a sequence
+        number; a joiner holds it while it connects. Waiting long, drain this node's connections."""
         try:
             fcntl.flock(self._fd, _LOCK_NOW)
             return
         except BlockingIOError:
             pass
-        # the usual holder is a sender between its last write and its unlock (that write woke
-        # this node): it lets go within microseconds, so yield to it before sleeping
+        # the holder only takes a number and lets go: yield to it (it may share this CPU) before sleeping
         self.lock_yields += 1
         for _ in range(_LOCK_YIELDS):
             os.sched_yield()
@@ -490,6 +498,11 @@ class MeshBus(can.BusABC):
             raise self._unusable()
         deadline = None if timeout is None else time.monotonic() + timeout
         with self._tx_lock:
+            if deadline is not None:
+                self._wait_room(deadline)  # a send that may time out does so before it takes a number
+            # Under the lock only what orders the bus: the sequence number, its owner, the bus time.
+            # The writes come after the unlock, so a receiver they wake never finds the lock taken;
+            # a receiver that gets a later number first waits for this one while its owner lives.
             try:
                 fcntl.flock(self._fd, _LOCK_NOW)
             except BlockingIOError:
@@ -504,29 +517,21 @@ class MeshBus(can.BusABC):
                             self._hello(p)
                 seq = SEQ.unpack_from(mp, 8)[0] + 1
                 SEQ.pack_into(mp, 8, seq)
+                nid = self._node_id
+                OWNER.pack_into(mp, OWNERS_AT + 8 * (seq % OWNERS), seq << 16 | nid)
+                now = time.time()
                 record = bytearray(SEQ.pack(seq))
                 record += frames
-                now = time.time()
-                nid = self._node_id
                 if n == 1:
                     STAMP.pack_into(record, SEQ.size, now, nid)
                 else:
                     for off in range(SEQ.size, SEQ.size + n * FRAME_SIZE, FRAME_SIZE):
                         STAMP.pack_into(record, off, now, nid)
-                for peer in self._receivers:
-                    try:
-                        peer.sock.send(record, _DONTWAIT)
-                    except BlockingIOError:
-                        self._send_blocked(peer, record, deadline)
-                    except OSError:
-                        with self._io_lock:
-                            self._drop(peer)  # it died or left: dropped, the others go on
                 if not self.send_only:
                     with self._io_lock:
                         if self.receive_own_messages:
                             self._tie += 1
                             heapq.heappush(self._heap, (seq, self._tie, bytes(record[SEQ.size:])))
-                            self._deliver()  # in its place: after what came before it
                         elif seq == self._expected and not self._heap:
                             self._expected = seq + 1
                         else:
@@ -534,20 +539,57 @@ class MeshBus(can.BusABC):
                             heapq.heappush(self._heap, (seq, self._tie, None))
             finally:
                 fcntl.flock(self._fd, fcntl.LOCK_UN)
+            for peer in self._receivers:
+                try:
+                    peer.sock.send(record, _DONTWAIT)
+                except BlockingIOError:
+                    self._send_blocked(peer, record, deadline)
+                except OSError:
+                    with self._io_lock:
+                        self._drop(peer)  # it died or left: dropped, the others go on
+            if self.receive_own_messages:
+                with self._io_lock:
+                    self._deliver()  # in its place: after what came before it
 
-    def _next_tie(self) -> int:
-        self._tie += 1
-        return self._tie
+    def _wait_room(self, deadline: float) -> None:
+        """Until every receiver's socket has room (a record is far smaller than the room the kernel
+        reports writable), draining this node's connections meanwhile; CanTimeoutError at the
+        deadline, nothing sent. Once numbered, a frame must reach every receiver: a receiver waits
+        for a missing number while its owner lives."""
+        poller = select.poll()
+        fds = set()
+        for peer in self._receivers:
+            poller.register(peer.fd, select.POLLOUT)
+            fds.add(peer.fd)
+        wait_ms = 0
+        while True:
+            ready = {fd for fd, ev in poller.poll(wait_ms) if ev & (select.POLLOUT | select.POLLERR | select.POLLHUP)}
+            if ready >= fds:
+                return
+            self.send_waits += 1
+            if not self.send_only:
+                with self._io_lock:
+                    self._drain()
+                    self._deliver()
+            if time.monotonic() >= deadline:
+                full = [str(p.info) for p in self._receivers if p.fd not in ready]
+                raise can.CanTimeoutError(
+                    f"send on CAN channel {self.path} timed out: the bus is back-pressured by a node that does "
+                    f"not read ({', '.join(full)}); nothing was sent")
+            wait_ms = 1
 
     def _send_blocked(self, peer: _Peer, record: bytearray, deadline: Optional[float]) -> None:
-        """The receiver's socket is full: wait for room, holding the lock (back-pressure)."""
+        """The receiver's socket is full: wait for room (back-pressure), draining this node's own
+        connections meanwhile: the receiver may itself be waiting for room in them."""
+        self.send_waits += 1
         poller = select.poll()
         poller.register(peer.fd, select.POLLOUT)
         while True:
-            wait_ms = 50
-            if deadline is not None:
-                wait_ms = max(0, min(wait_ms, int((deadline - time.monotonic()) * 1000)))
-            poller.poll(wait_ms)
+            if not self.send_only:
+                with self._io_lock:
+                    self._drain()
+                    self._deliver()
+            poller.poll(1)
             try:
                 peer.sock.send(record, _DONTWAIT)
                 return
@@ -558,8 +600,8 @@ class MeshBus(can.BusABC):
                     self._drop(peer)
                 return
             if deadline is not None and time.monotonic() >= deadline:
-                # it has the first receivers' copies but not this one's: the frame would be half sent;
-                # wait on instead of tearing the order (the timeout is the caller's: it gets it once sent)
+                # the frame has its number: the receivers that got it deliver it, the others skip it
+                # once this node is gone (or get it from a later send of the same record: none here)
                 raise can.CanTimeoutError(
                     f"send on CAN channel {self.path} timed out: the bus is back-pressured by "
                     f"{peer.info} that does not read (the frame reached only some nodes)")
@@ -612,19 +654,31 @@ class MeshBus(can.BusABC):
                 pass
 
     def _deliver(self) -> None:
-        """Move the frames that are next in the bus's order from the heap to the queue (io lock held)."""
+        """Move the frames that are next in the bus's order from the heap to the queue (io lock held).
+
+        A gap (the next number missing, a later one here) waits while the number's owner (the
+        table's ring) is connected: its frame is on the way. An owner that is gone took its frame
+        with it: the number is skipped. A number whose owner the ring no longer holds (wrapped)
+        is looked for once on every connection, and skipped if it is not there."""
         heap = self._heap
+        drained = False
         while heap:
             seq = heap[0][0]
-            if seq > self._expected:
-                top = heap[-1][0] if len(heap) == 1 else max(h[0] for h in heap)
-                self._drain()  # every frame below `top` is on its way no longer: it is here now
-                while heap and heap[0][0] <= top:
-                    self._pop()
-                if heap and heap[0][0] > self._expected:
-                    break
+            if seq <= self._expected:
+                self._pop()
                 continue
-            self._pop()
+            missing = self._expected
+            word = OWNER.unpack_from(self._map, OWNERS_AT + 8 * (missing % OWNERS))[0]
+            owner = word & 0xFFFF if word >> 16 == missing else None
+            if not drained:
+                self._drain()  # it may be here already, or its owner's connection just closed
+                drained = True
+                continue
+            if owner is not None and owner != self._node_id and (
+                    owner in self._by_id or any(not p.node_id for p in self._conns.values())):
+                break  # on its way: wait for it
+            self.skipped += 1
+            self._expected = missing + 1
         if self._wake_r >= 0 and self._rx_queue:
             self._flag_queue()
 
@@ -776,6 +830,7 @@ class MeshBus(can.BusABC):
         for peer in list(self._conns.values()):
             peer.sock.close()
         self._conns.clear()
+        self._by_id.clear()
         self._receivers = ()
         listener = getattr(self, "_listener", None)
         if listener is not None:
