@@ -25,28 +25,38 @@ bus (:func:`hil.canbus.unix_socket.default_socket_dir`).
   changed) or read (the listening socket is readable); its hello gives the node
   id and name, SO_PEERCRED its pid.
 - One total order: the send lock is an flock on ``NAME.mesh`` (released by the
-  kernel if its holder dies). Under it a sender takes the next sequence number
-  and the bus time (``time.time()``) and writes the frames, stamped, to every
-  receiver. A receiver delivers in sequence order: a frame with sequence t was
-  numbered only after every lower one had been written to all its receivers, so
-  when one arrives out of turn, one pass over all its connections brings every
-  lower one still missing (one that does not come was lost with a sender that
-  died mid-write, and is skipped). Each frame's origin is overwritten by the
-  receiver with the node id of its connection: the peer table (``peers``,
-  ``Frame.sender``) comes from the connections alone.
-- Back-pressure, no loss: a write to a full socket waits (holding the lock),
-  so a slow receiver slows every sender; a node waiting for the lock drains its
-  own connections into memory meanwhile (``lock_waits`` counts those waits), so
-  the holder blocked on writing to it cannot deadlock against it.
+  kernel if its holder dies), held only while a sender takes the next sequence
+  number, enters itself as that number's owner (a ring of 16384 in the table)
+  and reads the bus time (``time.time()``). It writes the stamped frames to
+  every receiver after the unlock, so the receiver a write wakes never finds
+  the lock taken (held across the writes, it was taken on nearly every hop on
+  one CPU). A receiver delivers in sequence order: when a later number comes
+  first, it waits for the missing one while that number's owner is connected
+  (the frame is on its way; it keeps reading every connection meanwhile), and
+  skips it once the owner is gone (it died between number and write). Each
+  frame's origin is overwritten by the receiver with the node id of its
+  connection: the peer table (``peers``, ``Frame.sender``) comes from the
+  connections alone.
+- Back-pressure, no loss: a write to a full socket waits, draining this node's
+  own connections into memory meanwhile (``send_waits`` counts those waits), so
+  two nodes that write to each other without reading cannot deadlock. A send
+  with a timeout first waits until every receiver has room (the kernel reports
+  a socket writable while a quarter of its buffer is free) and times out before
+  it takes a number: a numbered frame always reaches every live receiver.
 - A node that dies: its connections close, every node drops it; its entry is
   removed by the next node that joins or leaves. The last node to leave removes
   the channel's files. ``fileno()`` is an epoll descriptor of the node's sockets,
   readable while frames may be unread.
+
+What the kernel does not vouch for: a same-user process can edit the table or connect by
+hand. It is then a node of its own, named by its own pid (``Frame.sender.pid``; a hello
+with the node id of a connected node is refused), so it cannot pass as the controller, but
+a sequence number it makes up can disturb the order it is delivered in. A missing number
+whose owner the ring no longer holds (16384 numbers later) is skipped.
 """
 from __future__ import annotations
 
 import collections
-import errno
 import fcntl
 import heapq
 import logging
