@@ -415,9 +415,12 @@ def test_a_killed_sender_leaves_the_channel_working(chan_dir):
             streamer.kill()
             streamer.wait()
         rest_a, got_b = drain([a, b])
-        # what it published before dying reaches both, complete and in order
-        assert rest_a == list(range(500, 500 + len(rest_a)))
-        assert got_b == list(range(500 + len(rest_a)))
+        # what it published before dying reaches both in order, with nothing missing in between;
+        # a frame it was writing when killed may have reached one of them only (its writes are
+        # one per receiver: no broker reads it whole first, as on socket:)
+        got_a = list(range(500)) + rest_a
+        assert got_a == list(range(len(got_a))) and got_b == list(range(len(got_b)))
+        assert abs(len(got_a) - len(got_b)) <= 1
         with MeshBus(path) as c:  # a node joins the slot table the dead one left
             b.send(msg(0x42, b"after"))
             assert bytes(a.recv(5).data) == b"after" and bytes(c.recv(5).data) == b"after"

@@ -48,6 +48,10 @@ bus (:func:`hil.canbus.unix_socket.default_socket_dir`).
   the channel's files. ``fileno()`` is an epoll descriptor of the node's sockets,
   readable while frames may be unread.
 
+A node killed between its writes leaves its last frame with some receivers only (socket:'s
+broker reads a record whole before it forwards it); every receiver still sees the frames of
+the live nodes complete and in one order.
+
 What the kernel does not vouch for: a same-user process can edit the table or connect by
 hand. It is then a node of its own, named by its own pid (``Frame.sender.pid``; a hello
 with the node id of a connected node is refused), so it cannot pass as the controller, but
