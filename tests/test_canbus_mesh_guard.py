@@ -39,7 +39,8 @@ def test_forged_commands_stop_a_lockstep_run_on_the_mesh_bus(tmp_path):
 def test_a_second_plant_on_a_mesh_channel_is_refused_at_start(tmp_path):
     bus = f"mesh:twice-{uuid.uuid4().hex[:8]}"
     scen = tmp_path / "s.toml"
-    scen.write_text((REPO / "scenarios" / "circle.toml").read_text().replace("duration = 120.0", "duration = 30.0"))
+    # in real time, so the first is still on the channel when the second starts (lockstep ends in seconds)
+    scen.write_text((REPO / "scenarios" / "circle.toml").read_text().replace('mode = "lockstep"', 'mode = "realtime"'))
     cmd = [sys.executable, "-m", "hil.cli", "run", str(scen), "--bus", bus, "--gcs", "none", "--no-report"]
     first = subprocess.Popen([*cmd, "--out", str(tmp_path / "a")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                              text=True)
