@@ -125,6 +125,7 @@ _LOCK_SPIN_S = 0.0002  # a node waiting for the send lock drains, then looks aga
 _LOCK_YIELDS = 200  # tries with a sched_yield between them before that (~0.1-0.3 ms)
 _DONTWAIT = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
 _CAN_LOG = logging.getLogger("can.bus")
+_MAX_EVENTS = 64  # epoll events taken a wait (Python allocates room for 1023 by default)
 _PEERCRED = struct.Struct("3i")
 _GEN = struct.Struct("<Q")  # the table's generation, at offset 16
 _LOCK_NOW = fcntl.LOCK_EX | fcntl.LOCK_NB
@@ -751,12 +752,12 @@ class MeshBus(can.BusABC):
                     if self._rx_queue:
                         return self._pop_queue(), False
                 if wait is not None and wait <= 0:
-                    events = ep.poll(0)
+                    events = ep.poll(0, _MAX_EVENTS)
                 elif wait is not None and wait < _RCVTIMEO_MIN_S:
                     # a short wait by select, whose timer is exact (epoll's rounds up to a millisecond)
-                    events = ep.poll(0) if select.select((ep,), (), (), wait)[0] else []
+                    events = ep.poll(0, _MAX_EVENTS) if select.select((ep,), (), (), wait)[0] else []
                 else:
-                    events = ep.poll(-1 if wait is None else wait)
+                    events = ep.poll(-1 if wait is None else wait, _MAX_EVENTS)
                 if events:
                     with self._io_lock:
                         lfd = self._listener.fileno() if self._listener is not None else -1
