@@ -104,6 +104,7 @@ MAX_FRAMES = _wire.MAX_FRAMES_PER_RECORD
 SEQ = struct.Struct("<Q")  # a record: its sequence number, then 1..64 frames (the socket bus's layout)
 STAMP = _wire.STAMP  # timestamp, origin: the first two fields of a frame
 ORIGIN = struct.Struct("<H")
+_SEQ_STAMP = struct.Struct("<QdH")  # a one-frame record's head: sequence number, then the frame's stamp
 MAGIC = b"DDMRMSH1"
 # the member table: magic, sequence counter, generation (bumped by each join), next node id
 HEADER = struct.Struct("<8sQQH6x")
@@ -535,11 +536,11 @@ class MeshBus(can.BusABC):
                 nid = self._node_id
                 OWNER.pack_into(mp, OWNERS_AT + 8 * (seq % OWNERS), seq << 16 | nid)
                 now = time.time()
-                record = bytearray(SEQ.pack(seq))
-                record += frames
                 if n == 1:
-                    STAMP.pack_into(record, SEQ.size, now, nid)
+                    record = _SEQ_STAMP.pack(seq, now, nid) + frames[STAMP.size:]
                 else:
+                    record = bytearray(SEQ.pack(seq))
+                    record += frames
                     for off in range(SEQ.size, SEQ.size + n * FRAME_SIZE, FRAME_SIZE):
                         STAMP.pack_into(record, off, now, nid)
                 if not self.send_only:
@@ -730,6 +731,8 @@ class MeshBus(can.BusABC):
 
     def _recv_internal(self, timeout: Optional[float]) -> tuple[Optional[Message], bool]:
         if self._rx_queue:
+            if self._wake_r < 0:
+                return self._rx_queue.popleft(), False
             return self._pop_queue(), False
         if self._lost:
             raise self._unusable()
@@ -760,16 +763,21 @@ class MeshBus(can.BusABC):
                     events = ep.poll(-1 if wait is None else wait, _MAX_EVENTS)
                 if events:
                     with self._io_lock:
-                        lfd = self._listener.fileno() if self._listener is not None else -1
+                        conns = self._conns
                         for fd, _ev in events:
-                            if fd == lfd:
-                                self._accept()
-                                continue
-                            peer = self._conns.get(fd)
+                            peer = conns.get(fd)
                             if peer is not None:
                                 self._read_one(peer)
-                        self._deliver()
-                if self._rx_queue:
+                            elif self._listener is not None and fd == self._listener.fileno():
+                                self._accept()
+                        if self._heap:
+                            self._deliver()
+                        elif self._wake_r >= 0 and self._rx_queue:
+                            self._flag_queue()
+                queue = self._rx_queue
+                if queue:
+                    if self._wake_r < 0:
+                        return queue.popleft(), False
                     return self._pop_queue(), False
                 if deadline is not None:
                     wait = deadline - time.monotonic()
