@@ -128,8 +128,11 @@ def test_a_second_different_command_for_one_step_is_a_fault_on_any_bus():
 def test_a_second_plant_on_a_channel_is_refused_at_start(tmp_path):
     bus = f"socket:twice-{uuid.uuid4().hex[:8]}"
     scen = tmp_path / "s.toml"
-    data = (REPO / "scenarios" / "circle.toml").read_text().replace("duration = 120.0", "duration = 30.0")
-    scen.write_text(data)
+    # the first plant runs in real time, so it is surely still on the channel when the second starts
+    # (a lockstep run of the 60 s circle ends in about two seconds)
+    data = (REPO / "scenarios" / "circle.toml").read_text()
+    assert 'mode = "lockstep"' in data
+    scen.write_text(data.replace('mode = "lockstep"', 'mode = "realtime"'))
     cmd = [sys.executable, "-m", "hil.cli", "run", str(scen), "--bus", bus, "--gcs", "none", "--no-report"]
     first = subprocess.Popen([*cmd, "--out", str(tmp_path / "a")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                              text=True)
