@@ -45,6 +45,11 @@ def test_the_wheel_carries_what_the_command_line_needs(installed):
                     "hil/ddmr.dbc", "hil/canbus/broker.c",
                     "plant_fmu/c/model.c", "plant_fmu/c/include/fmi3Functions.h"):
         assert shipped in names, shipped
+    # every compiled hot path's source, so an install builds them (else it runs the Python twins)
+    sources = subprocess.run(["git", "ls-files", "*.c", "*.h"], cwd=REPO, capture_output=True, text=True,
+                             check=True).stdout.split()
+    assert "hil/node_native.c" in sources and "logs/row_native.c" in sources
+    assert sorted(set(sources) - names) == []
 
 
 def test_installed_commands_run_from_another_folder(installed, tmp_path):
