@@ -1082,8 +1082,10 @@ def _run_scenario(scenario: Scenario, *, out_dir: str | Path | None, in_process:
                                           "transport": transport_name, "fmu_sha256": sim.plant.fmu_sha256,
                                           "dbc_sha256": dbc_sha256(), "schema_version": str(SCHEMA_VERSION),
                                           # which ran: the frame codec (native, generated, cantools), the plant
-                                          # step, the recorder's rows (native: logs._row_native; python: its twin)
+                                          # step, the sim side's step (native: wire_native's sim_outgoing and
+                                          # sim_rows), the recorder's rows (native: logs._row_native; python: its twin)
                                           "wire_codec": codec.path, "plant_step": sim.plant.step_path,
+                                          "sim_step": sim.step_path,
                                           "record_rows": "native" if recorder.native else "python",
                                           "control_period": repr(scenario.control_period),
                                           "cpu_affinity": pinned.describe()})

@@ -150,6 +150,8 @@ class SimSide:
         # dataclasses'), and advance's three rows in another (sim_rows), where sim_frames is compiled
         self._sim_outgoing = _native_fn("sim_outgoing") if self._sim_frames is not None and _PLAIN else None
         self._sim_rows = _native_fn("sim_rows") if self._sim_frames is not None else None
+        #: which step ran, for the run metadata: "native" (the C calls above), else "python"
+        self.step_path = "native" if self._sim_rows is not None else "python"
         self._out = self.plant.outputs()
         self._out_fresh = True  # _out is the plant's outputs now (as step() returned them)
         self._xi = 0.0

@@ -541,6 +541,7 @@ def test_a_lockstep_run_is_bit_identical_native_and_python(native, tmp_path, mon
     a, b = runs["on"], runs["off"]
     assert a.metadata["run"]["wire_codec"] == "native" and b.metadata["run"]["wire_codec"] == "generated"
     assert a.metadata["run"]["plant_step"] == "native" and b.metadata["run"]["plant_step"] == "ctypes"
+    assert a.metadata["run"]["sim_step"] == "native" and b.metadata["run"]["sim_step"] == "python"
     for topic in ("/plant/state", "/controller/state", "/drive/status", "/can/TorqueCommand",
                   "/can/WheelFeedback", "/pose"):
         if topic in a.counts():
