@@ -32,6 +32,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m logs.read_native
 	# the broker-less shm: bus in C (cached; without a compiler it refuses to open, naming socket: instead)
 	$(PY) -m hil.canbus.shm
+	# the mesh: bus's per-frame send and receive in C (cached; its Python twin runs without it)
+	$(PY) -m hil.canbus.mesh
 	touch $(STAMP)
 
 # the project's bytecode, compiled ahead (only what changed): where PYTHONDONTWRITEBYTECODE is set, as on CI,

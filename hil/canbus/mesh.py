@@ -8,7 +8,15 @@ Why. ``socket:`` sends every frame through a broker process (two wake-ups a hop)
 node is connected to every other by a SOCK_SEQPACKET Unix socket: a sender writes
 each frame straight to its receivers (one wake-up a hop), and a receiver knows
 who sent a frame by the connection it came on, whose pid the kernel gives
-(SO_PEERCRED): ``Frame.sender.pid`` cannot be forged. Pure Python, stdlib only.
+(SO_PEERCRED): ``Frame.sender.pid`` cannot be forged.
+
+The per-frame send and receive run in C (``mesh_native.c``, built by :mod:`ddmr_build`
+into the per-user cache on first use, and by ``make setup``; ``python -m hil.canbus.mesh``
+builds it and says which path runs) where ``DDMR_HIL_NATIVE`` allows (``auto``: if it
+builds; ``on``: an error if it cannot; ``off``: this module's Python twin). The C covers
+the usual case only: the send lock free, no joiner, room in every receiver's socket, the
+next record in order; anything else (joins, leaves, gaps, back-pressure) is the Python
+path below, the same on both. Both give the same frames and table (tests/test_canbus_mesh.py).
 
 Design. A channel ``NAME`` is the file ``NAME.mesh`` (the member table and the
 channel's sequence counter, mapped by every node) and one listening socket per
@@ -61,6 +69,7 @@ whose owner the ring no longer holds (16384 numbers later) is skipped.
 from __future__ import annotations
 
 import collections
+import errno
 import fcntl
 import heapq
 import logging
@@ -79,6 +88,7 @@ from typing import Any, Optional
 import can
 from can import CanProtocol, Message
 
+import ddmr_build
 from hil.canbus import broker as _wire
 from hil.canbus.unix_socket import (
     BusClosedError,
@@ -95,7 +105,10 @@ from hil.canbus.unix_socket import (
     default_socket_dir,
 )
 
-__all__ = ["MeshBus", "mesh_file"]
+__all__ = ["MeshBus", "mesh_file", "native"]
+
+SOURCE = Path(__file__).resolve().with_name("mesh_native.c")
+MODULE = "hil.canbus._mesh_native"
 
 SUFFIX = ".mesh"
 FRAME = _wire.FRAME
@@ -137,6 +150,23 @@ def mesh_file(channel: Any) -> Path:
     """The member table of a channel: ``<channel path>.mesh`` (a bare name in the default directory)."""
     path = channel_path(channel)
     return path.with_name(path.name + SUFFIX)
+
+
+def native(*, build: bool = True) -> Any:
+    """The compiled frame path (hil.canbus._mesh_native) as DDMR_HIL_NATIVE selects it, built on
+    first use; None for the Python twin (``off``, or ``auto`` without a compiler). Raises
+    ddmr_build.BuildError under ``on`` when it cannot be built."""
+    mode = ddmr_build.native_mode()
+    try:
+        mod = ddmr_build.native_module(MODULE, [SOURCE], build=build)
+    except ddmr_build.BuildError:
+        if mode == "on":
+            raise
+        return None
+    if mod is not None and (mod.TABLE_SIZE, mod.OWNERS_AT, mod.OWNERS, mod.FRAME_SIZE) != (
+            TABLE_SIZE, OWNERS_AT, OWNERS, FRAME_SIZE):
+        raise ddmr_build.BuildError(f"{SOURCE.name} does not match {Path(__file__).name}'s table layout")
+    return mod
 
 
 def _peercred(sock: socket.socket) -> tuple[int, int]:
@@ -212,9 +242,13 @@ class MeshBus(can.BusABC):
         self._by_id: dict[int, _Peer] = {}  # the connections whose hello came, by node id
         self.send_waits = 0  # writes that found a receiver's socket full (back-pressure)
         self._receivers: tuple[_Peer, ...] = ()
+        self._receiver_fds: tuple[int, ...] = ()  # the same, as the C send takes them
         self._heap: list[tuple[int, int, list]] = []  # (seq, tiebreak, frames or None for an own record)
         self._tie = 0
         self._can_frames = _native_can_frames()
+        self._native = native()
+        # what the C receive builds an in-order record's frames with: the compiled can_frames or its twin
+        self._frames_fn = self._can_frames or (lambda frames, _cls, _channel, _own, _peers: self._frames(frames))
         self.lock_yields = 0  # sends that found the send lock taken (its holder about to let go, mostly)
         self.lock_waits = 0  # of those, the ones that found it still taken after yielding: drained while waiting
         self.skipped = 0  # sequence numbers lost with a sender that died mid-write
@@ -366,6 +400,7 @@ class MeshBus(can.BusABC):
 
     def _rebuild(self) -> None:
         self._receivers = tuple(p for p in self._conns.values() if p.receiver and p.node_id)
+        self._receiver_fds = tuple(p.fd for p in self._receivers)
 
     def _drop(self, peer: _Peer) -> None:
         if self._conns.pop(peer.fd, None) is None:
@@ -519,30 +554,19 @@ class MeshBus(can.BusABC):
             # Under the lock only what orders the bus: the sequence number, its owner, the bus time.
             # The writes come after the unlock, so a receiver they wake never finds the lock taken;
             # a receiver that gets a later number first waits for this one while its owner lives.
+            nat = self._native
+            taken = None if nat is None else nat.take(self._fd, self._map, self._gen, self._node_id, frames, n)
+            if taken is None:  # the Python path: the lock taken (or no C), wait for it here
+                try:
+                    fcntl.flock(self._fd, _LOCK_NOW)
+                except BlockingIOError:
+                    self._lock_send(deadline)
+            unlocked = False
             try:
-                fcntl.flock(self._fd, _LOCK_NOW)
-            except BlockingIOError:
-                self._lock_send(deadline)
-            try:
-                mp = self._map
-                if _GEN.unpack_from(mp, 16)[0] != self._gen:  # a node joined: take its connection first
-                    with self._io_lock:
-                        self._gen = _GEN.unpack_from(mp, 16)[0]
-                        self._accept()
-                        for p in [p for p in self._conns.values() if not p.node_id]:
-                            self._hello(p)
-                seq = SEQ.unpack_from(mp, 8)[0] + 1
-                SEQ.pack_into(mp, 8, seq)
-                nid = self._node_id
-                OWNER.pack_into(mp, OWNERS_AT + 8 * (seq % OWNERS), seq << 16 | nid)
-                now = time.time()
-                if n == 1:
-                    record = _SEQ_STAMP.pack(seq, now, nid) + frames[STAMP.size:]
+                if taken:  # the C numbered and built it, the lock still held
+                    seq, record = taken
                 else:
-                    record = bytearray(SEQ.pack(seq))
-                    record += frames
-                    for off in range(SEQ.size, SEQ.size + n * FRAME_SIZE, FRAME_SIZE):
-                        STAMP.pack_into(record, off, now, nid)
+                    seq, record = self._number(frames, n)
                 if not self.send_only:
                     with self._io_lock:
                         if self.receive_own_messages:
@@ -553,19 +577,59 @@ class MeshBus(can.BusABC):
                         else:
                             self._tie += 1
                             heapq.heappush(self._heap, (seq, self._tie, None))
+                if nat is not None:
+                    failed = nat.send(self._fd, bytes(record), self._receiver_fds)  # unlocks, then writes
+                    unlocked = True
             finally:
-                fcntl.flock(self._fd, fcntl.LOCK_UN)
-            for peer in self._receivers:
-                try:
-                    peer.sock.send(record, _DONTWAIT)
-                except BlockingIOError:
-                    self._send_blocked(peer, record, deadline)
-                except OSError:
-                    with self._io_lock:
-                        self._drop(peer)  # it died or left: dropped, the others go on
+                if not unlocked:
+                    fcntl.flock(self._fd, fcntl.LOCK_UN)
+            if nat is not None:
+                if failed:
+                    receivers = self._receivers
+                    for index, err in failed:
+                        peer = receivers[index]
+                        if self._conns.get(peer.fd) is not peer:
+                            continue  # dropped meanwhile (a drain of an earlier peer's wait)
+                        if err == errno.EAGAIN:
+                            self._send_blocked(peer, record, deadline)
+                        else:
+                            with self._io_lock:
+                                self._drop(peer)
+            else:
+                for peer in self._receivers:
+                    try:
+                        peer.sock.send(record, _DONTWAIT)
+                    except BlockingIOError:
+                        self._send_blocked(peer, record, deadline)
+                    except OSError:
+                        with self._io_lock:
+                            self._drop(peer)  # it died or left: dropped, the others go on
             if self.receive_own_messages:
                 with self._io_lock:
                     self._deliver()  # in its place: after what came before it
+
+    def _number(self, frames: bytes, n: int) -> tuple[int, Any]:
+        """Under the send lock: the next sequence number, its owner, the bus time, the record
+        (the Python twin of mesh_native.c's take; it first takes a joiner's connection)."""
+        mp = self._map
+        if _GEN.unpack_from(mp, 16)[0] != self._gen:  # a node joined: take its connection first
+            with self._io_lock:
+                self._gen = _GEN.unpack_from(mp, 16)[0]
+                self._accept()
+                for p in [p for p in self._conns.values() if not p.node_id]:
+                    self._hello(p)
+        seq = SEQ.unpack_from(mp, 8)[0] + 1
+        SEQ.pack_into(mp, 8, seq)
+        nid = self._node_id
+        OWNER.pack_into(mp, OWNERS_AT + 8 * (seq % OWNERS), seq << 16 | nid)
+        now = time.time()
+        if n == 1:
+            return seq, _SEQ_STAMP.pack(seq, now, nid) + frames[STAMP.size:]
+        record = bytearray(SEQ.pack(seq))
+        record += frames
+        for off in range(SEQ.size, SEQ.size + n * FRAME_SIZE, FRAME_SIZE):
+            STAMP.pack_into(record, off, now, nid)
+        return seq, record
 
     def _wait_room(self, deadline: float) -> None:
         """Until every receiver's socket has room (a record is far smaller than the room the kernel
@@ -629,6 +693,23 @@ class MeshBus(can.BusABC):
         if not peer.node_id:
             self._hello(peer)
             return None
+        nat = self._native
+        if nat is not None:
+            got = nat.recv(peer.fd, peer.node_id, -1 if self._heap else self._expected, self._frames_fn, Frame,
+                           self.channel, self._node_id, self.peers)
+            if got is None:
+                return None
+            if got is False:
+                self._drop(peer)
+                return None
+            seq, frames = got
+            if frames.__class__ is list:  # it was next in order: its frames, built
+                self._expected = seq + 1
+                self._rx_queue.extend(frames)
+            else:
+                self._tie += 1
+                heapq.heappush(self._heap, (seq, self._tie, frames))
+            return seq
         try:
             rec = peer.sock.recv(_BUF, _DONTWAIT)
         except BlockingIOError:
@@ -855,6 +936,7 @@ class MeshBus(can.BusABC):
         self._conns.clear()
         self._by_id.clear()
         self._receivers = ()
+        self._receiver_fds = ()
         listener = getattr(self, "_listener", None)
         if listener is not None:
             listener.close()
@@ -876,3 +958,18 @@ class MeshBus(can.BusABC):
             return []
         return [{"interface": "ddmr_mesh", "channel": e.path[: -len(SUFFIX)]} for e in entries
                 if e.name.endswith(SUFFIX) and e.is_file(follow_symlinks=False)]
+
+
+def main() -> int:
+    try:
+        mod = native()
+    except ddmr_build.BuildError as e:
+        print(f"mesh bus: cannot build {SOURCE.name}: {e}")
+        return 1
+    print(f"mesh bus: frame path {'native (' + mod.__file__ + ')' if mod else 'python'} "
+          f"(DDMR_HIL_NATIVE={ddmr_build.native_mode()})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
