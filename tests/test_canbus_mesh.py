@@ -634,6 +634,85 @@ def test_the_python_and_compiled_frame_decoders_give_the_same_frames(chan_dir, m
                           m.sender.name, type(m).__name__) for m in frames]
     assert got["on"] == got["off"] and len(got["on"]) == 12
 
+def _frame_fields(m: can.Message) -> tuple:
+    """Every field of a delivered frame but its timestamp (the bus time differs run to run)."""
+    return (type(m).__name__, m.arbitration_id, bytes(m.data), type(m.data).__name__, m.dlc, m.is_rx, m.is_fd,
+            m.is_remote_frame, m.is_extended_id, m.is_error_frame, m.bitrate_switch, m.error_state_indicator,
+            m.channel, m.sender.node_id, m.sender.pid, m.sender.name)
+
+
+def _mesh_traffic(path: str, modes: dict[str, str], monkeypatch) -> dict:
+    """The same traffic among four nodes, each on the frame path ``modes`` gives it ("on": C, "off":
+    Python): what each delivered, in order, and the table's bytes before anyone leaves."""
+    def node(name, **kw):
+        monkeypatch.setenv("DDMR_HIL_NATIVE", modes[name])
+        bus = MeshBus(path, node_name=name, **kw)
+        assert (bus._native is None) == (modes[name] == "off")
+        return bus
+
+    got: dict = {}
+    t0 = time.time()
+    with node("a", receive_own_messages=True) as a, node("b") as b, node("c") as c, node("s", send_only=True) as s:
+        buses = {"a": a, "b": b, "c": c}
+        frames = {k: [] for k in buses}
+
+        def read_all():
+            for k, bus in buses.items():
+                m = bus.recv(0.5)
+                while m is not None:
+                    frames[k].append(m)
+                    m = bus.recv(0.05)
+
+        a.send(FRAMES[0])
+        b.send(FRAMES[1])
+        with c._io_lock:  # b's record (a later number) read first: it waits in the reorder heap for a's
+            assert c._read_one(c._by_id[b.node_id]) is not None
+            heaped = len(c._heap)
+        s.send(FRAMES[2])
+        a.send_many(FRAMES)
+        b.send_many([msg(0x400 + i, bytes([i] * 8)) for i in range(64)])  # a whole record
+        c.send(FRAMES[4])
+        read_all()
+        for i in range(20):  # round trips, as the bench's
+            (a if i % 2 else b).send(msg(0x500 + i, SEQ.pack(i)))
+            s.send(msg(0x600 + i, bytes([i])))
+            read_all()
+        got["table"] = bytes(a._map)
+        got["state"] = [(bus._expected, bus.skipped, bus.send_waits, len(bus._heap), sorted(bus.peers))
+                        for bus in buses.values()]
+    t1 = time.time()
+    for k, ms in frames.items():
+        stamps = [m.timestamp for m in ms]
+        assert stamps == sorted(stamps) and t0 <= stamps[0] and stamps[-1] <= t1, k  # the bus time, in bus order
+    got["frames"] = {k: [_frame_fields(m) for m in ms] for k, ms in frames.items()}
+    got["heaped"] = heaped
+    return got
+
+
+def test_the_c_and_python_frame_paths_deliver_the_same_frames_and_table(chan_dir, monkeypatch):
+    """mesh_native.c against its Python twin: every node in C, every node in Python, and a mix
+    (each path's records read by the other), the same traffic: the same frames (all fields,
+    the sender's too) in the same order to every node, the same table, the same counters."""
+    try:
+        monkeypatch.setenv("DDMR_HIL_NATIVE", "on")
+        mesh_mod.native()
+    except Exception as e:  # no compiler: nothing to compare with
+        pytest.skip(f"the C frame path cannot be built here: {e}")
+    names = ("a", "b", "c", "s")
+    runs = {"python": dict.fromkeys(names, "off"), "c": dict.fromkeys(names, "on"),
+            "mixed": {"a": "on", "b": "off", "c": "on", "s": "off"},
+            "mixed2": {"a": "off", "b": "on", "c": "off", "s": "on"}}
+    # one channel, opened anew each run (the last node to leave removed its files)
+    got = {run: _mesh_traffic(str(chan_dir / "c"), modes, monkeypatch) for run, modes in runs.items()}
+    ref = got["python"]
+    assert ref["heaped"] == 1 and len(ref["frames"]["a"]) > 100 and len(ref["frames"]["c"]) > 100
+    for run in runs:
+        assert got[run]["frames"] == ref["frames"], run
+        assert got[run]["table"] == ref["table"], run
+        assert got[run]["state"] == ref["state"], run
+        assert got[run]["heaped"] == ref["heaped"], run
+
+
 def test_a_closed_bus_says_so(chan_dir):
     path = str(chan_dir / "c")
     a = MeshBus(path)
