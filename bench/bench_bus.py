@@ -15,7 +15,9 @@ sender writes into a shared ring and wakes the receiver's FIFO: one wake-up a ho
 raw socket, so its ratio to ``bus.raw_unix_rtt`` is python-can's and the ring's cost.
 ``bus.mesh_rtt`` (and ``_1cpu``) is the ``mesh:`` bus (hil.canbus.mesh): no broker either, the
 sender writes to the receiver's own socket under the channel's flock: one wake-up a hop, with
-the kernel's pid of each sender.
+the kernel's pid of each sender; its per-frame send and receive in C (mesh_native.c) where it
+builds. ``bus.mesh_python_rtt`` (and ``_1cpu``) is the same bus on its Python twin
+(DDMR_HIL_NATIVE=off in both of its processes), measured in the same run.
 
 Placement matters more than code here: on this kind of VM a wakeup across vCPUs
 costs tens of microseconds, and where the scheduler puts a path's three
@@ -44,7 +46,8 @@ ROOT = Path(__file__).resolve().parent.parent
 ROUNDS = 20
 BLOCK = {"raw": 500, "relay": 500, "socket": 500, "socket_python": 500, "remote": 150,
          "broker_c_raw": 500, "broker_python_raw": 500, "raw_1cpu": 500, "socket_1cpu": 500, "socket_python_1cpu": 500,
-         "shm": 500, "shm_1cpu": 500, "mesh": 500, "mesh_1cpu": 500}  # round trips per path per round
+         "shm": 500, "shm_1cpu": 500, "mesh": 500, "mesh_1cpu": 500, "mesh_python": 500,
+         "mesh_python_1cpu": 500}  # round trips per path per round
 WARMUP = 200
 PAYLOAD = bytes(range(8))
 STOP_ID = 0x7FF
@@ -165,6 +168,21 @@ def relay_path():
 
 
 @contextlib.contextmanager
+def _native_env(native: str | None):
+    """$DDMR_HIL_NATIVE set to ``native`` (None: as it is) while a node opens its bus."""
+    before = os.environ.get("DDMR_HIL_NATIVE")
+    if native is not None:
+        os.environ["DDMR_HIL_NATIVE"] = native
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("DDMR_HIL_NATIVE", None)
+        else:
+            os.environ["DDMR_HIL_NATIVE"] = before
+
+
+@contextlib.contextmanager
 def _broker_env(broker: str | None):
     """$DDMR_CANBUS_BROKER set to ``broker`` (None: as it is) while a node starts a channel's broker."""
     from hil.canbus.broker_build import BROKER_ENV
@@ -182,13 +200,14 @@ def _broker_env(broker: str | None):
 
 
 @contextlib.contextmanager
-def bus_path(spec: str, broker: str | None = None, kinds: dict[str, str] | None = None):
-    """Ping-pong over ``spec``; for a socket bus, ``broker`` forces its broker, ``kinds[spec]`` gets which ran."""
+def bus_path(spec: str, broker: str | None = None, kinds: dict[str, str] | None = None, native: str | None = None):
+    """Ping-pong over ``spec``; for a socket bus, ``broker`` forces its broker, ``kinds[spec]`` gets which ran;
+    ``native`` sets $DDMR_HIL_NATIVE for both of its nodes (None: as it is)."""
     import can
 
     from hil.canbus.spec import open_bus
 
-    with _broker_env(broker):
+    with _broker_env(broker), _native_env(native):
         bus = open_bus(spec)  # first, so that the echo process joins an existing bus
     kind = getattr(bus, "broker_kind", None)
     if broker is not None and kind != broker:
@@ -196,7 +215,8 @@ def bus_path(spec: str, broker: str | None = None, kinds: dict[str, str] | None 
         raise RuntimeError(f"asked for the {broker} broker on {spec}, got {kind}")
     if kinds is not None:
         kinds[spec] = kind
-    proc = _spawn(f"from bench.bench_bus import _echo_bus; _echo_bus({spec!r})", stdout=subprocess.PIPE)
+    with _native_env(native):
+        proc = _spawn(f"from bench.bench_bus import _echo_bus; _echo_bus({spec!r})", stdout=subprocess.PIPE)
     msg = can.Message(arbitration_id=0x100, data=PAYLOAD, is_extended_id=False)
 
     def ping() -> int:
@@ -339,6 +359,7 @@ def measure(rounds: int = ROUNDS) -> tuple[dict[str, list[int]], str | None, dic
         if find_compiler() is not None:
             pings["shm"] = stack.enter_context(bus_path(f"shm:{d}/bench-shm"))
         pings["mesh"] = stack.enter_context(bus_path(f"mesh:{d}/bench-mesh"))
+        pings["mesh_python"] = stack.enter_context(bus_path(f"mesh:{d}/bench-mesh-py", native="off"))
         if find_compiler() is not None:
             pings["broker_c_raw"] = stack.enter_context(broker_raw_path(d, "c"))
         pings["broker_python_raw"] = stack.enter_context(broker_raw_path(d, "python"))
@@ -350,6 +371,7 @@ def measure(rounds: int = ROUNDS) -> tuple[dict[str, list[int]], str | None, dic
         if find_compiler() is not None:
             pinned["shm_1cpu"] = stack.enter_context(bus_path(f"shm:{d}/bench-shm-1"))
         pinned["mesh_1cpu"] = stack.enter_context(bus_path(f"mesh:{d}/bench-mesh-1"))
+        pinned["mesh_python_1cpu"] = stack.enter_context(bus_path(f"mesh:{d}/bench-mesh-py-1", native="off"))
         for name, ping in pinned.items():
             for pid in ping.pids:
                 os.sched_setaffinity(pid, {one_cpu})
@@ -384,6 +406,9 @@ def _broker_cpu_figure(path: str, kind: str, cpu: dict[str, float], samples: dic
 
 def run() -> list[dict]:
     s, default_broker, cpu = measure()
+    from hil.canbus import mesh
+
+    mesh_path = "C (mesh_native.c)" if mesh.native() is not None else "Python"
     return (
         _figures("bus.raw_unix_rtt", "raw SOCK_SEQPACKET socketpair, 8 bytes, two processes", s["raw"], None)
         + _figures("bus.python_relay_rtt", "raw 8 bytes through a minimal Python epoll relay process (the "
@@ -411,10 +436,15 @@ def run() -> list[dict]:
            if s["shm"] else [])
         + (_figures("bus.shm_rtt_1cpu", "shm: bus, 8-byte frame, the two processes on one CPU", s["shm_1cpu"],
                     "bus.raw_unix_rtt_1cpu") if s["shm_1cpu"] else [])
-        + _figures("bus.mesh_rtt", "mesh: bus (ddmr_mesh: a Unix socket between each two nodes, no broker, the "
-                   "kernel's senders; pure Python), 8-byte frame, two processes", s["mesh"], "bus.raw_unix_rtt")
-        + _figures("bus.mesh_rtt_1cpu", "mesh: bus, 8-byte frame, the two processes on one CPU", s["mesh_1cpu"],
-                   "bus.raw_unix_rtt_1cpu")
+        + _figures("bus.mesh_rtt", f"mesh: bus (ddmr_mesh: a Unix socket between each two nodes, no broker, the "
+                   f"kernel's senders; frame path {mesh_path}), 8-byte frame, two processes", s["mesh"],
+                   "bus.raw_unix_rtt")
+        + _figures("bus.mesh_rtt_1cpu", f"mesh: bus (frame path {mesh_path}), 8-byte frame, the two processes on "
+                   "one CPU", s["mesh_1cpu"], "bus.raw_unix_rtt_1cpu")
+        + _figures("bus.mesh_python_rtt", "mesh: bus on its Python frame path (DDMR_HIL_NATIVE=off), 8-byte frame, "
+                   "two processes", s["mesh_python"], "bus.raw_unix_rtt")
+        + _figures("bus.mesh_python_rtt_1cpu", "mesh: bus on its Python frame path, 8-byte frame, the two processes "
+                   "on one CPU", s["mesh_python_1cpu"], "bus.raw_unix_rtt_1cpu")
         + _figures("bus.remote_rtt", "python-can-remote (websocket hub, virtual bus), 8-byte frame, two processes",
                    s["remote"], "bus.raw_unix_rtt")
     )
