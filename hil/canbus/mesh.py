@@ -243,6 +243,7 @@ class MeshBus(can.BusABC):
         self.send_waits = 0  # writes that found a receiver's socket full (back-pressure)
         self._receivers: tuple[_Peer, ...] = ()
         self._receiver_fds: tuple[int, ...] = ()  # the same, as the C send takes them
+        self._origins: dict[int, int] = {}  # fd -> node id of the connections whose hello came (the C receive's)
         self._heap: list[tuple[int, int, list]] = []  # (seq, tiebreak, frames or None for an own record)
         self._tie = 0
         self._can_frames = _native_can_frames()
@@ -401,6 +402,7 @@ class MeshBus(can.BusABC):
     def _rebuild(self) -> None:
         self._receivers = tuple(p for p in self._conns.values() if p.receiver and p.node_id)
         self._receiver_fds = tuple(p.fd for p in self._receivers)
+        self._origins = {p.fd: p.node_id for p in self._conns.values() if p.node_id}
 
     def _drop(self, peer: _Peer) -> None:
         if self._conns.pop(peer.fd, None) is None:
@@ -845,12 +847,15 @@ class MeshBus(can.BusABC):
                 if events:
                     with self._io_lock:
                         conns = self._conns
-                        for fd, _ev in events:
-                            peer = conns.get(fd)
-                            if peer is not None:
-                                self._read_one(peer)
-                            elif self._listener is not None and fd == self._listener.fileno():
-                                self._accept()
+                        if self._native is not None:
+                            self._read_ready(events)
+                        else:
+                            for fd, _ev in events:
+                                peer = conns.get(fd)
+                                if peer is not None:
+                                    self._read_one(peer)
+                                elif self._listener is not None and fd == self._listener.fileno():
+                                    self._accept()
                         if self._heap:
                             self._deliver()
                         elif self._wake_r >= 0 and self._rx_queue:
@@ -866,6 +871,33 @@ class MeshBus(can.BusABC):
                         return None, False
         finally:
             self._rx_lock.release()
+
+    def _read_ready(self, events: list[tuple[int, int]]) -> None:
+        """The C twin of the loop over ``events`` above: one record of each ready connection read
+        and placed in C, the rest (the listener, hellos, a connection gone) here (io lock held)."""
+        conns = self._conns
+        for fd, got in self._native.read_ready(events, self._origins, -1 if self._heap else self._expected,
+                                               self._frames_fn, Frame, self.channel, self._node_id, self.peers):
+            if got is None:
+                continue
+            if got is True:
+                peer = conns.get(fd)
+                if peer is not None:
+                    self._read_one(peer)
+                elif self._listener is not None and fd == self._listener.fileno():
+                    self._accept()
+            elif got is False:
+                peer = conns.get(fd)
+                if peer is not None:
+                    self._drop(peer)
+            else:
+                seq, frames = got
+                if frames.__class__ is list:  # next in order: its frames, built
+                    self._expected = seq + 1
+                    self._rx_queue.extend(frames)
+                else:
+                    self._tie += 1
+                    heapq.heappush(self._heap, (seq, self._tie, frames))
 
     def _unusable(self) -> can.CanOperationError:
         return BusClosedError(self._lost)
@@ -937,6 +969,7 @@ class MeshBus(can.BusABC):
         self._by_id.clear()
         self._receivers = ()
         self._receiver_fds = ()
+        self._origins = {}
         listener = getattr(self, "_listener", None)
         if listener is not None:
             listener.close()

@@ -224,18 +224,11 @@ static PyObject *py_send(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
     return out;
 }
 
-static PyObject *py_recv(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+/* One record of fd, as recv() answers (a new reference; NULL with an exception). *expected is
+ * the next number in order, -1 while the reorder heap holds records: updated as mesh.py updates
+ * its own (seq + 1 after an in-order record, -1 once one goes to the heap). */
+static PyObject *read_record(int fd, long origin, long long *expected, PyObject *const *build)
 {
-    (void)mod;
-    if (nargs != 8) {
-        PyErr_SetString(PyExc_TypeError, "recv(fd, origin, expected, frames_fn, cls, channel, own_id, peers)");
-        return NULL;
-    }
-    int fd = as_int(args[0]);
-    long origin = PyLong_AsLong(args[1]);
-    long long expected = PyLong_AsLongLong(args[2]);
-    if (PyErr_Occurred())
-        return NULL;
     uint8_t buf[BUF_SIZE];
     ssize_t n;
     for (;;) {
@@ -259,12 +252,16 @@ static PyObject *py_recv(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
     if (!frames)
         return NULL;
     PyObject *got = frames;
-    if (expected >= 0 && seq == (uint64_t)expected) {
-        PyObject *call[5] = {frames, args[4], args[5], args[6], args[7]};
-        got = PyObject_Vectorcall(args[3], call, 5, NULL);
+    if (*expected >= 0 && seq == (uint64_t)*expected) {
+        /* build = frames_fn, cls, channel, own_id, peers */
+        PyObject *call[5] = {frames, build[1], build[2], build[3], build[4]};
+        got = PyObject_Vectorcall(build[0], call, 5, NULL);
         Py_DECREF(frames);
         if (!got)
             return NULL;
+        *expected = (long long)seq + 1;
+    } else {
+        *expected = -1;
     }
     PyObject *s = PyLong_FromUnsignedLongLong(seq);
     if (!s) {
@@ -277,6 +274,71 @@ static PyObject *py_recv(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
     return out;
 }
 
+static PyObject *py_recv(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)mod;
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "recv(fd, origin, expected, frames_fn, cls, channel, own_id, peers)");
+        return NULL;
+    }
+    int fd = as_int(args[0]);
+    long origin = PyLong_AsLong(args[1]);
+    long long expected = PyLong_AsLongLong(args[2]);
+    if (PyErr_Occurred())
+        return NULL;
+    return read_record(fd, origin, &expected, args + 3);
+}
+
+/* read_ready(events, origins, expected, frames_fn, cls, channel, own_id, peers) -> [(fd, result)]:
+ * for each (fd, mask) of an epoll.poll() answer, in its order, one record of each connection that
+ * origins ({fd: node id}: the connections whose hello came) holds, each result as recv() gives
+ * it; True for an fd that is mesh.py's (the listener, a connection before its hello, fileno()'s
+ * pipe). The caller holds the io lock, as around its own reads. */
+static PyObject *py_read_ready(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)mod;
+    if (nargs != 8 || !PyList_Check(args[0]) || !PyDict_Check(args[1])) {
+        PyErr_SetString(PyExc_TypeError, "read_ready(events: list, origins: dict, expected, frames_fn, cls, channel, "
+                                         "own_id, peers)");
+        return NULL;
+    }
+    long long expected = PyLong_AsLongLong(args[2]);
+    if (PyErr_Occurred())
+        return NULL;
+    Py_ssize_t k = PyList_GET_SIZE(args[0]);
+    PyObject *out = PyList_New(k);
+    if (!out)
+        return NULL;
+    for (Py_ssize_t i = 0; i < k; i++) {
+        PyObject *ev = PyList_GET_ITEM(args[0], i);
+        if (!PyTuple_Check(ev) || PyTuple_GET_SIZE(ev) != 2) {
+            PyErr_SetString(PyExc_TypeError, "read_ready: events are (fd, mask) pairs");
+            goto fail;
+        }
+        PyObject *key = PyTuple_GET_ITEM(ev, 0);
+        PyObject *origin = PyDict_GetItemWithError(args[1], key); /* borrowed */
+        PyObject *got;
+        if (origin) {
+            int fd = as_int(key);
+            long o = PyLong_AsLong(origin);
+            got = PyErr_Occurred() ? NULL : read_record(fd, o, &expected, args + 3);
+        } else {
+            got = PyErr_Occurred() ? NULL : Py_NewRef(Py_True);
+        }
+        if (!got)
+            goto fail;
+        PyObject *item = PyTuple_Pack(2, key, got);
+        Py_DECREF(got);
+        if (!item)
+            goto fail;
+        PyList_SET_ITEM(out, i, item);
+    }
+    return out;
+fail:
+    Py_DECREF(out); /* only on an exception (no memory): records already read go with it */
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
     {"take", (PyCFunction)(void (*)(void))py_take, METH_FASTCALL,
      "take(table_fd, table, gen, node_id, frames, n) -> (seq, record) | False | None (see the module's comment)"},
@@ -284,6 +346,8 @@ static PyMethodDef methods[] = {
      "send(table_fd, record, fds) -> None | [(index, errno)]: unlock, then write to each fd"},
     {"recv", (PyCFunction)(void (*)(void))py_recv, METH_FASTCALL,
      "recv(fd, origin, expected, frames_fn, cls, channel, own_id, peers) -> None | False | (seq, frames)"},
+    {"read_ready", (PyCFunction)(void (*)(void))py_read_ready, METH_FASTCALL,
+     "read_ready(events, origins, expected, frames_fn, cls, channel, own_id, peers) -> [(fd, result)]"},
     {NULL, NULL, 0, NULL},
 };
 
