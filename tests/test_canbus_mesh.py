@@ -713,6 +713,42 @@ def test_the_c_and_python_frame_paths_deliver_the_same_frames_and_table(chan_dir
         assert got[run]["heaped"] == ref["heaped"], run
 
 
+def test_the_c_encoder_gives_the_python_encoders_bytes_or_leaves_the_frame_to_it(chan_dir, monkeypatch):
+    """mesh_native.c's encode against UnixSocketBus._encode on random frames, valid and not: the
+    same 80 bytes, or None where _encode raises (its error, with the values, is then the one seen)."""
+    import random
+
+    monkeypatch.setenv("DDMR_HIL_NATIVE", "on")
+    try:
+        nat = mesh_mod.native()
+    except Exception as e:
+        pytest.skip(f"the C frame path cannot be built here: {e}")
+    rng = random.Random(13)
+    with MeshBus(str(chan_dir / "c")) as bus, MeshBus(str(chan_dir / "c"), fd=False) as classic:
+        checked = refused = 0
+        for i in range(5000):
+            m = can.Message(check=False)
+            m.is_extended_id = rng.random() < 0.5
+            m.arbitration_id = rng.choice([rng.randrange(0, 0x800), rng.randrange(0, 0x20000000), -1, 0x800,
+                                           0x20000000, 0x1FFFFFFF, 0x7FF])
+            m.is_fd = rng.random() < 0.3
+            m.is_remote_frame = rng.random() < 0.15
+            m.is_error_frame = rng.random() < 0.1
+            m.bitrate_switch, m.error_state_indicator = rng.random() < 0.5, rng.random() < 0.5
+            m.dlc = rng.choice([0, 3, 8, 9, -1])
+            n = rng.choice([0, 1, 7, 8, 9, 12, 13, 64, 65])
+            m.data = rng.choice([bytearray, bytes])(rng.randbytes(n)) if rng.random() < 0.95 else None
+            for node in (bus, classic):
+                try:
+                    want = node._encode(m)
+                except FrameError:
+                    want = None
+                    refused += 1
+                assert nat.encode(m, node._fd_allowed) == want, (i, m, node._fd_allowed)
+                checked += 1
+        assert refused > 1000 and checked - refused > 1000  # both kinds were met
+
+
 def test_a_closed_bus_says_so(chan_dir):
     path = str(chan_dir / "c")
     a = MeshBus(path)

@@ -497,7 +497,9 @@ class MeshBus(can.BusABC):
 
     def send(self, msg: Message, timeout: Optional[float] = None) -> None:
         """Put ``msg`` on the bus; blocks while a receiver is back-pressured (``timeout`` s at most)."""
-        self._send_frames(self._encode(msg), 1, timeout)
+        nat = self._native
+        frame = None if nat is None else nat.encode(msg, self._fd_allowed)  # None: _encode's, its error
+        self._send_frames(frame or self._encode(msg), 1, timeout)
 
     def send_many(self, msgs: list[Message], timeout: Optional[float] = None) -> None:
         """Several frames back to back, in order, with nothing of another node's in between."""
@@ -505,7 +507,12 @@ class MeshBus(can.BusABC):
             return
         if len(msgs) > MAX_FRAMES:
             raise can.CanOperationError(f"send_many takes at most {MAX_FRAMES} frames, got {len(msgs)}")
-        self._send_frames(b"".join(self._encode(m) for m in msgs), len(msgs), timeout)
+        nat = self._native
+        if nat is None:
+            self._send_frames(b"".join(self._encode(m) for m in msgs), len(msgs), timeout)
+            return
+        fd_allowed = self._fd_allowed
+        self._send_frames(b"".join(nat.encode(m, fd_allowed) or self._encode(m) for m in msgs), len(msgs), timeout)
 
     def _lock_send(self, deadline: Optional[float], joining: bool = False) -> None:
         """The channel's send lock (an flock), held by a sender only while it takes a sequence

@@ -339,6 +339,133 @@ fail:
     return NULL;
 }
 
+/* encode(msg, fd_allowed) -> the 80-byte frame (stamp zero) | None: UnixSocketBus._encode (mesh.py's
+ * _encode, its twin) for a frame it accepts; None for anything it would refuse or that is not of
+ * the plain types (bytes or bytearray data, int id and dlc): mesh.py's _encode then raises its
+ * error, or encodes it. */
+enum { F_EXTENDED = 0x01, F_REMOTE = 0x02, F_ERROR = 0x04, F_FD = 0x08, F_BRS = 0x10, F_ESI = 0x20 };
+static PyObject *s_data, *s_arbitration_id, *s_is_extended_id, *s_is_fd, *s_is_remote_frame, *s_is_error_frame,
+    *s_bitrate_switch, *s_error_state_indicator, *s_dlc;
+
+static int truth(PyObject *msg, PyObject *name)
+{
+    PyObject *v = PyObject_GetAttr(msg, name);
+    if (!v)
+        return -1;
+    int t = PyObject_IsTrue(v);
+    Py_DECREF(v);
+    return t;
+}
+
+static int fd_length_ok(Py_ssize_t n)
+{
+    return n <= 8 || n == 12 || n == 16 || n == 20 || n == 24 || n == 32 || n == 48 || n == 64;
+}
+
+static PyObject *py_encode(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)mod;
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "encode(msg, fd_allowed)");
+        return NULL;
+    }
+    PyObject *msg = args[0];
+    int fd_allowed = PyObject_IsTrue(args[1]);
+    if (fd_allowed < 0)
+        return NULL;
+    uint8_t f[FRAME_SIZE];
+    memset(f, 0, sizeof f);
+    PyObject *data = PyObject_GetAttr(msg, s_data), *arb_obj = NULL;
+    if (!data)
+        return NULL;
+    const char *bytes = NULL;
+    Py_ssize_t n = 0;
+    if (PyBytes_Check(data)) {
+        bytes = PyBytes_AS_STRING(data);
+        n = PyBytes_GET_SIZE(data);
+    } else if (PyByteArray_Check(data)) {
+        bytes = PyByteArray_AS_STRING(data);
+        n = PyByteArray_GET_SIZE(data);
+    } else if (data != Py_None) {
+        goto python; /* another type: _encode's way, whatever it makes of it */
+    }
+    arb_obj = PyObject_GetAttr(msg, s_arbitration_id);
+    if (!arb_obj)
+        goto fail;
+    if (!PyLong_CheckExact(arb_obj))
+        goto python;
+    int overflow;
+    long long arb = PyLong_AsLongLongAndOverflow(arb_obj, &overflow);
+    if (overflow || (arb == -1 && PyErr_Occurred()))
+        goto python;
+    unsigned flags = 0;
+    int t;
+    if ((t = truth(msg, s_is_extended_id)) < 0)
+        goto fail;
+    if (t) {
+        flags |= F_EXTENDED;
+        if (arb < 0 || arb > 0x1FFFFFFF)
+            goto python;
+    } else if (arb < 0 || arb > 0x7FF) {
+        goto python;
+    }
+    int remote = truth(msg, s_is_remote_frame);
+    if (remote < 0 || (t = truth(msg, s_is_fd)) < 0)
+        goto fail;
+    if (t) {
+        if (!fd_allowed || n > 64 || !fd_length_ok(n) || remote)
+            goto python;
+        flags |= F_FD;
+        if ((t = truth(msg, s_bitrate_switch)) < 0)
+            goto fail;
+        if (t)
+            flags |= F_BRS;
+        if ((t = truth(msg, s_error_state_indicator)) < 0)
+            goto fail;
+        if (t)
+            flags |= F_ESI;
+    } else if (n > 8) {
+        goto python;
+    }
+    unsigned length;
+    if (remote) {
+        flags |= F_REMOTE;
+        PyObject *dlc = PyObject_GetAttr(msg, s_dlc);
+        if (!dlc)
+            goto fail;
+        long d = PyLong_CheckExact(dlc) ? PyLong_AsLong(dlc) : -1;
+        Py_DECREF(dlc);
+        if (PyErr_Occurred())
+            goto fail;
+        if (d < 0 || d > 8)
+            goto python;
+        length = (unsigned)d;
+    } else {
+        if ((t = truth(msg, s_is_error_frame)) < 0)
+            goto fail;
+        if (t)
+            flags |= F_ERROR;
+        length = (unsigned)n;
+        if (n)
+            memcpy(f + 16, bytes, (size_t)n);
+    }
+    f[10] = (uint8_t)flags;
+    f[11] = (uint8_t)length;
+    put_le(f + 12, (uint64_t)arb, 4);
+    Py_DECREF(data);
+    Py_DECREF(arb_obj);
+    return PyBytes_FromStringAndSize((const char *)f, FRAME_SIZE);
+python:
+    Py_DECREF(data);
+    Py_XDECREF(arb_obj);
+    PyErr_Clear();
+    Py_RETURN_NONE;
+fail:
+    Py_DECREF(data);
+    Py_XDECREF(arb_obj);
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
     {"take", (PyCFunction)(void (*)(void))py_take, METH_FASTCALL,
      "take(table_fd, table, gen, node_id, frames, n) -> (seq, record) | False | None (see the module's comment)"},
@@ -348,6 +475,8 @@ static PyMethodDef methods[] = {
      "recv(fd, origin, expected, frames_fn, cls, channel, own_id, peers) -> None | False | (seq, frames)"},
     {"read_ready", (PyCFunction)(void (*)(void))py_read_ready, METH_FASTCALL,
      "read_ready(events, origins, expected, frames_fn, cls, channel, own_id, peers) -> [(fd, result)]"},
+    {"encode", (PyCFunction)(void (*)(void))py_encode, METH_FASTCALL,
+     "encode(msg, fd_allowed) -> 80-byte frame | None (None: mesh.py's _encode decides)"},
     {NULL, NULL, 0, NULL},
 };
 
@@ -355,6 +484,10 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_mesh_native", NULL,
 
 PyMODINIT_FUNC PyInit__mesh_native(void)
 {
+#define INTERN(v) if (!s_##v && !(s_##v = PyUnicode_InternFromString(#v))) return NULL
+    INTERN(data); INTERN(arbitration_id); INTERN(is_extended_id); INTERN(is_fd); INTERN(is_remote_frame);
+    INTERN(is_error_frame); INTERN(bitrate_switch); INTERN(error_state_indicator); INTERN(dlc);
+#undef INTERN
     PyObject *m = PyModule_Create(&module);
     if (!m)
         return NULL;
