@@ -14,9 +14,11 @@ The per-frame send and receive run in C (``mesh_native.c``, built by :mod:`ddmr_
 into the per-user cache on first use, and by ``make setup``; ``python -m hil.canbus.mesh``
 builds it and says which path runs) where ``DDMR_HIL_NATIVE`` allows (``auto``: if it
 builds; ``on``: an error if it cannot; ``off``: this module's Python twin). The C covers
-the usual case only: the send lock free, no joiner, room in every receiver's socket, the
-next record in order; anything else (joins, leaves, gaps, back-pressure) is the Python
-path below, the same on both. Both give the same frames and table (tests/test_canbus_mesh.py).
+the usual case only: a frame's encoding, the send lock free, no joiner, room in every
+receiver's socket, the ready connections' records (the next in order built as Frames, the
+others handed to the reorder heap); anything else (joins, leaves, hellos, gaps, lock waits,
+back-pressure, a refused frame's error) is the Python path below, the same on both. Both
+give the same frames and table (tests/test_canbus_mesh.py runs the same traffic both ways).
 
 Design. A channel ``NAME`` is the file ``NAME.mesh`` (the member table and the
 channel's sequence counter, mapped by every node) and one listening socket per

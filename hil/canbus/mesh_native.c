@@ -21,6 +21,10 @@
  *          frames_fn(frames, cls, channel, own_id, peers) (hil._wire_native.can_frames or its twin)
  *       |  (seq, frames bytes) otherwise, for the reorder heap.
  *       Every frame's origin is overwritten with ``origin``, the connection's node id.
+ *   read_ready(events, origins, expected, ...) -> [(fd, result)]
+ *       recv() on each ready connection of one epoll.poll() answer; True for the fds mesh.py reads.
+ *   encode(msg, fd_allowed) -> 80-byte frame | None
+ *       UnixSocketBus._encode for a frame it accepts; None leaves the frame (and its error) to it.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
