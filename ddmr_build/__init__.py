@@ -297,6 +297,19 @@ def native_module(name: str, sources: Sequence[Path], *, build: bool = False, ex
     return module
 
 
+def say_native(what: str, load: Callable[[], ModuleType | None], source: Path, *, twin: str = "python") -> int:
+    """What ``python -m <a compiled path's module>`` does (``make setup`` runs each): build the
+    module (or find it cached) with ``load`` and say which path runs, "<what>: native (<file>)"
+    or the twin's name, with $DDMR_HIL_NATIVE; 1 (and why) if it cannot be built, else 0."""
+    try:
+        mod = load()
+    except BuildError as e:
+        print(f"{what}: cannot build {Path(source).name}: {e}")
+        return 1
+    print(f"{what}: {'native (' + mod.__file__ + ')' if mod is not None else twin} ({NATIVE_ENV}={native_mode()})")
+    return 0
+
+
 def _native_module(name: str, sources: list[Path], mode: str, *, build: bool, extra_key: str,
                    cache_root: Path | None) -> ModuleType | None:
     cc = find_compiler()

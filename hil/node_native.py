@@ -25,10 +25,7 @@ def module(*, build: bool = False) -> ModuleType | None:
 
 
 def main() -> int:
-    mod = module(build=True)
-    print(f"controller node step: {'native (' + mod.__file__ + ')' if mod is not None else 'python'} "
-          f"(DDMR_HIL_NATIVE={ddmr_build.native_mode()})")
-    return 0
+    return ddmr_build.say_native("controller node step", lambda: module(build=True), SOURCE)
 
 
 if __name__ == "__main__":

@@ -64,14 +64,7 @@ def build() -> ModuleType | None:
 
 
 def main() -> int:
-    try:
-        mod = build()
-    except ddmr_build.BuildError as e:
-        print(f"wire codecs: cannot build {SOURCE.name}: {e}")
-        return 1
-    mode = ddmr_build.native_mode()
-    print(f"wire codecs: {'native (' + mod.__file__ + ')' if mod else 'python'} ({ENV}={mode})")
-    return 0
+    return ddmr_build.say_native("wire codecs", build, SOURCE)
 
 
 if __name__ == "__main__":

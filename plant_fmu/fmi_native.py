@@ -28,14 +28,7 @@ def module(*, build: bool = False) -> ModuleType | None:
 
 
 def main() -> int:
-    try:
-        mod = module(build=True)
-    except ddmr_build.BuildError as e:
-        print(f"plant step: cannot build {SOURCE.name}: {e}")
-        return 1
-    print(f"plant step: {'native (' + mod.__file__ + ')' if mod else 'ctypes'} "
-          f"(DDMR_HIL_NATIVE={ddmr_build.native_mode()})")
-    return 0
+    return ddmr_build.say_native("plant step", lambda: module(build=True), SOURCE, twin="ctypes")
 
 
 if __name__ == "__main__":

@@ -1003,14 +1003,7 @@ class MeshBus(can.BusABC):
 
 
 def main() -> int:
-    try:
-        mod = native()
-    except ddmr_build.BuildError as e:
-        print(f"mesh bus: cannot build {SOURCE.name}: {e}")
-        return 1
-    print(f"mesh bus: frame path {'native (' + mod.__file__ + ')' if mod else 'python'} "
-          f"(DDMR_HIL_NATIVE={ddmr_build.native_mode()})")
-    return 0
+    return ddmr_build.say_native("mesh bus: frame path", native, SOURCE)
 
 
 if __name__ == "__main__":
