@@ -612,3 +612,14 @@ def _node_main(argv: list[str]) -> int:
 
 if __name__ == "__main__":
     sys.exit(_node_main(sys.argv[1:]))
+
+
+def test_python_can_finds_the_channels_in_the_default_directory(chan_dir, monkeypatch):
+    """can.detect_available_configs lists this bus's open channels (its table files), and no other."""
+    monkeypatch.setenv("DDMR_CANBUS_DIR", str(chan_dir))
+    with ShmBus("found-a"), ShmBus("found-b"):
+        (chan_dir / "not-a-channel.txt").write_text("")
+        found = can.detect_available_configs(interfaces=["ddmr_shm"])
+        (chan_dir / "not-a-channel.txt").unlink()
+    assert sorted((c["interface"], c["channel"]) for c in found) == [
+        ("ddmr_shm", str(chan_dir / "found-a")), ("ddmr_shm", str(chan_dir / "found-b"))]

@@ -104,7 +104,7 @@ from hil.canbus.unix_socket import (
     _native_can_frames,
     _SUN_PATH_MAX,
     channel_path,
-    default_socket_dir,
+    channels_by_suffix,
 )
 
 __all__ = ["MeshBus", "mesh_file", "native"]
@@ -994,12 +994,7 @@ class MeshBus(can.BusABC):
     @staticmethod
     def _detect_available_configs() -> list[dict[str, Any]]:
         """The mesh channels in the default directory."""
-        try:
-            entries = list(os.scandir(default_socket_dir()))
-        except OSError:
-            return []
-        return [{"interface": "ddmr_mesh", "channel": e.path[: -len(SUFFIX)]} for e in entries
-                if e.name.endswith(SUFFIX) and e.is_file(follow_symlinks=False)]
+        return channels_by_suffix("ddmr_mesh", SUFFIX)
 
 
 def main() -> int:

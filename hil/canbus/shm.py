@@ -66,7 +66,7 @@ from hil.canbus.unix_socket import (
     _ensure_private_dir,
     _FAST_MESSAGE,
     channel_path,
-    default_socket_dir,
+    channels_by_suffix,
 )
 from ddmr_errors import UserError
 
@@ -387,12 +387,7 @@ class ShmBus(can.BusABC):
     @staticmethod
     def _detect_available_configs() -> list[dict[str, Any]]:
         """The shm channels in the default directory."""
-        try:
-            entries = list(os.scandir(default_socket_dir()))
-        except OSError:
-            return []
-        return [{"interface": "ddmr_shm", "channel": e.path[: -len(SUFFIX)]} for e in entries
-                if e.name.endswith(SUFFIX) and e.is_file(follow_symlinks=False)]
+        return channels_by_suffix("ddmr_shm", SUFFIX)
 
 
 def main() -> int:

@@ -182,6 +182,17 @@ def default_socket_dir() -> Path:
     return Path("/tmp") / f"ddmr-{os.geteuid()}"
 
 
+def channels_by_suffix(interface: str, suffix: str) -> list[dict[str, Any]]:
+    """python-can's available configs of a broker-less bus: the regular files ``NAME<suffix>``
+    in :func:`default_socket_dir`, as ``{"interface": interface, "channel": <dir>/NAME}``."""
+    try:
+        entries = list(os.scandir(default_socket_dir()))
+    except OSError:
+        return []
+    return [{"interface": interface, "channel": e.path[: -len(suffix)]} for e in entries
+            if e.name.endswith(suffix) and e.is_file(follow_symlinks=False)]
+
+
 def channel_path(channel: str) -> Path:
     """The socket path of a channel: a name without '/' lives in :func:`default_socket_dir`.
 
