@@ -37,10 +37,10 @@ from hil.canbus.spec import BusSpecError, open_bus, parse_bus_spec  # noqa: E402
 from hil.canbus.unix_socket import ChannelBusyError, ChannelPathError, FrameError  # noqa: E402
 from hil.canbus.mesh import MeshBus  # noqa: E402
 from hil.canbus import mesh as mesh_mod  # noqa: E402
+from test_canbus_brokerless import FRAMES, SEQ, drain, msg  # noqa: E402,F401 (shared with the shm: bus)
 
 RING = 4096  # frames: more than a socket buffer of them (each ~1 KiB of the kernel's)
 BASE_ID = 0x100
-SEQ = struct.Struct("<I")
 
 
 @pytest.fixture
@@ -56,164 +56,15 @@ def chan_dir(monkeypatch):
     assert not left, f"left behind once every node had left: {left}"
 
 
-def msg(arb: int, data: bytes = b"", **kw) -> can.Message:
-    return can.Message(arbitration_id=arb, data=data, is_extended_id=kw.pop("is_extended_id", False), **kw)
-
-
 def node_cmd(*args: object) -> list[str]:
     return [sys.executable, str(Path(__file__).resolve()), *map(str, args)]
 
 
-def drain(buses, quiet: float = 1.0) -> list[list[int]]:
-    """Read every bus round-robin until none had a frame for ``quiet`` s; the stream numbers each got."""
-    seqs: list[list[int]] = [[] for _ in buses]
-    last = time.monotonic()
-    while time.monotonic() - last < quiet:
-        for bus, seq in zip(buses, seqs):
-            m = bus.recv(0.01)
-            while m is not None:
-                seq.append(SEQ.unpack(bytes(m.data[:4]))[0])
-                last = time.monotonic()
-                m = bus.recv(0)
-    return seqs
 
 
 # -- delivery, echo, frame contents ------------------------------------------
-def test_frame_reaches_every_other_node_with_its_sender_not_the_sender_itself(chan_dir):
-    path = str(chan_dir / "c")
-    with MeshBus(path, node_name="alpha") as a, MeshBus(path) as b, MeshBus(path) as c:
-        a.send(msg(0x10, b"\x01\x02"))
-        for rx in (b, c):
-            got = rx.recv(5)
-            assert (got.arbitration_id, bytes(got.data), got.is_rx) == (0x10, b"\x01\x02", True)
-            assert (got.sender.node_id, got.sender.pid, got.sender.name) == (a.node_id, os.getpid(), "alpha")
-            assert rx.recv(0) is None
-        assert a.recv(0.05) is None  # no echo unless asked
+# (delivery, echo, frame contents, refused frames, send_many, filters, fileno: tests/test_canbus_brokerless.py)
 
-
-def test_own_frames_echoed_in_bus_order_when_asked(chan_dir):
-    path = str(chan_dir / "c")
-    with MeshBus(path, receive_own_messages=True) as a, MeshBus(path) as b:
-        a.send(msg(0x1))
-        b.send(msg(0x2))
-        a.send(msg(0x3))
-        got = [a.recv(5) for _ in range(3)]
-        assert [(m.arbitration_id, m.is_rx) for m in got] == [(0x1, False), (0x2, True), (0x3, False)]
-        assert [m.arbitration_id for m in (b.recv(5), b.recv(5))] == [0x1, 0x3]
-
-
-FRAMES = [
-    msg(0x123, bytes([1, 2, 3])),
-    msg(0x1ABCDE01, bytes(range(8)), is_extended_id=True),
-    msg(0x7FF),
-    can.Message(arbitration_id=0x222, is_remote_frame=True, dlc=4, is_extended_id=False),
-    can.Message(arbitration_id=0x18FF0102, data=bytes(range(64)), is_extended_id=True, is_fd=True,
-                bitrate_switch=True, error_state_indicator=True),
-    can.Message(arbitration_id=0x333, data=bytes(range(12)), is_extended_id=False, is_fd=True),
-    can.Message(arbitration_id=0x0, is_error_frame=True, data=bytes(4), is_extended_id=False),
-]
-
-
-@pytest.mark.parametrize("frame", FRAMES, ids=lambda m: f"{m.arbitration_id:X}")
-def test_bytes_ids_flags_and_timestamps_round_trip(chan_dir, frame):
-    path = str(chan_dir / "c")
-    with MeshBus(path) as a, MeshBus(path) as b, MeshBus(path) as c:
-        before = time.time()
-        a.send(frame)
-        after = time.time()
-        got_b, got_c = b.recv(5), c.recv(5)
-    for got in (got_b, got_c):
-        assert got.equals(frame, timestamp_delta=None, check_channel=False, check_direction=False), f"{got} != {frame}"
-        assert bytes(got.data) == (b"" if frame.is_remote_frame else bytes(frame.data))
-        assert got.dlc == frame.dlc
-        assert (got.is_fd, got.bitrate_switch, got.error_state_indicator, got.is_error_frame) == (
-            frame.is_fd, frame.bitrate_switch, frame.error_state_indicator, frame.is_error_frame)
-        assert before <= got.timestamp <= after  # the bus time of the write
-    assert got_b.timestamp == got_c.timestamp  # one bus time for every receiver
-
-
-def test_timestamps_follow_the_total_order(chan_dir):
-    path = str(chan_dir / "c")
-    with MeshBus(path) as a, MeshBus(path) as b, MeshBus(path) as rx:
-        for i in range(300):
-            (a if i % 2 else b).send(msg(0x1, SEQ.pack(i)))
-        got = [rx.recv(5) for _ in range(300)]
-    assert [SEQ.unpack(bytes(m.data))[0] for m in got] == list(range(300))
-    stamps = [m.timestamp for m in got]
-    assert stamps == sorted(stamps)
-
-
-@pytest.mark.parametrize("frame, words", [
-    (msg(0x800), "0x800"),
-    (msg(0x20000000, is_extended_id=True), "0x20000000"),
-    (msg(0x1, bytes(9)), "9 data bytes"),
-    (can.Message(arbitration_id=0x1, data=bytes(13), is_fd=True, is_extended_id=False), "13 data bytes"),
-])
-def test_invalid_frames_are_refused_with_their_values(chan_dir, frame, words):
-    with MeshBus(str(chan_dir / "c")) as a:
-        with pytest.raises(FrameError, match=words):
-            a.send(frame)
-
-
-def test_send_many_comes_out_back_to_back_in_order(chan_dir):
-    path = str(chan_dir / "c")
-    with MeshBus(path) as a, MeshBus(path) as b, MeshBus(path) as c:
-        c.send(msg(0x7F0))
-        a.send_many([msg(0x100 + i, bytes([i] * i)) for i in range(5)])
-        c.send(msg(0x7F1))
-        ids = [b.recv(2).arbitration_id for _ in range(7)]
-    assert ids == [0x7F0, 0x100, 0x101, 0x102, 0x103, 0x104, 0x7F1]
-
-
-def test_filters_select_frames(chan_dir):
-    path = str(chan_dir / "c")
-    with MeshBus(path) as a, MeshBus(path, can_filters=[{"can_id": 0x200, "can_mask": 0x700}]) as b:
-        for arb in (0x100, 0x201, 0x300, 0x2FF):
-            a.send(msg(arb))
-        assert [m.arbitration_id for m in iter(lambda: b.recv(0.2), None)] == [0x201, 0x2FF]
-
-
-# -- fileno(): selectable -----------------------------------------------------
-def test_fileno_is_readable_while_frames_are_unread(chan_dir):
-    path = str(chan_dir / "c")
-    with MeshBus(path) as a, MeshBus(path) as b:
-        assert b.recv(0) is None
-        assert not select.select([b], [], [], 0.05)[0]
-
-        def later():
-            time.sleep(0.2)
-            for i in range(3):
-                a.send(msg(0x1, SEQ.pack(i)))
-
-        t = threading.Thread(target=later)
-        t.start()
-        t0 = time.monotonic()
-        assert select.select([b.fileno()], [], [], 5)[0], "a frame did not wake a select on fileno()"
-        assert time.monotonic() - t0 < 4
-        t.join()
-        got = []
-        while len(got) < 3:  # one frame a select: readable until every frame has been read
-            assert select.select([b], [], [], 2)[0], f"fileno() not readable with {3 - len(got)} frames unread"
-            m = b.recv(0)
-            if m is not None:
-                got.append(SEQ.unpack(bytes(m.data))[0])
-        assert got == [0, 1, 2]
-
-
-def test_a_recv_in_another_thread_is_woken_by_a_frame(chan_dir):
-    path = str(chan_dir / "c")
-    with MeshBus(path) as a, MeshBus(path) as b:
-        out = []
-        t = threading.Thread(target=lambda: out.append(b.recv(10)))
-        t.start()
-        time.sleep(0.2)
-        t0 = time.monotonic()
-        a.send(msg(0x55))
-        t.join(10)
-        assert out and out[0].arbitration_id == 0x55 and time.monotonic() - t0 < 5
-
-
-# -- back-pressure: lossless -------------------------------------------------
 def test_slow_reader_slows_the_sender_and_loses_nothing(chan_dir, tmp_path):
     path = str(chan_dir / "slow")
     n = 3 * RING
