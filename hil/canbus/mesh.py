@@ -81,7 +81,6 @@ import select
 import socket
 import stat
 import struct
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -105,6 +104,7 @@ from hil.canbus.unix_socket import (
     _SUN_PATH_MAX,
     channel_path,
     channels_by_suffix,
+    open_channel_file,
 )
 
 __all__ = ["MeshBus", "mesh_file", "native"]
@@ -273,17 +273,8 @@ class MeshBus(can.BusABC):
     def _open_table(self) -> None:
         path = self.path
         try:
-            fd = os.open(path, os.O_RDWR | os.O_CLOEXEC | os.O_NOFOLLOW)
-        except FileNotFoundError:
-            tmp_fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", dir=path.parent)
-            try:
-                os.write(tmp_fd, HEADER.pack(MAGIC, 0, 0, 1) + bytes(TABLE_SIZE - HEADER.size))
-                os.rename(tmp, path)  # complete before anyone sees it
-            except BaseException:
-                os.close(tmp_fd)
-                os.unlink(tmp)
-                raise
-            fd = tmp_fd
+            fd = open_channel_file(path, lambda fd: os.write(fd, HEADER.pack(MAGIC, 0, 0, 1)
+                                                             + bytes(TABLE_SIZE - HEADER.size)))
         except OSError as e:
             raise ChannelPathError(f"cannot open {path} (mesh CAN channel {self.channel!r}): {e.strerror}") from None
         try:

@@ -43,7 +43,6 @@ import glob
 import logging
 import os
 import stat
-import tempfile
 import threading
 import time
 import weakref
@@ -67,6 +66,7 @@ from hil.canbus.unix_socket import (
     _FAST_MESSAGE,
     channel_path,
     channels_by_suffix,
+    open_channel_file,
 )
 from ddmr_errors import UserError
 
@@ -117,19 +117,12 @@ def shm_file(channel: Any) -> Path:
 
 def _open_ring(mod, path: Path, channel: str):
     """The channel's ring, the file created if there is none (under the directory lock)."""
+    def init(fd: int) -> None:
+        _sweep_stale(mod, path.parent)  # a new channel: the directory's dead ones go (its temp file is skipped)
+        mod.init(fd)
+
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CLOEXEC | os.O_NOFOLLOW)
-    except FileNotFoundError:
-        _sweep_stale(mod, path.parent)
-        tmp_fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", dir=path.parent)
-        try:
-            mod.init(tmp_fd)
-            os.rename(tmp, path)  # complete before anyone sees it
-        except BaseException:
-            os.close(tmp_fd)
-            os.unlink(tmp)
-            raise
-        fd = tmp_fd
+        fd = open_channel_file(path, init)
     except OSError as e:
         raise ChannelPathError(f"cannot open the ring {path} of shm CAN channel {channel!r}: {e.strerror}") from None
     try:

@@ -61,10 +61,11 @@ import stat
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any, NamedTuple, Optional
+from typing import Any, Callable, NamedTuple, Optional
 
 import can
 from can import CanProtocol, Message
@@ -210,6 +211,26 @@ def channel_path(channel: str) -> Path:
             raise ChannelPathError(f"ddmr_socket channel name {text!r} is not a name")
         return default_socket_dir() / text
     return Path(os.path.abspath(os.path.expanduser(text)))
+
+
+def open_channel_file(path: Path, init: Callable[[int], None]) -> int:
+    """A read-write fd of a broker-less bus's channel file (the shm: ring, the mesh: table). If
+    there is none, one is made whole by ``init(fd)`` in a temporary file beside it and then renamed
+    into place, so a node that opens it never sees it half made. Call it under the directory lock.
+    OSError as the open, the creation or ``init`` raise it."""
+    try:
+        return os.open(path, os.O_RDWR | os.O_CLOEXEC | os.O_NOFOLLOW)
+    except FileNotFoundError:
+        pass
+    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", dir=path.parent)
+    try:
+        init(fd)
+        os.rename(tmp, path)  # complete before anyone sees it
+    except BaseException:
+        os.close(fd)
+        os.unlink(tmp)
+        raise
+    return fd
 
 
 def _ensure_private_dir(directory: Path, channel: str) -> None:
