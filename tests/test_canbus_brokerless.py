@@ -1,6 +1,8 @@
 """What the broker-less buses (``shm:`` and ``mesh:``) promise alike, run on each: a frame reaches
 every other node with its sender, own frames echoed in bus order when asked, frame contents and
-timestamps, refused frames, send_many, filters, fileno() and a woken recv.
+timestamps, refused frames, send_many, filters, fileno() and a woken recv, a Notifier, opening by
+interface name and by spec, python-can's config detection, and the clear errors of a bad path or a
+closed bus.
 
 Each bus's own file (tests/test_canbus_shm.py, tests/test_canbus_mesh.py) holds what only it does
 and the cases that need other processes.
@@ -24,16 +26,24 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from hil.canbus.broker_build import find_compiler  # noqa: E402
-from hil.canbus.unix_socket import FrameError  # noqa: E402
+from ddmr_errors import UserError  # noqa: E402
+from hil.canbus.spec import BusSpecError, open_bus, parse_bus_spec  # noqa: E402
+from hil.canbus.unix_socket import ChannelPathError, FrameError  # noqa: E402
 
 SEQ = struct.Struct("<I")
 
 
 @pytest.fixture(params=["shm", "mesh"])
-def Bus(request, monkeypatch):  # noqa: N802 (a class)
+def kind(request) -> str:
+    """The bus under test: its spec scheme (its python-can interface is ddmr_<kind>)."""
+    return request.param
+
+
+@pytest.fixture
+def Bus(kind, monkeypatch):  # noqa: N802 (a class)
     """The bus class under test (mesh on the frame path DDMR_HIL_NATIVE picks: the suite runs it
     with both; shm has no Python path)."""
-    if request.param == "shm":
+    if kind == "shm":
         monkeypatch.delenv("DDMR_HIL_NATIVE", raising=False)
         if find_compiler() is None:
             pytest.skip("the shm bus needs a C compiler")
@@ -211,3 +221,86 @@ def test_a_recv_in_another_thread_is_woken_by_a_frame(Bus, chan_dir):
 
 
 # -- back-pressure: lossless -------------------------------------------------
+
+
+# -- python-can, specs and clear errors --------------------------------------
+def test_a_notifier_hears_every_frame(Bus, kind, chan_dir):
+    path = str(chan_dir / "c")
+    with Bus(path) as tx, Bus(path) as rx:
+        reader = can.BufferedReader()
+        notifier = can.Notifier(rx, [reader], timeout=0.05)
+        try:
+            for i in range(2000):
+                tx.send(msg(0x300, SEQ.pack(i)))
+            got = []
+            deadline = time.monotonic() + 30
+            while len(got) < 2000 and time.monotonic() < deadline:
+                m = reader.get_message(0.5)
+                if m is not None:
+                    got.append(SEQ.unpack(bytes(m.data))[0])
+        finally:
+            notifier.stop()
+    assert got == list(range(2000))
+
+
+def test_can_bus_opens_it_by_interface_name(Bus, kind, chan_dir):
+    path = str(chan_dir / "c")
+    with can.Bus(interface=f"ddmr_{kind}", channel=path) as a, Bus(path) as b:
+        assert isinstance(a, Bus)
+        b.send(msg(0x9))
+        assert a.recv(5).arbitration_id == 0x9
+
+
+def test_spec_parses_and_opens(Bus, kind, chan_dir):
+    spec = parse_bus_spec(f"{kind}:{chan_dir}/x")
+    assert (spec.scheme, spec.interface, spec.channel) == (kind, f"ddmr_{kind}", f"{chan_dir}/x")
+    with open_bus(f"{kind}:{chan_dir}/x", node_name="n") as a, open_bus(f"{kind}:{chan_dir}/x") as b:
+        a.send(msg(0x5))
+        got = b.recv(5)
+        assert got.arbitration_id == 0x5 and got.sender.name == "n"
+    with pytest.raises(BusSpecError, match="give a channel name"):
+        parse_bus_spec(f"{kind}:")
+
+
+def test_directory_others_can_enter_is_refused(Bus, kind, chan_dir):
+    open_dir = chan_dir / "open"
+    open_dir.mkdir(mode=0o755)
+    os.chmod(open_dir, 0o755)
+    try:
+        with pytest.raises(ChannelPathError, match=r"has mode 0755") as e:
+            Bus(str(open_dir / "c"))
+        assert isinstance(e.value, UserError) and str(open_dir) in str(e.value)
+    finally:
+        open_dir.rmdir()
+
+
+def test_uncreatable_path_names_the_path(Bus, kind, chan_dir):
+    blocker = chan_dir / "file"
+    blocker.write_text("x")
+    try:
+        with pytest.raises(ChannelPathError, match=str(blocker)):
+            Bus(str(blocker / "c"))
+    finally:
+        blocker.unlink()
+
+
+def test_a_closed_bus_says_so(Bus, kind, chan_dir):
+    path = str(chan_dir / "c")
+    a = Bus(path)
+    a.shutdown()
+    with pytest.raises(can.CanOperationError, match="shut down"):
+        a.send(msg(0x1))
+    with pytest.raises(can.CanOperationError, match="shut down"):
+        a.recv(0)
+    a.shutdown()  # again: nothing
+
+
+def test_python_can_finds_the_channels_in_the_default_directory(Bus, kind, chan_dir, monkeypatch):
+    """can.detect_available_configs lists this bus's open channels (its table files), and no other."""
+    monkeypatch.setenv("DDMR_CANBUS_DIR", str(chan_dir))
+    with Bus("found-a"), Bus("found-b"):
+        (chan_dir / "not-a-channel.txt").write_text("")
+        found = can.detect_available_configs(interfaces=[f"ddmr_{kind}"])
+        (chan_dir / "not-a-channel.txt").unlink()
+    assert sorted((c["interface"], c["channel"]) for c in found) == [
+        (f"ddmr_{kind}", str(chan_dir / "found-a")), (f"ddmr_{kind}", str(chan_dir / "found-b"))]

@@ -14,7 +14,6 @@ Run as a script, this file is also the node process of the multi-process tests:
 from __future__ import annotations
 
 import os
-import select
 import shutil
 import signal
 import socket
@@ -32,8 +31,6 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ddmr_errors import UserError  # noqa: E402
-from hil.canbus.spec import BusSpecError, open_bus, parse_bus_spec  # noqa: E402
 from hil.canbus.unix_socket import ChannelBusyError, ChannelPathError, FrameError  # noqa: E402
 from hil.canbus.mesh import MeshBus  # noqa: E402
 from hil.canbus import mesh as mesh_mod  # noqa: E402
@@ -41,7 +38,6 @@ from test_canbus_brokerless import FRAMES, SEQ, drain, msg  # noqa: E402,F401 (s
 
 RING = 4096  # frames: more than a socket buffer of them (each ~1 KiB of the kernel's)
 BASE_ID = 0x100
-
 
 @pytest.fixture
 def chan_dir(monkeypatch):
@@ -55,12 +51,8 @@ def chan_dir(monkeypatch):
     shutil.rmtree(d, ignore_errors=True)
     assert not left, f"left behind once every node had left: {left}"
 
-
 def node_cmd(*args: object) -> list[str]:
     return [sys.executable, str(Path(__file__).resolve()), *map(str, args)]
-
-
-
 
 # -- delivery, echo, frame contents ------------------------------------------
 # (delivery, echo, frame contents, refused frames, send_many, filters, fileno: tests/test_canbus_brokerless.py)
@@ -89,7 +81,6 @@ def test_slow_reader_slows_the_sender_and_loses_nothing(chan_dir, tmp_path):
     assert order == [(0, i) for i in range(n)]
     # the reader sleeps 0.2 ms every 64 frames: 3 rings cannot go out faster than 2 rings of sleeps
     assert sent_in >= 2 * RING / 64 * 0.0002
-
 
 def test_a_node_that_does_not_read_holds_the_sender_and_loses_nothing(chan_dir):
     path = str(chan_dir / "c")
@@ -125,7 +116,6 @@ def test_two_nodes_sending_without_reading_do_not_deadlock(chan_dir):
         assert a.recv(0.1) is None and b.recv(0) is None
     assert got == {0x1: list(range(n)), 0x2: list(range(n))}
 
-
 def test_a_send_only_node_is_heard_and_never_holds_the_bus(chan_dir):
     path = str(chan_dir / "c")
     with MeshBus(path, send_only=True) as tx, MeshBus(path) as rx, MeshBus(path) as other:
@@ -139,11 +129,9 @@ def test_a_send_only_node_is_heard_and_never_holds_the_bus(chan_dir):
         with pytest.raises(can.CanOperationError, match="send_only"):
             tx.recv(0)
 
-
 # -- many processes: one total order ------------------------------------------
 N_SENDERS = 3
 N_PER_SENDER = 5000  # 15 000 frames: more than three rings, so the senders block and drain
-
 
 def test_three_senders_and_a_listener_in_four_processes_see_one_total_order(chan_dir, tmp_path):
     chan = chan_dir / "fan"
@@ -178,7 +166,6 @@ def test_three_senders_and_a_listener_in_four_processes_see_one_total_order(chan
         assert order(tmp_path / f"sender{s}") == [(k, q) for (k, q) in total if k != s]
     assert sum(1 for x, y in zip(total, total[1:]) if x[0] != y[0]) > N_SENDERS  # really interleaved
 
-
 # -- dying nodes ------------------------------------------------------------
 def test_a_killed_reader_is_dropped_and_does_not_wedge_the_sender(chan_dir):
     path = str(chan_dir / "c")
@@ -207,7 +194,6 @@ def test_a_killed_reader_is_dropped_and_does_not_wedge_the_sender(chan_dir):
         if sleeper.poll() is None:
             sleeper.kill()
             sleeper.wait()
-
 
 def test_a_stopped_reader_holds_the_senders_and_loses_nothing_when_it_resumes(chan_dir, tmp_path):
     path = str(chan_dir / "stop")
@@ -276,7 +262,6 @@ def test_a_killed_sender_leaves_the_channel_working(chan_dir):
             b.send(msg(0x42, b"after"))
             assert bytes(a.recv(5).data) == b"after" and bytes(c.recv(5).data) == b"after"
 
-
 def test_a_node_killed_holding_the_send_lock_does_not_wedge_the_channel(chan_dir):
     path = str(chan_dir / "c")
     with MeshBus(path) as a, MeshBus(path) as b:
@@ -343,7 +328,6 @@ def test_a_forged_sender_is_caught_by_its_kernel_pid(chan_dir):
         after = sim.recv(5)
         assert bytes(after.data) == b"again" and after.sender.pid == os.getpid()
 
-
 def test_a_second_sim_is_refused_while_the_first_lives_in_another_process(chan_dir):
     path = str(chan_dir / "sim")
     code = ("import sys; sys.path.insert(0, sys.argv[2]); from hil.canbus.mesh import MeshBus; "
@@ -372,7 +356,6 @@ def test_a_claimed_name_is_exclusive_while_its_holder_lives(chan_dir):
     with MeshBus(path, node_name="sim", claim=True):  # free again once it left
         pass
 
-
 # -- python-can's own tools: passive listeners ---------------------------------
 def test_can_logger_records_every_frame_as_a_passive_listener(chan_dir, tmp_path):
     chan = str(chan_dir / "tools")
@@ -396,58 +379,7 @@ def test_can_logger_records_every_frame_as_a_passive_listener(chan_dir, tmp_path
     for got, want in zip(logged, sent):
         assert got.equals(want, timestamp_delta=None, check_channel=False, check_direction=False), f"{got} != {want}"
 
-
-def test_a_notifier_hears_every_frame(chan_dir):
-    path = str(chan_dir / "c")
-    with MeshBus(path) as tx, MeshBus(path) as rx:
-        reader = can.BufferedReader()
-        notifier = can.Notifier(rx, [reader], timeout=0.05)
-        try:
-            for i in range(2000):
-                tx.send(msg(0x300, SEQ.pack(i)))
-            got = []
-            deadline = time.monotonic() + 30
-            while len(got) < 2000 and time.monotonic() < deadline:
-                m = reader.get_message(0.5)
-                if m is not None:
-                    got.append(SEQ.unpack(bytes(m.data))[0])
-        finally:
-            notifier.stop()
-    assert got == list(range(2000))
-
-
-def test_can_bus_opens_it_by_interface_name(chan_dir):
-    path = str(chan_dir / "c")
-    with can.Bus(interface="ddmr_mesh", channel=path) as a, MeshBus(path) as b:
-        assert isinstance(a, MeshBus)
-        b.send(msg(0x9))
-        assert a.recv(5).arbitration_id == 0x9
-
-
 # -- bad input: clear errors -------------------------------------------------
-def test_spec_parses_and_opens(chan_dir):
-    spec = parse_bus_spec(f"mesh:{chan_dir}/x")
-    assert (spec.scheme, spec.interface, spec.channel) == ("mesh", "ddmr_mesh", f"{chan_dir}/x")
-    with open_bus(f"mesh:{chan_dir}/x", node_name="n") as a, open_bus(f"mesh:{chan_dir}/x") as b:
-        a.send(msg(0x5))
-        got = b.recv(5)
-        assert got.arbitration_id == 0x5 and got.sender.name == "n"
-    with pytest.raises(BusSpecError, match="give a channel name"):
-        parse_bus_spec("mesh:")
-
-
-def test_directory_others_can_enter_is_refused(chan_dir):
-    open_dir = chan_dir / "open"
-    open_dir.mkdir(mode=0o755)
-    os.chmod(open_dir, 0o755)
-    try:
-        with pytest.raises(ChannelPathError, match=r"has mode 0755") as e:
-            MeshBus(str(open_dir / "c"))
-        assert isinstance(e.value, UserError) and str(open_dir) in str(e.value)
-    finally:
-        open_dir.rmdir()
-
-
 def test_a_file_that_is_not_a_channel_is_refused_by_name(chan_dir):
     (chan_dir / "junk.mesh").write_bytes(b"not a table")
     (chan_dir / "dir.mesh").mkdir()
@@ -459,17 +391,6 @@ def test_a_file_that_is_not_a_channel_is_refused_by_name(chan_dir):
     finally:
         (chan_dir / "junk.mesh").unlink()
         (chan_dir / "dir.mesh").rmdir()
-
-
-def test_uncreatable_path_names_the_path(chan_dir):
-    blocker = chan_dir / "file"
-    blocker.write_text("x")
-    try:
-        with pytest.raises(ChannelPathError, match=str(blocker)):
-            MeshBus(str(blocker / "c"))
-    finally:
-        blocker.unlink()
-
 
 def test_the_python_and_compiled_frame_decoders_give_the_same_frames(chan_dir, monkeypatch):
     path = str(chan_dir / "c")
@@ -490,7 +411,6 @@ def _frame_fields(m: can.Message) -> tuple:
     return (type(m).__name__, m.arbitration_id, bytes(m.data), type(m.data).__name__, m.dlc, m.is_rx, m.is_fd,
             m.is_remote_frame, m.is_extended_id, m.is_error_frame, m.bitrate_switch, m.error_state_indicator,
             m.channel, m.sender.node_id, m.sender.pid, m.sender.name)
-
 
 def _mesh_traffic(path: str, modes: dict[str, str], monkeypatch) -> dict:
     """The same traffic among four nodes, each on the frame path ``modes`` gives it ("on": C, "off":
@@ -539,7 +459,6 @@ def _mesh_traffic(path: str, modes: dict[str, str], monkeypatch) -> dict:
     got["heaped"] = heaped
     return got
 
-
 def test_the_c_and_python_frame_paths_deliver_the_same_frames_and_table(chan_dir, monkeypatch):
     """mesh_native.c against its Python twin: every node in C, every node in Python, and a mix
     (each path's records read by the other), the same traffic: the same frames (all fields,
@@ -562,7 +481,6 @@ def test_the_c_and_python_frame_paths_deliver_the_same_frames_and_table(chan_dir
         assert got[run]["table"] == ref["table"], run
         assert got[run]["state"] == ref["state"], run
         assert got[run]["heaped"] == ref["heaped"], run
-
 
 def test_the_c_encoder_gives_the_python_encoders_bytes_or_leaves_the_frame_to_it(chan_dir, monkeypatch):
     """mesh_native.c's encode against UnixSocketBus._encode on random frames, valid and not: the
@@ -599,18 +517,6 @@ def test_the_c_encoder_gives_the_python_encoders_bytes_or_leaves_the_frame_to_it
                 checked += 1
         assert refused > 1000 and checked - refused > 1000  # both kinds were met
 
-
-def test_a_closed_bus_says_so(chan_dir):
-    path = str(chan_dir / "c")
-    a = MeshBus(path)
-    a.shutdown()
-    with pytest.raises(can.CanOperationError, match="shut down"):
-        a.send(msg(0x1))
-    with pytest.raises(can.CanOperationError, match="shut down"):
-        a.recv(0)
-    a.shutdown()  # again: nothing
-
-
 # -- node processes ---------------------------------------------------------
 def _forge(chan: str, target: int, victim: int, how: str) -> int:
     """Connect to node ``target`` by hand and send it a frame that says it comes from ``victim``."""
@@ -632,7 +538,6 @@ def _forge(chan: str, target: int, victim: int, how: str) -> int:
     print("sent", flush=True)
     sys.stdin.read()
     return 0
-
 
 def _node_main(argv: list[str]) -> int:
     role, chan = argv[0], argv[1]
@@ -688,17 +593,6 @@ def _node_main(argv: list[str]) -> int:
         return 1
     return 0
 
-
 if __name__ == "__main__":
     sys.exit(_node_main(sys.argv[1:]))
 
-
-def test_python_can_finds_the_channels_in_the_default_directory(chan_dir, monkeypatch):
-    """can.detect_available_configs lists this bus's open channels (its table files), and no other."""
-    monkeypatch.setenv("DDMR_CANBUS_DIR", str(chan_dir))
-    with MeshBus("found-a"), MeshBus("found-b"):
-        (chan_dir / "not-a-channel.txt").write_text("")
-        found = can.detect_available_configs(interfaces=["ddmr_mesh"])
-        (chan_dir / "not-a-channel.txt").unlink()
-    assert sorted((c["interface"], c["channel"]) for c in found) == [
-        ("ddmr_mesh", str(chan_dir / "found-a")), ("ddmr_mesh", str(chan_dir / "found-b"))]

@@ -11,7 +11,6 @@ Run as a script, this file is also the node process of the multi-process tests:
 from __future__ import annotations
 
 import os
-import select
 import shutil
 import signal
 import struct
@@ -30,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 from ddmr_errors import UserError  # noqa: E402
 from hil.canbus.broker_build import find_compiler  # noqa: E402
-from hil.canbus.spec import BusSpecError, open_bus, parse_bus_spec  # noqa: E402
+from hil.canbus.spec import open_bus  # noqa: E402
 from hil.canbus.unix_socket import ChannelBusyError, ChannelPathError, FrameError  # noqa: E402
 
 pytestmark = pytest.mark.skipif(find_compiler() is None, reason="the shm bus needs a C compiler")
@@ -40,7 +39,6 @@ from test_canbus_brokerless import FRAMES, SEQ, drain, msg  # noqa: E402,F401 (s
 
 RING = 4096  # frames in a channel's ring (shm_native.c RING_FRAMES)
 BASE_ID = 0x100
-
 
 @pytest.fixture
 def chan_dir(monkeypatch):
@@ -55,12 +53,8 @@ def chan_dir(monkeypatch):
     shutil.rmtree(d, ignore_errors=True)
     assert not left, f"left behind once every node had left: {left}"
 
-
 def node_cmd(*args: object) -> list[str]:
     return [sys.executable, str(Path(__file__).resolve()), *map(str, args)]
-
-
-
 
 # -- delivery, echo, frame contents ------------------------------------------
 # (delivery, echo, frame contents, refused frames, send_many, filters, fileno: tests/test_canbus_brokerless.py)
@@ -90,7 +84,6 @@ def test_slow_reader_slows_the_sender_and_loses_nothing(chan_dir, tmp_path):
     # the reader sleeps 0.2 ms every 64 frames: 3 rings cannot go out faster than 2 rings of sleeps
     assert sent_in >= 2 * RING / 64 * 0.0002
 
-
 def test_a_node_that_does_not_read_holds_the_sender_after_a_ring(chan_dir):
     path = str(chan_dir / "c")
     with ShmBus(path) as a, ShmBus(path) as b:
@@ -101,7 +94,6 @@ def test_a_node_that_does_not_read_holds_the_sender_after_a_ring(chan_dir):
         assert [b.unread()[k] for k in b.unread() if k.node_id == b.node_id] == [RING]
         assert [SEQ.unpack(bytes(b.recv(1).data))[0] for _ in range(RING)] == list(range(RING))
         a.send(msg(0x1), timeout=1)  # room again
-
 
 def test_two_nodes_sending_without_reading_do_not_deadlock(chan_dir):
     path = str(chan_dir / "c")
@@ -126,7 +118,6 @@ def test_two_nodes_sending_without_reading_do_not_deadlock(chan_dir):
         assert a.recv(0.1) is None and b.recv(0) is None
     assert got == {0x1: list(range(n)), 0x2: list(range(n))}
 
-
 def test_a_send_only_node_is_heard_and_never_holds_the_bus(chan_dir):
     path = str(chan_dir / "c")
     with ShmBus(path, send_only=True) as tx, ShmBus(path) as rx, ShmBus(path) as other:
@@ -140,11 +131,9 @@ def test_a_send_only_node_is_heard_and_never_holds_the_bus(chan_dir):
         with pytest.raises(can.CanOperationError, match="send_only"):
             tx.recv(0)
 
-
 # -- many processes: one total order ------------------------------------------
 N_SENDERS = 3
 N_PER_SENDER = 5000  # 15 000 frames: more than three rings, so the senders block and drain
-
 
 def test_three_senders_and_a_listener_in_four_processes_see_one_total_order(chan_dir, tmp_path):
     chan = chan_dir / "fan"
@@ -179,7 +168,6 @@ def test_three_senders_and_a_listener_in_four_processes_see_one_total_order(chan
         assert order(tmp_path / f"sender{s}") == [(k, q) for (k, q) in total if k != s]
     assert sum(1 for x, y in zip(total, total[1:]) if x[0] != y[0]) > N_SENDERS  # really interleaved
 
-
 # -- dying nodes ------------------------------------------------------------
 def test_a_killed_reader_is_dropped_and_does_not_wedge_the_sender(chan_dir):
     path = str(chan_dir / "c")
@@ -204,7 +192,6 @@ def test_a_killed_reader_is_dropped_and_does_not_wedge_the_sender(chan_dir):
             sleeper.kill()
             sleeper.wait()
 
-
 def test_a_killed_sender_leaves_the_channel_working(chan_dir):
     path = str(chan_dir / "c")
     with ShmBus(path) as a, ShmBus(path) as b:
@@ -222,7 +209,6 @@ def test_a_killed_sender_leaves_the_channel_working(chan_dir):
         with ShmBus(path) as c:  # a node joins the slot table the dead one left
             b.send(msg(0x42, b"after"))
             assert bytes(a.recv(5).data) == b"after" and bytes(c.recv(5).data) == b"after"
-
 
 def test_a_writer_killed_holding_the_mutex_does_not_wedge_the_channel(chan_dir):
     path = str(chan_dir / "c")
@@ -245,7 +231,6 @@ def test_a_writer_killed_holding_the_mutex_does_not_wedge_the_channel(chan_dir):
             a.send(msg(0x2))
             assert c.recv(5).arbitration_id == 0x2
 
-
 def test_killed_nodes_leave_files_the_next_node_takes_over_and_the_last_removes(chan_dir):
     path = str(chan_dir / "c")
     procs = [subprocess.Popen(node_cmd("stream", path), stdout=subprocess.PIPE) for _ in range(2)]
@@ -261,7 +246,6 @@ def test_killed_nodes_leave_files_the_next_node_takes_over_and_the_last_removes(
         assert b.recv(5).arbitration_id == 0x7
     # chan_dir's fixture: nothing left behind
 
-
 def test_a_new_channel_sweeps_the_rings_of_channels_whose_nodes_all_died(chan_dir):
     path = str(chan_dir / "dead")
     p = subprocess.Popen(node_cmd("stream", path), stdout=subprocess.PIPE)
@@ -276,7 +260,6 @@ def test_a_new_channel_sweeps_the_rings_of_channels_whose_nodes_all_died(chan_di
         assert sorted(f.name for f in chan_dir.iterdir()) == ["fresh.shm", f"fresh.shm.{a.slot}", "other.shm"]
     (chan_dir / "other.shm").unlink()
 
-
 def test_a_claimed_name_is_exclusive_while_its_holder_lives(chan_dir):
     path = str(chan_dir / "c")
     with ShmBus(path, node_name="sim", claim=True):
@@ -286,7 +269,6 @@ def test_a_claimed_name_is_exclusive_while_its_holder_lives(chan_dir):
             pass
     with ShmBus(path, node_name="sim", claim=True):  # free again once it left
         pass
-
 
 # -- python-can's own tools: passive listeners ---------------------------------
 def test_can_logger_records_every_frame_as_a_passive_listener(chan_dir, tmp_path):
@@ -316,58 +298,7 @@ def test_can_logger_records_every_frame_as_a_passive_listener(chan_dir, tmp_path
     for got, want in zip(logged, sent):
         assert got.equals(want, timestamp_delta=None, check_channel=False, check_direction=False), f"{got} != {want}"
 
-
-def test_a_notifier_hears_every_frame(chan_dir):
-    path = str(chan_dir / "c")
-    with ShmBus(path) as tx, ShmBus(path) as rx:
-        reader = can.BufferedReader()
-        notifier = can.Notifier(rx, [reader], timeout=0.05)
-        try:
-            for i in range(2000):
-                tx.send(msg(0x300, SEQ.pack(i)))
-            got = []
-            deadline = time.monotonic() + 30
-            while len(got) < 2000 and time.monotonic() < deadline:
-                m = reader.get_message(0.5)
-                if m is not None:
-                    got.append(SEQ.unpack(bytes(m.data))[0])
-        finally:
-            notifier.stop()
-    assert got == list(range(2000))
-
-
-def test_can_bus_opens_it_by_interface_name(chan_dir):
-    path = str(chan_dir / "c")
-    with can.Bus(interface="ddmr_shm", channel=path) as a, ShmBus(path) as b:
-        assert isinstance(a, ShmBus)
-        b.send(msg(0x9))
-        assert a.recv(5).arbitration_id == 0x9
-
-
 # -- bad input: clear errors -------------------------------------------------
-def test_spec_parses_and_opens(chan_dir):
-    spec = parse_bus_spec(f"shm:{chan_dir}/x")
-    assert (spec.scheme, spec.interface, spec.channel) == ("shm", "ddmr_shm", f"{chan_dir}/x")
-    with open_bus(f"shm:{chan_dir}/x", node_name="n") as a, open_bus(f"shm:{chan_dir}/x") as b:
-        a.send(msg(0x5))
-        got = b.recv(5)
-        assert got.arbitration_id == 0x5 and got.sender.name == "n"
-    with pytest.raises(BusSpecError, match="give a channel name"):
-        parse_bus_spec("shm:")
-
-
-def test_directory_others_can_enter_is_refused(chan_dir):
-    open_dir = chan_dir / "open"
-    open_dir.mkdir(mode=0o755)
-    os.chmod(open_dir, 0o755)
-    try:
-        with pytest.raises(ChannelPathError, match=r"has mode 0755") as e:
-            ShmBus(str(open_dir / "c"))
-        assert isinstance(e.value, UserError) and str(open_dir) in str(e.value)
-    finally:
-        open_dir.rmdir()
-
-
 def test_a_file_that_is_not_a_channel_is_refused_by_name(chan_dir):
     (chan_dir / "junk.shm").write_bytes(b"not a ring")
     (chan_dir / "dir.shm").mkdir()
@@ -380,34 +311,11 @@ def test_a_file_that_is_not_a_channel_is_refused_by_name(chan_dir):
         (chan_dir / "junk.shm").unlink()
         (chan_dir / "dir.shm").rmdir()
 
-
-def test_uncreatable_path_names_the_path(chan_dir):
-    blocker = chan_dir / "file"
-    blocker.write_text("x")
-    try:
-        with pytest.raises(ChannelPathError, match=str(blocker)):
-            ShmBus(str(blocker / "c"))
-    finally:
-        blocker.unlink()
-
-
 def test_no_compiled_ring_is_a_clear_user_error(chan_dir, monkeypatch):
     monkeypatch.setenv("DDMR_HIL_NATIVE", "off")
     with pytest.raises(ShmUnavailableError, match="socket:") as e:
         open_bus(f"shm:{chan_dir}/c")
     assert isinstance(e.value, UserError)
-
-
-def test_a_closed_bus_says_so(chan_dir):
-    path = str(chan_dir / "c")
-    a = ShmBus(path)
-    a.shutdown()
-    with pytest.raises(can.CanOperationError, match="shut down"):
-        a.send(msg(0x1))
-    with pytest.raises(can.CanOperationError, match="shut down"):
-        a.recv(0)
-    a.shutdown()  # again: nothing
-
 
 # -- node processes ---------------------------------------------------------
 def _node_main(argv: list[str]) -> int:
@@ -460,17 +368,6 @@ def _node_main(argv: list[str]) -> int:
         return 1
     return 0
 
-
 if __name__ == "__main__":
     sys.exit(_node_main(sys.argv[1:]))
 
-
-def test_python_can_finds_the_channels_in_the_default_directory(chan_dir, monkeypatch):
-    """can.detect_available_configs lists this bus's open channels (its table files), and no other."""
-    monkeypatch.setenv("DDMR_CANBUS_DIR", str(chan_dir))
-    with ShmBus("found-a"), ShmBus("found-b"):
-        (chan_dir / "not-a-channel.txt").write_text("")
-        found = can.detect_available_configs(interfaces=["ddmr_shm"])
-        (chan_dir / "not-a-channel.txt").unlink()
-    assert sorted((c["interface"], c["channel"]) for c in found) == [
-        ("ddmr_shm", str(chan_dir / "found-a")), ("ddmr_shm", str(chan_dir / "found-b"))]
