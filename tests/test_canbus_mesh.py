@@ -14,13 +14,11 @@ Run as a script, this file is also the node process of the multi-process tests:
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import socket
 import struct
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -34,22 +32,10 @@ sys.path.insert(0, str(ROOT))
 from hil.canbus.unix_socket import ChannelBusyError, ChannelPathError, FrameError  # noqa: E402
 from hil.canbus.mesh import MeshBus  # noqa: E402
 from hil.canbus import mesh as mesh_mod  # noqa: E402
-from test_canbus_brokerless import FRAMES, SEQ, drain, msg  # noqa: E402,F401 (shared with the shm: bus)
+from test_canbus_brokerless import FRAMES, SEQ, chan_dir, drain, msg  # noqa: E402,F401 (shared with the shm: bus)
 
 RING = 4096  # frames: more than a socket buffer of them (each ~1 KiB of the kernel's)
 BASE_ID = 0x100
-
-@pytest.fixture
-def chan_dir(monkeypatch):
-    d = Path(tempfile.mkdtemp(prefix="ddmrm-", dir="/tmp"))
-    os.chmod(d, 0o700)
-    yield d
-    deadline = time.monotonic() + 10
-    while list(d.iterdir()) and time.monotonic() < deadline:
-        time.sleep(0.02)
-    left = sorted(p.name for p in d.iterdir())
-    shutil.rmtree(d, ignore_errors=True)
-    assert not left, f"left behind once every node had left: {left}"
 
 def node_cmd(*args: object) -> list[str]:
     return [sys.executable, str(Path(__file__).resolve()), *map(str, args)]

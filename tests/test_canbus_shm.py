@@ -11,12 +11,10 @@ Run as a script, this file is also the node process of the multi-process tests:
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import struct
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -35,23 +33,15 @@ from hil.canbus.unix_socket import ChannelBusyError, ChannelPathError, FrameErro
 pytestmark = pytest.mark.skipif(find_compiler() is None, reason="the shm bus needs a C compiler")
 
 from hil.canbus.shm import ShmBus, ShmUnavailableError  # noqa: E402
-from test_canbus_brokerless import FRAMES, SEQ, drain, msg  # noqa: E402,F401 (shared with the mesh: bus)
+from test_canbus_brokerless import FRAMES, SEQ, chan_dir, drain, msg  # noqa: E402,F401 (shared with the mesh: bus)
 
 RING = 4096  # frames in a channel's ring (shm_native.c RING_FRAMES)
 BASE_ID = 0x100
 
-@pytest.fixture
-def chan_dir(monkeypatch):
+@pytest.fixture(autouse=True)
+def _native_ring(monkeypatch):
+    """The ring is the compiled one whatever DDMR_HIL_NATIVE the suite runs under (no Python path)."""
     monkeypatch.delenv("DDMR_HIL_NATIVE", raising=False)
-    d = Path(tempfile.mkdtemp(prefix="ddmrs-", dir="/tmp"))
-    os.chmod(d, 0o700)
-    yield d
-    deadline = time.monotonic() + 10
-    while list(d.iterdir()) and time.monotonic() < deadline:
-        time.sleep(0.02)
-    left = sorted(p.name for p in d.iterdir())
-    shutil.rmtree(d, ignore_errors=True)
-    assert not left, f"left behind once every node had left: {left}"
 
 def node_cmd(*args: object) -> list[str]:
     return [sys.executable, str(Path(__file__).resolve()), *map(str, args)]
