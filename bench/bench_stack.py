@@ -53,10 +53,10 @@ COMPONENTS = {
     "fmu": "Plant.step + Plant.outputs less the doStep (setReal, getReal, ctypes glue)",
     "can_codec": "FrameCodec encode/decode of Sync, WheelFeedback, TorqueCommand (codecs generated from the DBC, "
                  "CRC; each frame decoded once a step, by its first reader; where the codec is compiled, the "
-                 "sim side's Sync and WheelFeedback encodes are inside its sim_frames call: sim_side's)",
+                 "sim side's Sync and WheelFeedback encodes are inside its sim_outgoing call: sim_side's)",
     "sim_side": "SimSide's own code: events, sensor noise (drawn in blocks), drives, reference sample, the rows "
-                "(compiled: the step's two frames, encodes included, in one C call, hil/wire_native.c "
-                "sim_frames, and advance's three rows in another, sim_rows)",
+                "(compiled: the step's two frames, encodes included, and its pose in one C call, "
+                "hil/wire_native.c sim_outgoing, and advance's three rows in another, sim_rows)",
     "pose_codec": "in-process: PoseCodec encode + decode of the step's ODOMETRY (struct framing, "
                   "byte-identical to pymavlink's)",
     "controller_node": "in-process: ControllerNode (frame handling, wheel speeds to v, w, staleness, state record)",

@@ -42,7 +42,7 @@ Record = Callable[[str, float, dict], None]
 Rows = Callable[[str, Sequence[str], Sequence[type]], Callable[..., None]]
 
 NOISE_BLOCK = 256  # steps of sensor noise drawn from numpy at once (SimSide._noise)
-# the slots can.Message.__init__ sets: what sim_frames sets (else the Python twin makes the frames)
+# the slots can.Message.__init__ sets: what sim_outgoing sets (else the Python twin makes the frames)
 _MESSAGE_SLOTS = frozenset(("arbitration_id", "bitrate_switch", "channel", "data", "dlc", "error_state_indicator",
                             "is_error_frame", "is_extended_id", "is_fd", "is_remote_frame", "is_rx", "timestamp"))
 
@@ -51,18 +51,13 @@ PLANT_STATE_FIELDS = ("t", "x", "y", "psi", "v", "w", "omega_L", "omega_R", "tau
 REFERENCE_FIELDS = ("t", "x_ref", "y_ref")
 
 
-def _native_frames(codec: FrameCodec):
-    """(sim_frames, Sync layout, WheelFeedback layout) where the codec is the compiled one and
-    can.Message is the one sim_frames knows how to make; else (None, None, None)."""
+def _native_layouts(codec: FrameCodec):
+    """(Sync layout, WheelFeedback layout) for the compiled sim step where the codec is the compiled
+    one and can.Message is the one it knows how to make; else (None, None)."""
     if codec.path != "native" or set(can.Message.__slots__) - {"__weakref__"} != _MESSAGE_SLOTS:
-        return None, None, None
-    from hil import wire_native
-
-    frames = getattr(wire_native.module(), "sim_frames", None)
+        return None, None
     layouts = [getattr(codec.codecs.get(i), "layout", None) for i in (SYNC_ID, FEEDBACK_ID)]
-    if frames is None or None in layouts:
-        return None, None, None
-    return frames, layouts[0], layouts[1]
+    return (None, None) if None in layouts else (layouts[0], layouts[1])
 
 
 def _native_fn(name: str):
@@ -143,13 +138,13 @@ class SimSide:
         self._noisy = self._sigma_v > 0 or self._sigma_w > 0
         self._noise_block: list[tuple[float, float]] = []
         self._noise_at = 0
-        # the step's Sync and WheelFeedback in one C call (hil/wire_native.c sim_frames) where the
-        # codec is the compiled one (DDMR_HIL_NATIVE: auto, on), else None: the Python twin
-        self._sim_frames, self._sync_layout, self._feedback_layout = _native_frames(self.codec)
-        # outgoing's StepOut (frames and pose) in one C call (sim_outgoing, sim_frames' and the two
-        # dataclasses'), and advance's three rows in another (sim_rows), where sim_frames is compiled
-        self._sim_outgoing = _native_fn("sim_outgoing") if self._sim_frames is not None and _PLAIN else None
-        self._sim_rows = _native_fn("sim_rows") if self._sim_frames is not None else None
+        # where the codec is the compiled one (DDMR_HIL_NATIVE: auto, on): outgoing's StepOut (the
+        # Sync and WheelFeedback, the pose) in one C call (hil/wire_native.c sim_outgoing), and
+        # advance's three rows in another (sim_rows); else None: the Python twin
+        self._sync_layout, self._feedback_layout = _native_layouts(self.codec)
+        compiled = self._sync_layout is not None
+        self._sim_outgoing = _native_fn("sim_outgoing") if compiled and _PLAIN else None
+        self._sim_rows = _native_fn("sim_rows") if compiled else None
         #: which step ran, for the run metadata: "native" (the C calls above), else "python"
         self.step_path = "native" if self._sim_rows is not None else "python"
         self._out = self.plant.outputs()
@@ -204,7 +199,7 @@ class SimSide:
                           StepOut, _STEP_OUT_FIELDS, Pose, _POSE_FIELDS)
             if so is not None:
                 return so
-        # the twin of the compiled sim_frames (hil/wire_native.c): the same doubles, frames and bytes
+        # the twin of the compiled sim_outgoing (hil/wire_native.c): the same doubles, frames and bytes
         v_m = o.v + noise_v
         w_m = o.w + noise_w
         # the wheel encoders see the noisy body velocities through the true geometry

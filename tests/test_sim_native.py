@@ -149,7 +149,9 @@ def test_what_the_c_path_does_not_take_goes_to_the_twin():
         # sim_rows: a torque not a float writes nothing (False) and the twin writes the rows
         assert sim._sim_rows(*(_fail_row,) * 4, sim.drives.status.values, sim.guard.count_values, o, 0.0, 0, 0.0,
                              0.0, sim.tau_max, 1.0, 1.0, 1.0) is False
-        f = sim._sim_frames
+        from hil import wire_native
+
+        f = wire_native.module().sim_frames  # what sim_outgoing makes its frames with
         args = (sim._sync_layout, sim._feedback_layout, can.Message, 3, 0.03)
         tail = (0.0, 0.0, sim.d, sim.r, 16, False, False, False, False)
         assert f(*args, np.float64(0.2), 0.1, *tail) is None
