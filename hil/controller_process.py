@@ -26,15 +26,18 @@ import os
 import signal
 import sys
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import orjson
 
 from hil import package_version
-from hil.frames import FEEDBACK_ID, SYNC_ID, FrameCodec
+from hil.frames import FEEDBACK_ID, SYNC_ID, Decoded, FrameCodec
 from hil.node import ControllerNode, Pose, build_controller
 from logs.topics import (BUS_DROPS, CONTROLLER_EVENTS, CONTROLLER_STATE, CONTROLLER_SUMMARY, EVENTS, READY,
                          mavlink_topic)
+
+if TYPE_CHECKING:
+    import can
 
 STATE_EVERY = 10  # steps between ground-station state messages
 HEARTBEAT_PERIOD = 1.0  # s of sim time
@@ -213,36 +216,9 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
                     frame = codec.decode(msg) if msg.arbitration_id in (FEEDBACK_ID, SYNC_ID) else None
                 if frame is None:
                     continue
-                rest = []
-                if frame.name == "Sync" and realtime:
-                    # After a stall (the process stopped, the machine busy) Syncs have piled up:
-                    # answer only the newest, never the backlog, whose answers would all be stale
-                    # (older than the drive timeout). A shorter lag is answered frame by frame.
-                    queued = [*backlog, *_queued_frames(bus, codec)]
-                    backlog.clear()
-                    last = max((i for i, f in enumerate(queued) if f.name == "Sync"), default=None)
-                    span = node.peek_time(queued[last]) - node.peek_time(frame) if last is not None else 0.0
-                    if not span > node.stale_after:  # a step or two behind (or a Sync from the past): answer each
-                        backlog.extend(queued)
-                        queued = []
-                    elif last is not None:
-                        skipped = [frame] + [f for f in queued[:last] if f.name == "Sync"]
-                        for f in queued[:last]:
-                            if f.name == "WheelFeedback":
-                                node.on_frame(f, pose_for)  # the newest feedback before the newest Sync wins
-                        frame, rest = queued[last], queued[last + 1:]
-                        steps = [int(f.signals["step"]) for f in skipped]
-                        if max(steps) < int(frame.signals["step"]):  # not just repeats of one step
-                            t_now = node.peek_time(frame)
-                            telemetry.emit(EVENTS, t_now, {
-                                "t": t_now, "kind": "stall",
-                                "detail": f"{len(skipped)} Syncs (steps {min(steps)}..{max(steps)}) were queued: "
-                                          f"answered only the newest, step {int(frame.signals['step'])}"})
-                    else:
-                        rest = queued
-                cmd = node.on_frame(frame, pose_for)
-                for f in rest:  # what came after the newest Sync: the next step's feedback, at most
-                    node.on_frame(f, pose_for)
+                cmd, stalled_at = _step_on_frame(frame, node, pose_for, bus, codec, backlog, telemetry, realtime)
+                if stalled_at is not None:
+                    t_now = stalled_at
             if cmd is None:
                 continue
             t = node.t
@@ -282,6 +258,46 @@ def run_controller(*, scenario, bus_spec: str, pose_url: str, gcs_url: str | Non
         pose_rx.close()
         if gcs is not None:
             gcs.close()
+
+
+def _step_on_frame(frame: Decoded, node: ControllerNode, pose_for, bus, codec: FrameCodec,
+                   backlog: collections.deque, telemetry, realtime: bool) -> tuple[can.Message | None, float | None]:
+    """The node's step on a decoded frame: its TorqueCommand if it answers one, and the sim time of
+    a stall it reported (else None; the process's clock for its records moves there). In real time
+    a Sync first looks at what else is queued on the bus (a stall: see below); frames taken off the
+    bus but not answered now go to ``backlog``, to be handed in next, in their order."""
+    rest = []
+    t_now = None
+    if frame.name == "Sync" and realtime:
+        # After a stall (the process stopped, the machine busy) Syncs have piled up:
+        # answer only the newest, never the backlog, whose answers would all be stale
+        # (older than the drive timeout). A shorter lag is answered frame by frame.
+        queued = [*backlog, *_queued_frames(bus, codec)]
+        backlog.clear()
+        last = max((i for i, f in enumerate(queued) if f.name == "Sync"), default=None)
+        span = node.peek_time(queued[last]) - node.peek_time(frame) if last is not None else 0.0
+        if not span > node.stale_after:  # a step or two behind (or a Sync from the past): answer each
+            backlog.extend(queued)
+            queued = []
+        elif last is not None:
+            skipped = [frame] + [f for f in queued[:last] if f.name == "Sync"]
+            for f in queued[:last]:
+                if f.name == "WheelFeedback":
+                    node.on_frame(f, pose_for)  # the newest feedback before the newest Sync wins
+            frame, rest = queued[last], queued[last + 1:]
+            steps = [int(f.signals["step"]) for f in skipped]
+            if max(steps) < int(frame.signals["step"]):  # not just repeats of one step
+                t_now = node.peek_time(frame)
+                telemetry.emit(EVENTS, t_now, {
+                    "t": t_now, "kind": "stall",
+                    "detail": f"{len(skipped)} Syncs (steps {min(steps)}..{max(steps)}) were queued: "
+                              f"answered only the newest, step {int(frame.signals['step'])}"})
+        else:
+            rest = queued
+    cmd = node.on_frame(frame, pose_for)
+    for f in rest:  # what came after the newest Sync: the next step's feedback, at most
+        node.on_frame(f, pose_for)
+    return cmd, t_now
 
 
 def _queued_frames(bus, codec: FrameCodec) -> list:
